@@ -1,0 +1,105 @@
+"""The ``slearn`` command line: one subcommand per service, tool, benchmark and experiment.
+
+Each subcommand lives in its own module, which provides ``add_arguments(parser)`` and
+``main(args) -> int`` and whose docstring's first line is the command's help. Modules are
+imported only when their command is used or its ``--help`` is asked for, so ``slearn``
+starts fast and a module's heavy imports (PyBullet, Zenoh) stay out of unrelated commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import logging
+import sys
+
+# name -> module, or name -> {sub-name: module} for command groups.
+COMMANDS: dict[str, object] = {
+    "learn": "services.runner_serial",
+    "up": "services.runner_parallel",
+    "router": "services.router.router",
+    "engine": "services.engine.service",
+    "planner": "services.planner.service",
+    "world": "services.world.cli",
+    "status": "services.client.status",
+    "query": "services.client.query",
+    "bench": {
+        "match": "services.bench.match",
+        "world": "services.bench.world",
+        "pipeline": "services.bench.pipeline",
+    },
+    "experiment": "services.experiments.cli",
+}
+
+# Short help per command, so `slearn --help` needs no imports.
+HELP = {
+    "learn": "run Engine, Planner and one World in one process (fast, exact experiments)",
+    "up": "start router, engine, planner(s) and N worlds as separate processes",
+    "router": "an embedded Zenoh router (a zenoh session in router mode)",
+    "engine": "the S-Learning Engine: the one shared weighted sequence library",
+    "planner": "Planner + Agent for one or more worlds",
+    "world": "a World actor over Zenoh (or `world render` for pictures)",
+    "status": "live workers and the engine's stats",
+    "query": "match a state against the library, or dump it",
+    "bench": "benchmarks (match, world, pipeline)",
+    "match": "match latency against library size: index against brute force",
+    "pipeline": "moves/s over Zenoh against one process; workers; engine capacity",
+    "experiment": "the paper's experiments and ours (Fig. 4, baseline, pooling, ...)",
+}
+
+
+def _load(module: str):
+    return importlib.import_module(module)
+
+
+def _exists(module: str) -> bool:
+    return importlib.util.find_spec(module) is not None
+
+
+def build_parser(argv: list[str]) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="slearn", description="S-Learning as a distributed actor-learner service over Zenoh."
+    )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv for debug)")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    wanted = [a for a in argv if not a.startswith("-")]
+    for name, target in COMMANDS.items():
+        if isinstance(target, dict):
+            present = {k: m for k, m in target.items() if _exists(m)}
+            if not present:
+                continue
+            group = sub.add_parser(name, help=HELP.get(name), description=HELP.get(name))
+            gsub = group.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
+            gsub.required = True
+            for sname, module in present.items():
+                _add(gsub, sname, module, load=wanted[:2] == [name, sname])
+        elif _exists(target):
+            _add(sub, name, target, load=wanted[:1] == [name])
+    return parser
+
+
+def _add(sub, name: str, module: str, load: bool) -> None:
+    help_ = HELP.get(name)
+    p = sub.add_parser(name, help=help_, description=help_)
+    p.set_defaults(_module=module)
+    if load:
+        mod = _load(module)
+        if mod.__doc__:
+            p.description = mod.__doc__.strip()
+            p.formatter_class = argparse.RawDescriptionHelpFormatter
+        mod.add_arguments(p)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
+    args = parser.parse_args(argv)
+    level = [logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose + 1, 2)]
+    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    return int(_load(args._module).main(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

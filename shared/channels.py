@@ -1,0 +1,187 @@
+"""The channel layout and the state codec (the paper's section II.C.1, Table I).
+
+A World declares named groups of binary sensor channels. A *state* is the set of
+its active channels, held as a sorted ``uint16``/``uint32`` array of channel indices
+(the sparse form). The packed form is ``numpy.packbits`` of the dense 0/1 vector
+(big-endian bit order within a byte, ``ceil(n / 8)`` bytes); it is what the similarity
+index and the brute-force scan work on. On the wire a state is bytes, tagged with its
+form, never a list of Python ints.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+
+SPARSE = "sparse"
+PACKED = "packed"
+
+
+@dataclass(frozen=True)
+class ChannelGroup:
+    """One sensor modality of Table I: a name, a number of channels and where they start."""
+
+    name: str
+    size: int
+    offset: int
+
+    @property
+    def stop(self) -> int:
+        return self.offset + self.size
+
+
+class ChannelLayout:
+    """The named channel groups of a World, in order (Table I for the arm world)."""
+
+    def __init__(self, groups: Iterable[tuple[str, int]]):
+        self.groups: list[ChannelGroup] = []
+        offset = 0
+        for name, size in groups:
+            if size <= 0:
+                raise ValueError(f"channel group {name!r} needs a positive size, got {size}")
+            if any(g.name == name for g in self.groups):
+                raise ValueError(f"duplicate channel group {name!r}")
+            self.groups.append(ChannelGroup(name, int(size), offset))
+            offset += int(size)
+        self.size = offset
+        self.n_bytes = (offset + 7) // 8
+        self.dtype = np.uint16 if offset <= np.iinfo(np.uint16).max + 1 else np.uint32
+        self._by_name = {g.name: g for g in self.groups}
+
+    def __getitem__(self, name: str) -> ChannelGroup:
+        return self._by_name[name]
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._by_name
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, ChannelLayout) and self.to_list() == other.to_list()
+
+    def __repr__(self) -> str:
+        inner = ", ".join(f"{g.name}={g.size}" for g in self.groups)
+        return f"ChannelLayout({inner}; total={self.size})"
+
+    def offset(self, name: str) -> int:
+        return self._by_name[name].offset
+
+    def slice(self, name: str) -> slice:
+        g = self._by_name[name]
+        return slice(g.offset, g.stop)
+
+    def group_of(self, channel: int) -> ChannelGroup:
+        for g in self.groups:
+            if g.offset <= channel < g.stop:
+                return g
+        raise IndexError(f"channel {channel} outside layout of {self.size}")
+
+    def to_list(self) -> list[list]:
+        """The layout as ``[[name, size, offset], ...]``, the form the protocol exports."""
+        return [[g.name, g.size, g.offset] for g in self.groups]
+
+    @classmethod
+    def from_list(cls, rows: Sequence[Sequence]) -> "ChannelLayout":
+        layout = cls((str(r[0]), int(r[1])) for r in rows)
+        for g, r in zip(layout.groups, rows):
+            if len(r) > 2 and int(r[2]) != g.offset:
+                raise ValueError(f"group {g.name!r}: offset {r[2]} does not follow the sizes")
+        return layout
+
+    # -- the codec ---------------------------------------------------------------
+
+    def sparse(self, indices: Iterable[int] | np.ndarray) -> np.ndarray:
+        """A validated state: sorted, unique channel indices inside the layout."""
+        arr = np.unique(np.asarray(indices, dtype=np.int64))
+        if arr.size and (arr[0] < 0 or arr[-1] >= self.size):
+            raise ValueError(f"channel index outside [0, {self.size})")
+        return arr.astype(self.dtype)
+
+    def from_dense(self, dense: np.ndarray) -> np.ndarray:
+        dense = np.asarray(dense)
+        if dense.shape != (self.size,):
+            raise ValueError(f"dense state must have shape ({self.size},), got {dense.shape}")
+        return np.flatnonzero(dense).astype(self.dtype)
+
+    def to_dense(self, state: np.ndarray) -> np.ndarray:
+        dense = np.zeros(self.size, dtype=np.int8)
+        dense[state] = 1
+        return dense
+
+    def pack(self, state: np.ndarray) -> np.ndarray:
+        return pack(state, self.size)
+
+    def unpack(self, packed: np.ndarray) -> np.ndarray:
+        return unpack(packed, self.size).astype(self.dtype)
+
+    def encode(self, state: np.ndarray, form: str | None = None) -> tuple[str, bytes]:
+        """``(form, bytes)`` for the wire; by default the smaller of the two forms."""
+        sparse_len = len(state) * np.dtype(self.dtype).itemsize
+        if form is None:
+            form = SPARSE if sparse_len < self.n_bytes else PACKED
+        if form == SPARSE:
+            return SPARSE, np.asarray(state).astype(np.dtype(self.dtype).newbyteorder("<")).tobytes()
+        if form == PACKED:
+            return PACKED, self.pack(state).tobytes()
+        raise ValueError(f"unknown state form {form!r}")
+
+    def decode(self, form: str, data: bytes) -> np.ndarray:
+        """The inverse of :meth:`encode`; raises ``ValueError`` on anything malformed."""
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            raise ValueError("state data must be bytes")
+        if form == PACKED:
+            if len(data) != self.n_bytes:
+                raise ValueError(f"packed state must be {self.n_bytes} bytes, got {len(data)}")
+            packed = np.frombuffer(data, dtype=np.uint8)
+            tail = self.n_bytes * 8 - self.size
+            if tail and packed[-1] & ((1 << tail) - 1):
+                raise ValueError("packed state has bits set past the last channel")
+            return self.unpack(packed)
+        if form == SPARSE:
+            itemsize = np.dtype(self.dtype).itemsize
+            if len(data) % itemsize:
+                raise ValueError(f"sparse state length must be a multiple of {itemsize}")
+            arr = np.frombuffer(data, dtype=np.dtype(self.dtype).newbyteorder("<")).astype(self.dtype)
+            if arr.size > self.size:
+                raise ValueError("sparse state has more indices than channels")
+            if arr.size and (np.any(np.diff(arr.astype(np.int64)) <= 0) or int(arr[-1]) >= self.size):
+                raise ValueError("sparse state must be strictly increasing channel indices inside the layout")
+            return arr
+        raise ValueError(f"unknown state form {form!r}")
+
+    def describe(self, state: np.ndarray) -> dict[str, list[int]]:
+        """Active channels per group, relative to each group's offset (for people and tools)."""
+        out: dict[str, list[int]] = {}
+        for g in self.groups:
+            lo, hi = np.searchsorted(state, [g.offset, g.stop])
+            out[g.name] = [int(c) - g.offset for c in state[lo:hi]]
+        return out
+
+
+def pack(state: np.ndarray, n_channels: int) -> np.ndarray:
+    """Packed bits of a sparse state (``ceil(n / 8)`` bytes, big-endian bits)."""
+    dense = np.zeros(n_channels, dtype=np.uint8)
+    dense[np.asarray(state, dtype=np.int64)] = 1
+    return np.packbits(dense)
+
+
+def unpack(packed: np.ndarray, n_channels: int) -> np.ndarray:
+    """Sorted active channel indices of a packed state."""
+    return np.flatnonzero(np.unpackbits(np.asarray(packed, dtype=np.uint8), count=n_channels))
+
+
+def arm_layout() -> ChannelLayout:
+    """Table I of the paper: the arm world's 4141 channels."""
+    return ChannelLayout(
+        [
+            ("vision", 2500),
+            ("joint1", 600),
+            ("joint2", 300),
+            ("joint3", 200),
+            ("joint4", 200),
+            ("joint5", 200),
+            ("joint6", 100),
+            ("joint7", 40),
+            ("goal", 1),
+        ]
+    )

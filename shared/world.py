@@ -1,0 +1,65 @@
+"""The World of BECCA (section II.A.3): the system being learned and controlled.
+
+A World says how many binary sensor channels it has (its :class:`ChannelLayout`) and how
+many discrete commands it takes, and steps. It follows the Gymnasium ``Env`` contract:
+
+- ``observation_space = MultiBinary(layout.size)``: the dense 0/1 sensor vector;
+- ``action_space = MultiDiscrete([n_magnitudes] * n_actuators)``: one step magnitude index
+  per actuator, ``n_magnitudes // 2`` meaning "no step";
+- ``reset(seed=, options={"progress": p, ...}) -> obs, info``: a new task start drawn
+  from the curriculum progress p in [0, 100] (section II.C.2);
+- ``step(action) -> obs, reward, terminated, truncated, info``: ``terminated`` when the
+  goal flag is raised, ``truncated`` after ``max_moves`` moves without it (10 in the paper).
+
+Nothing about learning leaks into a World: it never sees the library, the goals or p,
+beyond the progress that sets its start distribution. ``info["goal"]`` repeats the goal
+flag channel so tools need not know the layout.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from shared.channels import ChannelLayout
+
+DEFAULT_MAX_MOVES = 10
+
+
+class World(gym.Env):
+    """Base class of every World; subclasses set ``layout``, ``n_actuators``, ``n_magnitudes``."""
+
+    metadata = {"render_modes": ["rgb_array"]}
+    layout: ChannelLayout
+    n_actuators: int
+    n_magnitudes: int
+    max_moves: int = DEFAULT_MAX_MOVES
+    name: str = "world"
+
+    def _declare_spaces(self) -> None:
+        self.observation_space = gym.spaces.MultiBinary(self.layout.size)
+        self.action_space = gym.spaces.MultiDiscrete([self.n_magnitudes] * self.n_actuators)
+
+    @property
+    def null_command(self) -> np.ndarray:
+        return np.full(self.n_actuators, self.n_magnitudes // 2, dtype=np.int64)
+
+    def validate_command(self, action: Any) -> np.ndarray:
+        cmd = np.asarray(action)
+        if cmd.shape != (self.n_actuators,) or not np.issubdtype(cmd.dtype, np.integer):
+            raise ValueError(f"command must be {self.n_actuators} integers, got {cmd!r}")
+        if np.any(cmd < 0) or np.any(cmd >= self.n_magnitudes):
+            raise ValueError(f"command magnitudes must be in [0, {self.n_magnitudes})")
+        return cmd.astype(np.int64)
+
+    def describe(self) -> dict[str, Any]:
+        """What the protocol exports about a World: its layout and its command space."""
+        return {
+            "world": self.name,
+            "layout": self.layout.to_list(),
+            "n_actuators": self.n_actuators,
+            "n_magnitudes": self.n_magnitudes,
+            "max_moves": self.max_moves,
+        }
