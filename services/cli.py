@@ -54,7 +54,10 @@ def _load(module: str):
 
 
 def _exists(module: str) -> bool:
-    return importlib.util.find_spec(module) is not None
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:  # its package is not there either
+        return False
 
 
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
