@@ -1,0 +1,214 @@
+"""`slearn learn`: Engine, Planner + Agent and one World in one process.
+
+The serial runner of the system (Sample Factory's ``runner_serial``): the same classes the
+services use, wired by function calls instead of Zenoh, for fast tests and exact
+experiments. Every move: the Planner picks a command, the World executes it, the Agent
+judges the goal, the curriculum updates p (Eq. 2); at the end of each task the Engine's
+library ingests the episode. It prints a live progress line and writes ``metrics.jsonl``
+and the paper's Fig. 4 (``progress.png``) into the run folder.
+
+    slearn learn --world planar --moves 20000 --seed 1
+    slearn learn --world arm --learner qlearn --moves 5000 --out runs/q
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from shared import config as configfile
+from shared.agent import Agent
+from shared.curriculum import Curriculum, CurriculumConfig
+from shared.goals import flag_goal
+from shared.library import LibraryConfig, SequenceLibrary
+from shared.metrics import MetricsLog, ProgressPrinter, plot_progress
+from shared.planner import Planner, PlannerConfig
+from shared.qlearning import QConfig, QLearner, RandomLearner
+
+log = logging.getLogger("slearn.learn")
+LEARNERS = ("slearn", "qlearn", "random")
+
+
+@dataclass
+class LearnConfig:
+    """One in-process learning run."""
+
+    world: str = "planar"
+    """The World by name (``arm``: the paper's PyBullet arm; ``planar``: the fast test world)."""
+    learner: str = "slearn"
+    """``slearn`` (S-Learning), ``qlearn`` (the tabular Q-learning baseline) or ``random``."""
+    moves: int = 20000
+    seed: int = 0
+    log_every: int = 500
+    """Moves between two metrics records."""
+    library: LibraryConfig = field(default_factory=LibraryConfig)
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    qlearn: QConfig = field(default_factory=QConfig)
+    world_config: dict = field(default_factory=dict)
+
+
+def make_learner(kind: str, world, agent: Agent, library: SequenceLibrary | None, cfg: LearnConfig, seed, worker=""):
+    if kind == "slearn":
+        return Planner(library, agent, world.n_actuators, world.n_magnitudes, cfg.planner, seed=seed, worker=worker,
+                       combine=getattr(world, "combine", None))
+    if kind == "qlearn":
+        return QLearner(agent, world.n_actuators, world.n_magnitudes, cfg.qlearn, seed=seed)
+    if kind == "random":
+        return RandomLearner(agent, world.n_actuators, world.n_magnitudes, seed=seed)
+    raise ValueError(f"unknown learner {kind!r}; known: {LEARNERS}")
+
+
+def run_episode(world, learner, curriculum: Curriculum, on_move: Callable[[bool], None] | None = None):
+    """One task attempt; returns (episode report or None, moves made, goal reached)."""
+    obs, info = world.reset(options={"progress": curriculum.p})
+    state = world.layout.from_dense(obs)
+    learner.begin_episode(state, curriculum.p)
+    moves, reached = 0, False
+    while True:
+        cmd = learner.act(state)
+        obs, _, terminated, truncated, info = world.step(cmd)
+        state = world.layout.from_dense(obs)
+        reached = learner.observe(state)
+        curriculum.update(reached)
+        moves += 1
+        if on_move:
+            on_move(reached)
+        if reached or terminated or truncated:
+            return learner.end_episode(), moves, reached
+
+
+class SerialRunner:
+    """Runs one learner on one World for a move budget, logging the run's figures."""
+
+    def __init__(self, cfg: LearnConfig, out: str | Path | None = None, printer: ProgressPrinter | None = None):
+        from services.world import make_world
+
+        self.cfg = cfg
+        self.world = make_world(cfg.world, seed=cfg.seed, **cfg.world_config)
+        self.agent = Agent(flag_goal(self.world.layout.offset("goal")))
+        self.library = SequenceLibrary(self.world.layout.size, cfg.library) if cfg.learner == "slearn" else None
+        self.learner = make_learner(cfg.learner, self.world, self.agent, self.library, cfg, seed=cfg.seed + 1)
+        self.curriculum = Curriculum(cfg.curriculum)
+        self.out = Path(out) if out else None
+        self.metrics = MetricsLog(self.out / "metrics.jsonl" if self.out else None)
+        self.printer = printer or ProgressPrinter(quiet=True)
+        self.moves = 0
+        self.episodes = 0
+        self.successes = 0
+        self.first_reach: dict[int, int] = {}
+
+    def record(self, t0: float) -> dict[str, Any]:
+        elapsed = max(time.perf_counter() - t0, 1e-9)
+        row = {
+            "moves": self.moves,
+            "seconds": round(elapsed, 3),
+            "moves_per_s": self.moves / elapsed,
+            "p": self.curriculum.p,
+            "success_rate": self.curriculum.success_rate,
+            "episodes": self.episodes,
+            "successes": self.successes,
+        }
+        if self.library is not None:
+            row["library"] = len(self.library)
+            row["states"] = self.library.n_states
+        elif isinstance(self.learner, QLearner):
+            row["qtable"] = self.learner.table_size
+        self.metrics.write(row)
+        return row
+
+    def run(self, moves: int | None = None, stop: Callable[[], bool] | None = None) -> dict[str, Any]:
+        budget = self.cfg.moves if moves is None else moves
+        t0 = time.perf_counter()
+        next_log = self.cfg.log_every
+        self.record(t0)
+        while self.moves < budget and not (stop and stop()):
+            episode, n, reached = run_episode(self.world, self.learner, self.curriculum)
+            self.moves += n
+            self.episodes += 1
+            self.successes += reached
+            for mark in (25, 50, 75, 100):
+                if mark not in self.first_reach and self.curriculum.p >= mark:
+                    self.first_reach[mark] = self.moves
+            if episode is not None and self.library is not None:
+                self.library.ingest(episode)
+            if self.moves >= next_log:
+                next_log += self.cfg.log_every
+                self.printer(self.record(t0))
+        final = self.record(t0)
+        self.printer(final, force=True)
+        return self.summary(final)
+
+    def summary(self, final: dict[str, Any]) -> dict[str, Any]:
+        out = {**final, "learner": self.cfg.learner, "world": self.cfg.world, "seed": self.cfg.seed,
+               "first_reach": {str(k): v for k, v in self.first_reach.items()},
+               "max_p": max(r["p"] for r in self.metrics.rows)}
+        if self.library is not None:
+            out["library_stats"] = self.library.stats()
+            out["plans_found"] = self.learner.plans_found
+            out["explored"] = self.learner.explored
+        return out
+
+    def close(self) -> None:
+        self.metrics.close()
+        self.world.close()
+
+
+def config_from_args(args) -> LearnConfig:
+    data = configfile.load(getattr(args, "config", None))
+    configfile.check_sections(data, {"learn", "library", "planner", "curriculum", "qlearn", "world"})
+    cfg = configfile.build(LearnConfig, data.get("learn"), "learn")
+    cfg.library = configfile.build(LibraryConfig, data.get("library"), "library")
+    cfg.planner = configfile.build(PlannerConfig, data.get("planner"), "planner")
+    cfg.curriculum = configfile.build(CurriculumConfig, data.get("curriculum"), "curriculum")
+    cfg.qlearn = configfile.build(QConfig, data.get("qlearn"), "qlearn")
+    cfg.world_config = dict(data.get("world", {}))
+    for name in ("world", "learner", "moves", "seed"):
+        if getattr(args, name, None) is not None:
+            setattr(cfg, name, getattr(args, name))
+    if getattr(args, "rematch", False):
+        cfg.planner.rematch = True
+    return cfg
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--world", choices=("planar", "arm"), help="World to learn in (default: planar)")
+    p.add_argument("--learner", choices=LEARNERS, help="learner (default: slearn)")
+    p.add_argument("--moves", type=int, help="move budget (default: 20000)")
+    p.add_argument("--seed", type=int, help="seed (default: 0)")
+    p.add_argument("--rematch", action="store_true", help="re-match at every move instead of executing plans")
+    p.add_argument("--config", help="TOML config file (see deploy/slearn.toml for every default)")
+    p.add_argument("--out", help="run folder (default: runs/learn-<world>-<learner>-<time>)")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+def main(args) -> int:
+    cfg = config_from_args(args)
+    out = Path(args.out or f"runs/learn-{cfg.world}-{cfg.learner}-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2, default=str))
+    runner = SerialRunner(cfg, out, ProgressPrinter(quiet=args.quiet))
+    try:
+        summary = runner.run()
+    except KeyboardInterrupt:
+        summary = runner.summary(runner.record(time.perf_counter()))
+    finally:
+        runner.close()
+    plot_progress({cfg.learner: runner.metrics.rows}, out / "progress.png",
+                  title=f"Progress p against moves: {cfg.learner} on {cfg.world}")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=_json_default))
+    print(f"run folder: {out}  (metrics.jsonl, progress.png, summary.json)")
+    return 0
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    raise TypeError(type(o))

@@ -1,0 +1,197 @@
+"""Goals of the Agent (section II.A.1), expressed in raw sensor channels.
+
+"Goals can be a specific state, a set of states, or a portion of a state. Multiple, even
+conflicting, goals can exist. Goals can change over time." Accordingly:
+
+- :class:`ChannelGoal` is a portion of a state: some channels must be active (and optionally
+  some inactive). The arm world's default goal is its goal-flag channel active.
+- :class:`StateGoal` is a specific state: the observed state matches it by Eq. 1.
+- :class:`AnyStateGoal` is a set of states: any of them matches.
+- :class:`GoalSet` holds the goals in force; a state reaches the goals when it satisfies
+  any one of them.
+
+Every goal evaluates one sparse state (the hot path) and a block of packed rows at once
+(the library's stored states, when goals change), and round-trips through a plain dict so
+a Zenoh message can carry it (see docs/protocol.md).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, field
+from typing import Any, Iterable
+
+import numpy as np
+
+from shared.similarity import DEFAULT_THRESHOLD, matches, required_overlap
+
+
+def _bit_columns(channels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    channels = np.asarray(channels, dtype=np.int64)
+    return channels >> 3, (0x80 >> (channels & 7)).astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class ChannelGoal:
+    """A portion of a state: every channel of ``active`` on, every channel of ``inactive`` off."""
+
+    active: tuple[int, ...]
+    inactive: tuple[int, ...] = ()
+    name: str = ""
+
+    def __post_init__(self):
+        if not self.active and not self.inactive:
+            raise ValueError("a channel goal needs at least one channel")
+
+    def satisfied(self, state: np.ndarray) -> bool:
+        on = np.isin(np.asarray(self.active), state, assume_unique=True).all() if self.active else True
+        off = not np.isin(np.asarray(self.inactive), state, assume_unique=True).any() if self.inactive else True
+        return bool(on and off)
+
+    def mask_packed(self, rows: np.ndarray) -> np.ndarray:
+        ok = np.ones(len(rows), dtype=bool)
+        for chans, want in ((self.active, True), (self.inactive, False)):
+            if chans:
+                byte, bit = _bit_columns(np.asarray(chans))
+                on = (rows[:, byte] & bit) != 0
+                ok &= on.all(axis=1) if want else ~on.any(axis=1)
+        return ok
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": "channels", "active": list(self.active), "inactive": list(self.inactive), "name": self.name}
+
+
+@dataclass(frozen=True)
+class StateGoal:
+    """A specific state: reached when the observed state matches it (Eq. 1, sigma >= threshold)."""
+
+    state: tuple[int, ...]
+    threshold: float = DEFAULT_THRESHOLD
+    name: str = ""
+
+    def __post_init__(self):
+        if not self.state:
+            raise ValueError("a state goal needs at least one active channel")
+
+    def satisfied(self, state: np.ndarray) -> bool:
+        return matches(np.asarray(self.state), state, self.threshold)
+
+    def mask_packed(self, rows: np.ndarray) -> np.ndarray:
+        n_bytes = rows.shape[1] if rows.ndim == 2 else 0
+        goal = np.zeros(n_bytes, dtype=np.uint8)
+        byte, bit = _bit_columns(np.asarray(self.state))
+        np.bitwise_or.at(goal, byte, bit)
+        shared = np.bitwise_count(rows & goal).sum(axis=1, dtype=np.int64)
+        m = np.minimum(np.bitwise_count(rows).sum(axis=1, dtype=np.int64), len(self.state))
+        return (m > 0) & (shared >= required_overlap(m, self.threshold))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": "state", "state": list(self.state), "threshold": self.threshold, "name": self.name}
+
+
+@dataclass(frozen=True)
+class AnyStateGoal:
+    """A set of states: reached when the observed state matches any of them."""
+
+    states: tuple[StateGoal, ...]
+    name: str = ""
+
+    def __post_init__(self):
+        if not self.states:
+            raise ValueError("a state-set goal needs at least one state")
+
+    def satisfied(self, state: np.ndarray) -> bool:
+        return any(g.satisfied(state) for g in self.states)
+
+    def mask_packed(self, rows: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(rows), dtype=bool)
+        for g in self.states:
+            out |= g.mask_packed(rows)
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": "any", "states": [g.to_dict() for g in self.states], "name": self.name}
+
+
+Goal = ChannelGoal | StateGoal | AnyStateGoal
+
+
+def goal_from_dict(d: Any, n_channels: int | None = None) -> Goal:
+    """The inverse of ``to_dict``; raises ``ValueError`` on anything malformed."""
+    if not isinstance(d, dict):
+        raise ValueError("a goal must be a map")
+    kind = d.get("kind")
+    name = d.get("name", "")
+    if not isinstance(name, str):
+        raise ValueError("goal name must be a string")
+
+    def channels(key: str, required: bool) -> tuple[int, ...]:
+        v = d.get(key, [] if not required else None)
+        if not isinstance(v, (list, tuple)) or not all(isinstance(c, int) and not isinstance(c, bool) for c in v):
+            raise ValueError(f"goal field {key!r} must be a list of channel indices")
+        if n_channels is not None and any(c < 0 or c >= n_channels for c in v):
+            raise ValueError(f"goal field {key!r} has a channel outside [0, {n_channels})")
+        return tuple(sorted(set(v)))
+
+    def threshold() -> float:
+        t = d.get("threshold", DEFAULT_THRESHOLD)
+        if not isinstance(t, (int, float)) or isinstance(t, bool) or not 0.0 < float(t) <= 1.0:
+            raise ValueError("goal threshold must be a number in (0, 1]")
+        return float(t)
+
+    if kind == "channels":
+        return ChannelGoal(channels("active", False), channels("inactive", False), name)
+    if kind == "state":
+        return StateGoal(channels("state", True), threshold(), name)
+    if kind == "any":
+        states = d.get("states")
+        if not isinstance(states, list):
+            raise ValueError("goal field 'states' must be a list")
+        subs = tuple(goal_from_dict(s, n_channels) for s in states)
+        if not all(isinstance(s, StateGoal) for s in subs):
+            raise ValueError("a state-set goal holds state goals only")
+        return AnyStateGoal(subs, name)
+    raise ValueError(f"unknown goal kind {kind!r}")
+
+
+@dataclass
+class GoalSet:
+    """The goals in force (the Agent's output): reached when any goal is satisfied."""
+
+    goals: list[Goal] = field(default_factory=list)
+
+    def __post_init__(self):
+        if not self.goals:
+            raise ValueError("a goal set needs at least one goal")
+
+    def satisfied(self, state: np.ndarray) -> bool:
+        return any(g.satisfied(state) for g in self.goals)
+
+    def mask_packed(self, rows: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(rows), dtype=bool)
+        for g in self.goals:
+            out |= g.mask_packed(rows)
+        return out
+
+    def to_list(self) -> list[dict[str, Any]]:
+        return [g.to_dict() for g in self.goals]
+
+    @classmethod
+    def from_list(cls, items: Any, n_channels: int | None = None) -> "GoalSet":
+        if not isinstance(items, list) or not items:
+            raise ValueError("goals must be a non-empty list")
+        return cls([goal_from_dict(d, n_channels) for d in items])
+
+    @property
+    def fingerprint(self) -> str:
+        """A short stable id of the goal set, so caches and reports can name it."""
+        return hashlib.blake2b(repr(self.to_list()).encode(), digest_size=8).hexdigest()
+
+
+def flag_goal(channel: int) -> GoalSet:
+    """The default goal of a World with a goal flag: that one channel active."""
+    return GoalSet([ChannelGoal((int(channel),), name="goal-flag")])
+
+
+def union(goal_sets: Iterable[GoalSet]) -> GoalSet:
+    return GoalSet([g for gs in goal_sets for g in gs.goals])

@@ -1,0 +1,41 @@
+"""A numpy array that grows by doubling: amortised O(1) appends for per-row metadata."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class Growable:
+    """A 1-D (or row-shaped) numpy buffer with ``append``/``extend`` and a live ``view``."""
+
+    def __init__(self, dtype, row_shape: tuple[int, ...] = (), capacity: int = 1024):
+        self._buf = np.zeros((capacity, *row_shape), dtype=dtype)
+        self._n = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def view(self) -> np.ndarray:
+        """The filled part (a view: valid until the next append)."""
+        return self._buf[: self._n]
+
+    def _reserve(self, n: int) -> None:
+        if n > len(self._buf):
+            cap = max(n, 2 * len(self._buf))
+            buf = np.zeros((cap, *self._buf.shape[1:]), dtype=self._buf.dtype)
+            buf[: self._n] = self._buf[: self._n]
+            self._buf = buf
+
+    def append(self, value) -> int:
+        self._reserve(self._n + 1)
+        self._buf[self._n] = value
+        self._n += 1
+        return self._n - 1
+
+    def extend(self, values) -> None:
+        values = np.asarray(values, dtype=self._buf.dtype)
+        k = len(values)
+        self._reserve(self._n + k)
+        self._buf[self._n : self._n + k] = values
+        self._n += k

@@ -1,0 +1,352 @@
+"""The weighted sequence library of the S-Learning Engine (sections II.A.4 and II.B).
+
+A *sequence* is a trail of at most N events (state, command), N = 7 by default, followed by
+the state it ended in: a goal state (kind ``success``) or, for a plan that failed, whatever
+state the plan left the World in (kind ``failure``). Every stored state sits in the
+similarity index (Eq. 1), one index row per state; the rows of a sequence are consecutive.
+
+The rules, as the paper states them and as this module decides where it is silent:
+
+- **Append a success.** When an episode reaches the goal, its last N events (the trail
+  leading up to the goal) are appended, unless the library already holds them: the trail is
+  *redundant* when some stored success sequence has a suffix with the same number of events,
+  the same commands and every state matching the trail's state at the same step
+  (sigma >= ``duplicate_threshold``). Anything else is "significantly different" and stored:
+  another command, another length (carelessness made it shorter), or a state that Eq. 1 does
+  not match.
+- **Reinforce** a sequence by ``reinforce`` (up to ``max_weight``) when a plan built on it
+  reaches the goal as predicted (at or before the expected move).
+- **Weaken** it by ``weaken`` when the goal does not come; once its weight falls below
+  ``floor`` it is removed (with the failure records that predicted its failures). The
+  weakening is additive, not a halving: a prototype that halved weights emptied its library
+  again and again (DESIGN.md), whereas here a sequence that succeeds more than
+  weaken / (reinforce + weaken) of the time (20% with the defaults) grows stronger.
+- **Append a failure.** The events of a failed plan are appended as a ``failure`` sequence
+  whose ``source`` is the sequence the plan came from, "allowing future prediction of the
+  same failure": plan selection demotes a candidate when the current state matches a stored
+  failure of that same candidate. A failure identical to a stored one (same source, offset,
+  commands, matching states) only counts.
+
+Every mutation is returned as a list of *changes* (plain dicts, see :meth:`ingest`), and
+:meth:`apply` replays them, so a replica in another process stays identical to the Engine's
+library (the engine is the only writer).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from shared.episode import Episode
+from shared.growable import Growable
+from shared.similarity import DEFAULT_THRESHOLD, required_overlap
+
+SUCCESS = "success"
+FAILURE = "failure"
+KINDS = (SUCCESS, FAILURE)
+KIND_CODE = {SUCCESS: 0, FAILURE: 1}
+
+
+@dataclass
+class LibraryConfig:
+    """The sequence library's rules; defaults from the paper where it gives them."""
+
+    max_length: int = 7
+    """N, the most events (state, command) a sequence holds (the paper's N = 7)."""
+    threshold: float = DEFAULT_THRESHOLD
+    """Eq. 1 threshold for a match (the paper's 0.93)."""
+    duplicate_threshold: float = DEFAULT_THRESHOLD
+    """Eq. 1 threshold under which a trail's state counts as different from a stored one."""
+    initial_weight: float = 1.0
+    reinforce: float = 1.0
+    """Added to a sequence's weight when its plan reaches the goal as predicted."""
+    weaken: float = 0.25
+    """Taken from a sequence's weight when its plan does not reach the goal."""
+    max_weight: float = 10.0
+    floor: float = 0.25
+    """A sequence whose weight falls below this is removed (after 4 straight failures when new)."""
+    store_failures: bool = True
+    """Append the events of failed plans, so the same failure can be predicted."""
+
+
+@dataclass
+class Sequence:
+    """One stored trail: ``len(rows) == len(commands) + 1`` index rows."""
+
+    id: int
+    kind: str
+    rows: np.ndarray
+    commands: np.ndarray
+    weight: float
+    successes: int = 0
+    failures: int = 0
+    source: int = -1
+    source_offset: int = 0
+    worker: str = ""
+
+    @property
+    def n_events(self) -> int:
+        return len(self.commands)
+
+
+@dataclass
+class LibraryCounters:
+    episodes: int = 0
+    appended_success: int = 0
+    appended_failure: int = 0
+    redundant_success: int = 0
+    redundant_failure: int = 0
+    reinforced: int = 0
+    weakened: int = 0
+    pruned: int = 0
+    stale_outcomes: int = 0
+    """Plan outcomes for a sequence that had been removed meanwhile."""
+
+
+class SequenceLibrary:
+    """The one shared, weighted sequence library (section II.A.4)."""
+
+    def __init__(self, n_channels: int, config: LibraryConfig | None = None, index_factory: Callable | None = None):
+        if index_factory is None:
+            from shared.index import SimilarityIndex as index_factory
+
+        self.n_channels = n_channels
+        self.config = config or LibraryConfig()
+        self.index = index_factory(n_channels, self.config.threshold)
+        self.sequences: dict[int, Sequence] = {}
+        self.next_id = 0
+        self.version = 0
+        """Number of changes applied so far: replicas compare it to find gaps."""
+        self.counters = LibraryCounters()
+        # Per index row: owning sequence, position in it, events left after it, popcount.
+        self.row_seq = Growable(np.int64)
+        self.row_pos = Growable(np.int16)
+        self.row_left = Growable(np.int16)
+        self.row_kind = Growable(np.int8)
+        self.row_nnz = Growable(np.int32)
+        # Per sequence id (ids are dense): weight, nan once removed.
+        self.seq_weight = Growable(np.float64)
+        self._failures_of: dict[int, set[int]] = {}
+
+    # -- reading -------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self.sequences)
+
+    @property
+    def n_states(self) -> int:
+        return len(self.index)
+
+    def state(self, row: int) -> np.ndarray:
+        packed = self.index.packed_rows()[row]
+        return np.flatnonzero(np.unpackbits(packed, count=self.n_channels))
+
+    def states_of(self, seq: Sequence) -> list[np.ndarray]:
+        return [self.state(int(r)) for r in seq.rows]
+
+    def stats(self) -> dict[str, Any]:
+        kinds = {k: 0 for k in KINDS}
+        for s in self.sequences.values():
+            kinds[s.kind] += 1
+        weights = [s.weight for s in self.sequences.values() if s.kind == SUCCESS]
+        return {
+            "sequences": len(self.sequences),
+            "success_sequences": kinds[SUCCESS],
+            "failure_sequences": kinds[FAILURE],
+            "states": self.n_states,
+            "version": self.version,
+            "mean_weight": float(np.mean(weights)) if weights else 0.0,
+            **vars(self.counters),
+        }
+
+    # -- the rules ---------------------------------------------------------------------
+
+    def ingest(self, episode: Episode) -> list[dict[str, Any]]:
+        """Apply one episode's plan outcomes and trails; return the changes made."""
+        cfg = self.config
+        changes: list[dict[str, Any]] = []
+        self.counters.episodes += 1
+        for po in episode.plans:
+            seq = self.sequences.get(po.seq_id)
+            if seq is None:
+                self.counters.stale_outcomes += 1
+                continue
+            if po.success:
+                self.counters.reinforced += 1
+                weight = min(seq.weight + cfg.reinforce, cfg.max_weight)
+                changes.append(self._weight_change(seq, weight, seq.successes + 1, seq.failures))
+                continue
+            self.counters.weakened += 1
+            weight = seq.weight - cfg.weaken
+            changes.append(self._weight_change(seq, weight, seq.successes, seq.failures + 1))
+            if weight < cfg.floor:
+                changes.extend(self._remove_with_failures(seq.id))
+                self.counters.pruned += 1
+                continue
+            if cfg.store_failures and po.end > po.start:
+                lo = max(po.start, po.end - cfg.max_length)
+                states, commands = episode.states[lo : po.end + 1], episode.commands[lo : po.end]
+                if self._redundant(states, commands, FAILURE, source=(po.seq_id, po.offset + lo - po.start)):
+                    self.counters.redundant_failure += 1
+                else:
+                    self.counters.appended_failure += 1
+                    changes.append(
+                        self._add_change(FAILURE, states, commands, episode.worker, po.seq_id, po.offset + lo - po.start)
+                    )
+        if episode.goal_reached and episode.moves > 0:
+            lo = max(0, episode.moves - cfg.max_length)
+            states, commands = episode.states[lo:], episode.commands[lo:]
+            if self._redundant(states, commands, SUCCESS):
+                self.counters.redundant_success += 1
+            else:
+                self.counters.appended_success += 1
+                changes.append(self._add_change(SUCCESS, states, commands, episode.worker))
+        return changes
+
+    def _redundant(self, states, commands, kind: str, source: tuple[int, int] | None = None) -> bool:
+        """Whether a stored ``kind`` sequence has a suffix equal to this trail (see module doc)."""
+        n = len(commands)
+        rows = self.index.query(states[0], self.config.duplicate_threshold)
+        if not rows.size:
+            return False
+        rows = rows[(self.row_left.view[rows] == n) & (self.row_kind.view[rows] == KIND_CODE[kind])]
+        for r in rows:
+            seq = self.sequences[int(self.row_seq.view[r])]
+            pos = int(self.row_pos.view[r])
+            if source is not None and (seq.source, seq.source_offset + pos) != source:
+                continue
+            if not np.array_equal(seq.commands[pos:], commands):
+                continue
+            if all(self._state_matches(s, int(seq.rows[pos + k])) for k, s in enumerate(states[1:], 1)):
+                return True
+        return False
+
+    def _state_matches(self, state: np.ndarray, row: int) -> bool:
+        m = min(len(state), int(self.row_nnz.view[row]))
+        shared = int(self.index.overlaps(state, np.array([row]))[0])
+        return m > 0 and shared >= required_overlap(m, self.config.duplicate_threshold)
+
+    # -- changes: made here, replayed by replicas --------------------------------------
+
+    def _add_change(self, kind, states, commands, worker, source=-1, source_offset=0) -> dict[str, Any]:
+        change = {
+            "op": "add",
+            "id": self.next_id,
+            "kind": kind,
+            "states": [np.asarray(s) for s in states],
+            "commands": np.asarray(commands, dtype=np.int64),
+            "weight": self.config.initial_weight,
+            "source": int(source),
+            "source_offset": int(source_offset),
+            "worker": worker,
+        }
+        self.apply(change)
+        return change
+
+    def _weight_change(self, seq: Sequence, weight: float, successes: int, failures: int) -> dict[str, Any]:
+        change = {"op": "weight", "id": seq.id, "weight": float(weight), "successes": successes, "failures": failures}
+        self.apply(change)
+        return change
+
+    def _remove_with_failures(self, seq_id: int) -> list[dict[str, Any]]:
+        changes = []
+        for fid in sorted(self._failures_of.get(seq_id, ())):
+            changes.append({"op": "remove", "id": fid})
+            self.apply(changes[-1])
+        changes.append({"op": "remove", "id": seq_id})
+        self.apply(changes[-1])
+        return changes
+
+    def apply(self, change: dict[str, Any]) -> None:
+        """Replay one change (the Engine's own, or one received by a replica)."""
+        op = change["op"]
+        if op == "add":
+            self._add(change)
+        elif op == "weight":
+            seq = self.sequences.get(change["id"])
+            if seq is not None:
+                seq.weight = float(change["weight"])
+                seq.successes, seq.failures = int(change["successes"]), int(change["failures"])
+                self.seq_weight.view[seq.id] = seq.weight
+        elif op == "remove":
+            seq = self.sequences.pop(change["id"], None)
+            if seq is not None:
+                for r in seq.rows:
+                    self.index.remove(int(r))
+                self.seq_weight.view[seq.id] = np.nan
+                self._failures_of.pop(seq.id, None)
+                if seq.source >= 0 and seq.source in self._failures_of:
+                    self._failures_of[seq.source].discard(seq.id)
+        else:
+            raise ValueError(f"unknown library change {op!r}")
+        self.version += 1
+
+    def _add(self, change: dict[str, Any]) -> None:
+        seq_id = int(change["id"])
+        if seq_id < self.next_id:
+            raise ValueError(f"sequence id {seq_id} already used (next is {self.next_id})")
+        states = change["states"]
+        commands = np.asarray(change["commands"], dtype=np.int64)
+        rows = self.index.add_many(states)
+        n = len(commands)
+        self.row_seq.extend(np.full(n + 1, seq_id))
+        self.row_pos.extend(np.arange(n + 1))
+        self.row_left.extend(np.arange(n, -1, -1))
+        self.row_kind.extend(np.full(n + 1, KIND_CODE[change["kind"]]))
+        self.row_nnz.extend([len(s) for s in states])
+        self.seq_weight.extend(np.full(seq_id - self.next_id, np.nan))
+        self.seq_weight.append(float(change["weight"]))
+        self.next_id = seq_id + 1
+        seq = Sequence(
+            id=seq_id,
+            kind=change["kind"],
+            rows=np.asarray(rows, dtype=np.int64),
+            commands=commands,
+            weight=float(change["weight"]),
+            successes=int(change.get("successes", 0)),
+            failures=int(change.get("failures", 0)),
+            source=int(change.get("source", -1)),
+            source_offset=int(change.get("source_offset", 0)),
+            worker=str(change.get("worker", "")),
+        )
+        self.sequences[seq_id] = seq
+        if seq.source >= 0:
+            self._failures_of.setdefault(seq.source, set()).add(seq_id)
+
+    # -- snapshots -------------------------------------------------------------------
+
+    def snapshot(self) -> dict[str, Any]:
+        """The whole library as changes that rebuild it (sequences in id order)."""
+        adds = []
+        for seq in sorted(self.sequences.values(), key=lambda s: s.id):
+            adds.append(
+                {
+                    "op": "add",
+                    "id": seq.id,
+                    "kind": seq.kind,
+                    "states": self.states_of(seq),
+                    "commands": seq.commands,
+                    "weight": seq.weight,
+                    "successes": seq.successes,
+                    "failures": seq.failures,
+                    "source": seq.source,
+                    "source_offset": seq.source_offset,
+                    "worker": seq.worker,
+                }
+            )
+        return {"version": self.version, "next_id": self.next_id, "sequences": adds, "counters": vars(self.counters)}
+
+    @classmethod
+    def from_snapshot(cls, snap: dict[str, Any], n_channels: int, config: LibraryConfig | None = None, **kw):
+        lib = cls(n_channels, config, **kw)
+        for add in snap["sequences"]:
+            lib.apply(add)
+        lib.next_id = max(lib.next_id, int(snap["next_id"]))
+        lib.version = int(snap["version"])
+        for k, v in snap.get("counters", {}).items():
+            if hasattr(lib.counters, k):
+                setattr(lib.counters, k, int(v))
+        return lib
+

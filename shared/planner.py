@@ -1,0 +1,155 @@
+"""The Planner of BECCA (section II.A.2) running S-Learning's control (section II.B).
+
+At each move the Planner either follows the plan in execution or, when it has none, asks
+the library for one (matching the most recent state against the stored sequences); when
+nothing matches it explores with a random command. A plan carries an expectation: the goal
+comes within ``plan.expected`` moves. When the goal comes in time the plan succeeded; when
+the plan's commands run out without it, it failed. Either way the outcome goes into the
+:class:`Episode` the Planner hands over at the end of the task, for the Engine to reinforce,
+weaken and append (section II.B).
+
+``rematch=True`` is the alternative the experiments compare against: re-match against the
+newest state at every move and switch to a better plan when one appears (a dropped plan gets
+no outcome). The Planner reads a library but never writes it: in one process it reads the
+Engine's library itself, over Zenoh a replica that the Engine keeps current.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.agent import Agent
+from shared.episode import Episode, PlanOutcome
+from shared.library import SequenceLibrary
+from shared.plans import SELECT_RULES, GoalView, Plan, select_plan
+
+
+@dataclass
+class PlannerConfig:
+    """How the Planner chooses and follows plans."""
+
+    select: str = "length"
+    """Plan selection: "length" (fewest moves to the goal, then weight) or "weight"."""
+    rematch: bool = False
+    """Re-match at every move instead of executing a plan to its end (the paper's way)."""
+    history: int = 1
+    """How many most recent states a candidate must match (1: the newest only)."""
+    explore_epsilon: float = 0.0
+    """Chance of a random command even when a plan is in execution."""
+    careless: float = 0.02
+    """"Carelessness" (section II.C): the chance that two subsequent commands of a plan are
+    executed as one (the World's ``combine``), which drives sequences toward their optimal
+    length: a shorter trail that still reaches the goal is new, so it is stored and preferred."""
+
+    def __post_init__(self):
+        if self.select not in SELECT_RULES:
+            raise ValueError(f"select must be one of {SELECT_RULES}")
+        if self.history < 1:
+            raise ValueError("history must be at least 1")
+
+
+class Planner:
+    """S-Learning control for one World: plans from the library, else exploration."""
+
+    name = "slearn"
+
+    def __init__(
+        self,
+        library: SequenceLibrary,
+        agent: Agent,
+        n_actuators: int,
+        n_magnitudes: int,
+        config: PlannerConfig | None = None,
+        seed: int | None = None,
+        worker: str = "",
+        combine=None,
+    ):
+        self.library = library
+        self.agent = agent
+        self.n_actuators = n_actuators
+        self.n_magnitudes = n_magnitudes
+        self.config = config or PlannerConfig()
+        self.rng = np.random.default_rng(seed)
+        self.worker = worker
+        self.combine = combine
+        self.careless_moves = 0
+        self.view = GoalView(library, agent.goals)
+        self.plans_found = 0
+        self.explored = 0
+        self._reset_episode([])
+
+    def _reset_episode(self, states) -> None:
+        self.states: list[np.ndarray] = states
+        self.commands: list[np.ndarray] = []
+        self.outcomes: list[PlanOutcome] = []
+        self.plan: Plan | None = None
+        self.plan_start = 0
+        self.plan_step = 0
+        self.progress = 0.0
+
+    # -- the episode --------------------------------------------------------------------
+
+    def begin_episode(self, state: np.ndarray, progress: float = 0.0) -> None:
+        self._reset_episode([state])
+        self.progress = progress
+        self.view.set_goals(self.agent.goals)
+
+    def random_command(self) -> np.ndarray:
+        return self.rng.integers(0, self.n_magnitudes, self.n_actuators)
+
+    def act(self, state: np.ndarray) -> np.ndarray:
+        """The command for this move."""
+        if self.plan is None or self.config.rematch:
+            found = select_plan(self.library, self.view, self.states[-self.config.history :], self.config.select, self.config.history)
+            if found is not None and not self._continues(found):
+                self.plan, self.plan_start, self.plan_step = found, len(self.commands), 0
+                self.plans_found += 1
+        if self.plan is not None and not (self.config.explore_epsilon and self.rng.random() < self.config.explore_epsilon):
+            cmd = self.plan.commands[self.plan_step]
+            self.plan_step += 1
+            if (self.combine is not None and self.config.careless and self.plan_step < self.plan.expected
+                    and self.rng.random() < self.config.careless):
+                cmd = self.combine(cmd, self.plan.commands[self.plan_step])
+                self.plan_step += 1
+                self.careless_moves += 1
+        else:
+            cmd = self.random_command()
+            self.explored += 1
+        self.commands.append(np.asarray(cmd, dtype=np.int64))
+        return self.commands[-1]
+
+    def _continues(self, found: Plan) -> bool:
+        """In rematch mode: the newly found plan is just the current one, one move on."""
+        p = self.plan
+        return p is not None and found.seq_id == p.seq_id and found.offset == p.offset + self.plan_step
+
+    def observe(self, next_state: np.ndarray) -> bool:
+        """Record the state a move led to; return whether it reached the goals."""
+        self.states.append(next_state)
+        reached = self.agent.reached(next_state)
+        if self.plan is not None and (reached or self.plan_step >= self.plan.expected):
+            self._close_plan(reached)
+        return reached
+
+    def _close_plan(self, success: bool) -> None:
+        p = self.plan
+        self.outcomes.append(
+            PlanOutcome(p.seq_id, p.offset, self.plan_start, p.expected, len(self.commands), success)
+        )
+        self.plan = None
+
+    def end_episode(self) -> Episode:
+        """The episode's trail and plan outcomes (a plan cut off by the reset gets none)."""
+        reached = len(self.states) > 1 and self.agent.reached(self.states[-1])
+        ep = Episode(
+            states=self.states,
+            commands=np.array(self.commands, dtype=np.int64).reshape(len(self.commands), self.n_actuators),
+            goal_reached=reached,
+            plans=self.outcomes,
+            worker=self.worker,
+            progress=self.progress,
+        )
+        self._reset_episode([])
+        return ep
