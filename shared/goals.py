@@ -40,6 +40,8 @@ class ChannelGoal:
     name: str = ""
 
     def __post_init__(self):
+        object.__setattr__(self, "active", tuple(sorted({int(c) for c in self.active})))
+        object.__setattr__(self, "inactive", tuple(sorted({int(c) for c in self.inactive})))
         if not self.active and not self.inactive:
             raise ValueError("a channel goal needs at least one channel")
 
@@ -70,6 +72,7 @@ class StateGoal:
     name: str = ""
 
     def __post_init__(self):
+        object.__setattr__(self, "state", tuple(sorted({int(c) for c in self.state})))
         if not self.state:
             raise ValueError("a state goal needs at least one active channel")
 

@@ -1,0 +1,63 @@
+"""Channel layout and state codec (Table I; states as bytes)."""
+
+import numpy as np
+import pytest
+
+from shared.channels import PACKED, SPARSE, ChannelLayout, arm_layout
+
+
+def test_arm_layout_is_table_one():
+    L = arm_layout()
+    assert [g.size for g in L.groups] == [2500, 600, 300, 200, 200, 200, 100, 40, 1]
+    assert L.size == 4141 and L.n_bytes == 518
+    assert L.offset("goal") == 4140 and L.slice("joint1") == slice(2500, 3100)
+    assert ChannelLayout.from_list(L.to_list()) == L
+
+
+@pytest.mark.parametrize("form", [SPARSE, PACKED, None])
+def test_codec_round_trip(form):
+    L = arm_layout()
+    rng = np.random.default_rng(0)
+    for n in (0, 1, 7, 300, 4141):
+        state = L.sparse(rng.choice(L.size, n, replace=False))
+        f, data = L.encode(state, form)
+        assert isinstance(data, bytes)
+        back = L.decode(f, data)
+        assert back.dtype == L.dtype and np.array_equal(back, state)
+        assert np.array_equal(L.unpack(L.pack(state)), state)
+        assert np.array_equal(L.from_dense(L.to_dense(state)), state)
+
+
+def test_encode_picks_the_smaller_form():
+    L = arm_layout()
+    assert L.encode(L.sparse([1, 2, 3]))[0] == SPARSE
+    assert L.encode(L.sparse(range(0, 4141, 3)))[0] == PACKED
+
+
+@pytest.mark.parametrize(
+    "form,data",
+    [
+        (PACKED, b"\x00" * 517),  # short
+        (PACKED, b"\x00" * 517 + b"\x01"),  # a bit past channel 4140
+        (SPARSE, b"\x01"),  # odd length
+        (SPARSE, np.array([5, 3], "<u2").tobytes()),  # not increasing
+        (SPARSE, np.array([5, 5], "<u2").tobytes()),  # duplicate
+        (SPARSE, np.array([4141], "<u2").tobytes()),  # outside
+        ("dense", b""),
+    ],
+)
+def test_decode_rejects_malformed(form, data):
+    with pytest.raises(ValueError):
+        arm_layout().decode(form, data)
+
+
+def test_describe_and_bad_layouts():
+    L = ChannelLayout([("a", 3), ("b", 2)])
+    assert L.describe(L.sparse([0, 2, 4])) == {"a": [0, 2], "b": [1]}
+    assert L.group_of(3).name == "b"
+    with pytest.raises(ValueError):
+        ChannelLayout([("a", 3), ("a", 2)])
+    with pytest.raises(ValueError):
+        ChannelLayout([("a", 0)])
+    with pytest.raises(ValueError):
+        L.sparse([5])

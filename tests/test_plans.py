@@ -1,0 +1,141 @@
+"""Goals (section II.A.1) and plan selection (section II.B), goal changes and several goals."""
+
+import numpy as np
+import pytest
+
+from shared.agent import Agent
+from shared.channels import pack
+from shared.episode import Episode, PlanOutcome
+from shared.goals import AnyStateGoal, ChannelGoal, GoalSet, StateGoal, flag_goal, goal_from_dict
+from shared.library import LibraryConfig, SequenceLibrary
+from shared.planner import Planner, PlannerConfig
+from shared.plans import GoalView, select_plan
+from test_library import GOAL, N, cmd, episode, st
+
+
+def test_goal_kinds_one_state_and_packed_agree():
+    rng = np.random.default_rng(0)
+    states = [np.sort(rng.choice(N, rng.integers(1, 40), replace=False)) for _ in range(200)]
+    states += [st(3), st(3, True), st(4)]
+    rows = np.array([pack(s, N) for s in states])
+    goals = [
+        ChannelGoal((GOAL,)),
+        ChannelGoal((30, 31), inactive=(GOAL,)),
+        StateGoal(tuple(st(3)), 0.93),
+        AnyStateGoal((StateGoal(tuple(st(4))), StateGoal(tuple(st(3))))),
+    ]
+    for g in goals:
+        assert list(g.mask_packed(rows)) == [g.satisfied(s) for s in states]
+        assert goal_from_dict(g.to_dict(), N) == g
+    assert goals[1].satisfied(st(3)) and not goals[1].satisfied(st(3, True))
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [None, [], {"kind": "x"}, {"kind": "channels"}, {"kind": "channels", "active": ["a"]},
+     {"kind": "channels", "active": [N]}, {"kind": "state", "state": []},
+     {"kind": "state", "state": [1], "threshold": 2}, {"kind": "any", "states": [{"kind": "channels", "active": [1]}]}],
+)
+def test_goal_from_dict_rejects_malformed(bad):
+    with pytest.raises(ValueError):
+        goal_from_dict(bad, N)
+
+
+def lib_with(*eps):
+    lib = SequenceLibrary(N)
+    for ep in eps:
+        lib.ingest(ep)
+    return lib
+
+
+def test_select_fewest_moves_then_weight():
+    # Two trails from state 1 to the goal: 3 moves and 2 moves.
+    lib = lib_with(episode([1, 2, 3, 4], [5, 6, 7]), episode([1, 8, 4], [2, 3]))
+    view = GoalView(lib, flag_goal(GOAL))
+    plan = select_plan(lib, view, [st(1)])
+    assert plan.expected == 2 and list(plan.commands[:, 0]) == [2, 3]
+    assert plan.similarity == 1.0 and plan.candidates == 2
+    # By weight: reinforce the long one.
+    for _ in range(2):
+        lib.ingest(episode([1, 2, 3, 4], [5, 6, 7], plans=[PlanOutcome(0, 0, 0, 3, 3, True)]))
+    assert select_plan(lib, view, [st(1)], select="weight").seq_id == 0
+    assert select_plan(lib, view, [st(1)], select="length").seq_id == 1
+    # Mid-trail states give the remaining commands; unknown states give nothing.
+    plan = select_plan(lib, view, [st(3)])
+    assert plan.offset == 2 and list(plan.commands[:, 0]) == [7]
+    assert select_plan(lib, view, [st(50)]) is None
+
+
+def test_predicted_failure_is_demoted():
+    lib = lib_with(episode([1, 2, 3, 4], [5, 6, 7]), episode([1, 8, 9, 4], [2, 3, 4]))
+    view = GoalView(lib, flag_goal(GOAL))
+    assert select_plan(lib, view, [st(2)]).seq_id == 0
+    # The first trail failed from state 2 once: a failure record whose first state is 2.
+    lib.ingest(episode([2, 3, 30], [6, 7], goal=False, plans=[PlanOutcome(0, 1, 0, 2, 2, False)]))
+    assert select_plan(lib, view, [st(1)]).seq_id in (0, 1)
+    # From state 2 the only candidate is the first trail: predicted to fail, still returned.
+    assert select_plan(lib, view, [st(2)]).seq_id == 0
+    # From state 1 both trails match; the first is shorter... make them equal length to see demotion.
+    lib2 = lib_with(episode([1, 2, 4], [5, 6]), episode([1, 8, 4], [2, 3]))
+    v2 = GoalView(lib2, flag_goal(GOAL))
+    first = select_plan(lib2, v2, [st(1)]).seq_id
+    lib2.ingest(episode([1, 2, 31], [5, 6] if first == 0 else [2, 3], goal=False,
+                        plans=[PlanOutcome(first, 0, 0, 2, 2, False)]))
+    assert select_plan(lib2, v2, [st(1)]).seq_id == 1 - first
+
+
+def test_goal_change_plans_to_a_state_inside_a_trail():
+    lib = lib_with(episode([1, 2, 3, 4], [5, 6, 7]))
+    view = GoalView(lib, flag_goal(GOAL))
+    assert select_plan(lib, view, [st(1)]).expected == 3
+    # The Agent now wants state 3, which the trail passes through.
+    view.set_goals(GoalSet([StateGoal(tuple(st(3)))]))
+    plan = select_plan(lib, view, [st(1)])
+    assert plan.expected == 2 and list(plan.commands[:, 0]) == [5, 6]
+    assert select_plan(lib, view, [st(3)]) is None  # already there
+    # Several goals at once: the nearest one wins under "length".
+    view.set_goals(GoalSet([StateGoal(tuple(st(3))), StateGoal(tuple(st(2)))]))
+    assert select_plan(lib, view, [st(1)]).expected == 1
+
+
+def test_history_requires_the_previous_state_to_match():
+    lib = lib_with(episode([1, 2, 3, 4], [5, 6, 7]))
+    view = GoalView(lib, flag_goal(GOAL))
+    assert select_plan(lib, view, [st(1), st(2)], history=2).offset == 1
+    assert select_plan(lib, view, [st(9), st(2)], history=2) is None
+
+
+def run_plan(planner, states):
+    planner.begin_episode(states[0])
+    commands = []
+    for s in states[1:]:
+        commands.append(planner.act(planner.states[-1]))
+        if planner.observe(s):
+            break
+    return planner.end_episode(), commands
+
+
+def test_planner_executes_plan_and_reports_outcome():
+    lib = lib_with(episode([1, 2, 3, 4], [5, 6, 7]))
+    agent = Agent(flag_goal(GOAL))
+    planner = Planner(lib, agent, 2, 9, PlannerConfig(careless=0.0), seed=0)
+    ep, commands = run_plan(planner, [st(1), st(2), st(3), st(4, True)])
+    assert [int(c[0]) for c in commands] == [5, 6, 7]
+    assert ep.goal_reached and len(ep.plans) == 1 and ep.plans[0].success and ep.plans[0].expected == 3
+    # The world goes elsewhere: the plan runs out and fails.
+    ep, _ = run_plan(planner, [st(1), st(20), st(21), st(22)])
+    assert not ep.goal_reached and ep.plans == [PlanOutcome(0, 0, 0, 3, 3, False)]
+    # Goals change between episodes: the Planner follows the Agent.
+    agent.set_goals(GoalSet([StateGoal(tuple(st(3)))]))
+    ep, commands = run_plan(planner, [st(1), st(2), st(3)])
+    assert ep.goal_reached and ep.plans[0].expected == 2 and len(commands) == 2
+
+
+def test_carelessness_merges_two_plan_commands():
+    lib = lib_with(episode([1, 2, 3, 4], [5, 6, 7]))
+    merged = []
+    planner = Planner(lib, Agent(flag_goal(GOAL)), 2, 9, PlannerConfig(careless=1.0), seed=0,
+                      combine=lambda a, b: merged.append((a, b)) or a + b)
+    planner.begin_episode(st(1))
+    first = planner.act(st(1))
+    assert int(first[0]) == 11 and len(merged) == 1 and planner.plan_step == 2
