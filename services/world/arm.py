@@ -1,0 +1,444 @@
+"""The arm world of the paper's simulation (section II.C): a 7-DOF arm that may grasp a block.
+
+A Franka Panda (``franka_panda/panda.urdf`` from pybullet_data) on a table, with its
+redundant third joint locked, so that six rotary joints and one parallel-finger gripper DOF
+remain, as on the paper's PowerCube arm. It executes commands and reports 4141 binary
+sensor channels (Table I); it knows nothing about learning. See ``docs/world.md``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.world import faults as F
+from services.world import vision as V
+from shared.channels import arm_layout
+from shared.world import World
+
+ARM_JOINTS = (0, 1, 3, 4, 5, 6)  # Panda joints 1, 2, 4, 5, 6, 7: the six commanded rotary joints
+LOCKED_JOINT = 2  # Panda joint 3, the redundant upper-arm roll, locked at 0
+FINGERS = (9, 10)  # driven as one DOF through a gear constraint, like a real parallel gripper
+TCP_LINK = 11  # panda_grasptarget: between the fingertips
+N_CMD = 7
+
+
+@dataclass
+class ArmConfig:
+    """Every knob of the arm world; defaults are the paper's numbers where it gives them."""
+
+    n_magnitudes: int = 33
+    """Step magnitudes per joint (section II.C): a symmetric set, index 16 is no step."""
+    max_step: tuple[float, ...] = (0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.02)
+    """Largest step per joint (rad for the six rotary joints, m of travel per finger for the gripper)."""
+    min_step_ratio: float = 1 / 64
+    """Smallest non-zero step as a fraction of the largest; the magnitudes between are geometric."""
+    command_noise: float = 0.1
+    """Std of the multiplicative noise on every executed joint step (0.1 = 10 % of the step)."""
+    careless_rate: float = 0.05
+    """Chance that a command is held and executed together with the next one ("carelessness")."""
+    max_moves: int = 10
+    """Moves without the goal before the task is truncated (section II.C.1)."""
+    joint_jitter: float = math.pi / 4000
+    """Largest start-pose joint jitter at p = 100, rad (section II.C.2); scaled by p / 100."""
+    block_jitter: float = 0.20
+    """Largest block x and y offset at p = 100, m (section II.C.2); scaled by p / 100."""
+    block_xy: tuple[float, float] = (0.5, 0.0)
+    """Nominal block position on the table, m, robot base at the origin."""
+    block_size: tuple[float, float, float] = (0.03, 0.03, 0.08)
+    """The salt-shaker-sized block, m."""
+    block_mass: float = 0.1
+    """Block mass, kg."""
+    grasp_height: float = 0.025
+    """Height of the fingertips above the table in the grasp-ready pose, m."""
+    ready_opening: float = 0.03
+    """Finger travel (each finger, m) in the start poses: a 6 cm gap around a 3 cm block."""
+    lift_height: float = 0.15
+    """The start path first lifts the hand this far straight up from the grasp-ready pose, m."""
+    far_pose: tuple[float, ...] = (-0.9, -0.35, -1.9, 0.0, 1.7, 0.785)
+    """The six rotary joints at the maximum initial distance (p = 100), rad."""
+    grip_force: float = 20.0
+    """Finger motor force limit, N (the Panda's)."""
+    goal_effort: float = 0.5
+    """Goal: both finger motors push closed with at least this fraction of ``grip_force``..."""
+    goal_min_opening: float = 0.005
+    """...while each finger is still at least this far open, m (the block holds them apart)."""
+    time_step: float = 1 / 240
+    """Physics time step, s."""
+    max_physics_steps: int = 120
+    """A move ends after this many physics steps even if the joints have not settled."""
+    settle_velocity: float = 0.05
+    """A move ends when every joint moves slower than this (rad/s or m/s)."""
+    position_gain: float = 0.3
+    """Position-control gain of the joint motors (stiff, fast settling)."""
+    max_joint_velocity: float = 5.0
+    """Joint speed limit during a move, rad/s (links are nearly inertia-free, as in the paper)."""
+    joint_code_width: int = 1
+    """Active channels per joint position (1 in the paper); >1 turns on that many neighbours."""
+    view_center: tuple[float, float] = (0.5, 0.0)
+    """Centre of the overhead camera's window on the table, m."""
+    view_size: float = 0.8
+    """Side of the square window that the 50 x 50 plan view covers, m."""
+    faults: tuple = field(default_factory=tuple)
+    """Faults in force from the start (none by default); see ``services/world/faults.py``."""
+
+
+class ArmWorld(World):
+    """The World of BECCA (section II.A.3) for the paper's arm simulation (section II.C).
+
+    Observations are Table I's 4141 channels; actions ``MultiDiscrete([33] * 7)``, one step
+    magnitude per joint. ``reset(options={"progress": p, "faults": [...]})`` draws a start
+    from the curriculum path (section II.C.2).
+    """
+
+    name = "arm"
+
+    def __init__(self, config: ArmConfig | None = None, seed: int | None = None, render_mode: str | None = None):
+        self.config = cfg = config or ArmConfig()
+        self.layout = arm_layout()
+        self.n_actuators, self.n_magnitudes, self.max_moves = N_CMD, cfg.n_magnitudes, cfg.max_moves
+        if cfg.n_magnitudes % 2 != 1:
+            raise ValueError("n_magnitudes must be odd, so that the middle one is no step")
+        self._declare_spaces()
+        self.render_mode = render_mode
+        half = cfg.n_magnitudes // 2
+        ladder = cfg.min_step_ratio ** ((half - np.arange(1, half + 1)) / max(half - 1, 1))
+        self.magnitudes = np.array([np.r_[-m * ladder[::-1], 0.0, m * ladder] for m in cfg.max_step])
+        self.timings = {"physics": 0.0, "vision": 0.0, "encode": 0.0, "reset": 0.0}
+        self.counts = {"moves": 0, "resets": 0, "physics_steps": 0}
+        self._client = None
+        self._build()
+        self._faults: tuple = ()
+        self._obstruction_body = None
+        self._frozen: dict[int, float] = {}
+        self._deferred = None
+        self.moves = 0
+        self._goal = False
+        self._seed = seed
+        self.set_faults(cfg.faults)
+
+    # -- the scene -------------------------------------------------------------------
+
+    def _build(self) -> None:
+        import pybullet as pb  # imported here: importing this module starts no PyBullet
+        import pybullet_data
+        from pybullet_utils.bullet_client import BulletClient
+
+        cfg = self.config
+        self._pb = pb
+        self._client = c = BulletClient(connection_mode=pb.DIRECT)
+        c.setAdditionalSearchPath(pybullet_data.getDataPath())
+        c.setGravity(0, 0, -9.81)
+        c.setPhysicsEngineParameter(fixedTimeStep=cfg.time_step, numSolverIterations=50, deterministicOverlappingPairs=1)
+        self.floor = c.loadURDF("plane.urdf", [0, 0, -0.75])
+        half = [0.6, 0.6, 0.025]
+        self.table = c.createMultiBody(
+            0, c.createCollisionShape(pb.GEOM_BOX, halfExtents=half),
+            c.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=[0.75, 0.6, 0.45, 1]), [0.35, 0, -0.025],
+        )
+        self.arm = c.loadURDF("franka_panda/panda.urdf", [0, 0, 0], useFixedBase=True)
+        bh = np.asarray(cfg.block_size) / 2
+        self.block = c.createMultiBody(
+            cfg.block_mass, c.createCollisionShape(pb.GEOM_BOX, halfExtents=bh.tolist()),
+            c.createVisualShape(pb.GEOM_BOX, halfExtents=bh.tolist(), rgbaColor=[0.85, 0.1, 0.1, 1]),
+            [*cfg.block_xy, bh[2]],
+        )
+        c.changeDynamics(self.block, -1, lateralFriction=1.0)
+        gear = c.createConstraint(self.arm, FINGERS[0], self.arm, FINGERS[1], pb.JOINT_GEAR, [1, 0, 0], [0, 0, 0], [0, 0, 0])
+        c.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=50)
+        c.changeDynamics(self.arm, LOCKED_JOINT, jointLowerLimit=0.0, jointUpperLimit=0.0)
+        info = [c.getJointInfo(self.arm, j) for j in ARM_JOINTS + FINGERS[:1]]
+        self.lower = np.array([i[8] for i in info])
+        self.upper = np.array([i[9] for i in info])
+        self._forces = [i[10] for i in info[:6]] + [cfg.grip_force]
+        self.vision = V.PlanView(50, cfg.view_center, cfg.view_size)
+        for body, label in ((self.table, V.TABLE), (self.arm, V.ARM), (self.block, V.BLOCK)):
+            self.vision.add_body(c, body, label)
+        self._ready_cache: dict = {}
+        self._clean_state = c.saveState()
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._client.disconnect()
+            self._client = None
+
+    # -- kinematics: the grasp-ready pose and the start path ------------------------------
+
+    def _set_q(self, q7: np.ndarray) -> None:
+        for j, v in zip(ARM_JOINTS, q7[:6]):
+            self._client.resetJointState(self.arm, j, float(v))
+        self._client.resetJointState(self.arm, LOCKED_JOINT, 0.0)
+        for j in FINGERS:
+            self._client.resetJointState(self.arm, j, float(q7[6]))
+
+    def _ik(self, pos: np.ndarray, q7: np.ndarray, iters: int = 100) -> np.ndarray:
+        """Damped least squares on the six unlocked joints: the hand pointing straight down,
+        fingers closing along y. PyBullet's own IK cannot keep joint 3 exactly locked."""
+        c, q = self._client, q7.copy()
+        down = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])  # Euler (pi, 0, 0)
+        for _ in range(iters):
+            self._set_q(q)
+            st = c.getLinkState(self.arm, TCP_LINK, computeForwardKinematics=1)
+            rot = V.quat_matrix(st[5])
+            err_r = 0.5 * sum(np.cross(rot[:, k], down[:, k]) for k in range(3))
+            err = np.r_[pos - np.asarray(st[4]), err_r]
+            if np.linalg.norm(err[:3]) < 1e-5 and np.linalg.norm(err[3:]) < 1e-5:
+                break
+            full = [float(v) for v in (q[0], q[1], 0.0, *q[2:6], q[6], q[6])]
+            lin, ang = c.calculateJacobian(self.arm, TCP_LINK, [0, 0, 0], full, [0.0] * 9, [0.0] * 9)
+            jac = np.vstack([lin, ang])[:, [0, 1, 3, 4, 5, 6]]
+            dq = jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), err)
+            q[:6] = np.clip(q[:6] + dq, self.lower[:6], self.upper[:6])
+        return q
+
+    def start_path(self, block_xy) -> list[np.ndarray]:
+        """Waypoints of the start path: grasp-ready, lifted, far (p = 0 ... 100)."""
+        key = tuple(np.round(block_xy, 6))
+        if key not in self._ready_cache:
+            cfg = self.config
+            seed_q = np.array([0.0, 0.45, -2.35, 0.0, 2.8, 0.785, cfg.ready_opening])
+            tcp = np.array([block_xy[0], block_xy[1], cfg.grasp_height])
+            ready = self._ik(tcp, seed_q)
+            lifted = self._ik(tcp + [0, 0, cfg.lift_height], ready)
+            far = np.r_[cfg.far_pose, cfg.ready_opening]
+            if len(self._ready_cache) > 256:
+                self._ready_cache.clear()
+            self._ready_cache[key] = [ready, lifted, far]
+        return self._ready_cache[key]
+
+    @staticmethod
+    def along(path: list[np.ndarray], fraction: float) -> np.ndarray:
+        """The point ``fraction`` of the way along ``path`` by joint-space length."""
+        seg = np.array([np.linalg.norm(b[:6] - a[:6]) for a, b in zip(path, path[1:])])
+        s = fraction * seg.sum()
+        for a, b, length in zip(path, path[1:], seg):
+            if s <= length or b is path[-1]:
+                return a + (b - a) * (min(s / length, 1.0) if length > 0 else 0.0)
+            s -= length
+        return path[-1]
+
+    def _restore_clean_state(self) -> None:
+        """Back to the solver state saved at build time, so that a seed gives the same episode
+        in a fresh world and in a used one. ``restoreState`` alone leaves old contact
+        manifolds behind (their warm-start impulses then change the next moves), so the
+        other bodies are first moved far apart and one collision pass drops every contact.
+        The saved state has no obstruction; ``set_faults`` puts it back after."""
+        c = self._client
+        if self._obstruction_body is not None:
+            self.vision.remove_body(self._obstruction_body)
+            c.removeBody(self._obstruction_body)
+            self._obstruction_body = None
+        for k, body in enumerate((self.floor, self.table, self.block)):
+            c.resetBasePositionAndOrientation(body, [100.0 * (k + 1), 0, 0], [0, 0, 0, 1])
+        c.performCollisionDetection()
+        c.restoreState(self._clean_state)
+
+    # -- the Gymnasium contract -------------------------------------------------------
+
+    def reset(self, *, seed=None, options=None):
+        t0 = time.perf_counter()
+        if seed is None and self._seed is not None:
+            seed, self._seed = self._seed, None  # the constructor's seed seeds the first reset
+        super().reset(seed=seed)
+        options = dict(options or {})
+        progress = float(options.get("progress", 0.0))
+        if not 0.0 <= progress <= 100.0:
+            raise ValueError(f"progress must be in [0, 100], got {progress}")
+        cfg, rng, c = self.config, self.np_random, self._client
+        scale = progress / 100.0
+        block_xy = np.asarray(cfg.block_xy) + rng.uniform(-1, 1, 2) * cfg.block_jitter * scale
+        fraction = float(rng.uniform(0.0, scale)) if scale > 0 else 0.0
+        jitter = rng.uniform(-1, 1, 6) * cfg.joint_jitter * scale
+        path = self.start_path(block_xy)
+        faults = F.parse(options["faults"]) if "faults" in options else self._faults
+        self._restore_clean_state()
+        q = self.along(path, fraction)
+        q[:6] += jitter
+        for fault in faults:
+            if isinstance(fault, F.FrozenJoint) and fault.position is not None:
+                q[fault.joint] = fault.position
+        q = np.clip(q, self.lower, self.upper)
+        self._set_q(q)
+        c.resetBasePositionAndOrientation(self.block, [*block_xy, cfg.block_size[2] / 2], [0, 0, 0, 1])
+        c.resetBaseVelocity(self.block, [0, 0, 0], [0, 0, 0])
+        self._target = q.copy()
+        self._drive(self._target)
+        self.set_faults(faults, _keep_frozen=False)
+        self.moves, self._deferred, self._goal = 0, None, False
+        self.block_xy, self.start_fraction, self.progress = block_xy, fraction, progress
+        self.timings["reset"] += time.perf_counter() - t0
+        self.counts["resets"] += 1
+        obs = self._observe()
+        return obs, {"goal": self._goal, "progress": progress, "start_fraction": fraction, "moves": 0}
+
+    def step(self, action):
+        cmd = self.validate_command(action)
+        delta = self.magnitudes[np.arange(N_CMD), cmd]
+        info = {"careless": False, "careless_with": None, "limited": []}
+        if self._deferred is None and self.np_random.random() < self.config.careless_rate:
+            # Carelessness: this command is held and executed with the next one, as one move;
+            # the state in between is never seen, so this step reports the state unchanged.
+            self._deferred = delta
+            info.update(careless=True, careless_with="next")
+            obs = self._observe()
+            return obs, 0.0, False, False, {**info, "goal": self._goal, "moves": self.moves}
+        if self._deferred is not None:
+            delta = delta + self._deferred
+            self._deferred = None
+            info.update(careless=True, careless_with="previous")
+        t0 = time.perf_counter()
+        info["limited"] = self._move(delta)
+        self.timings["physics"] += time.perf_counter() - t0
+        self.moves += 1
+        self.counts["moves"] += 1
+        obs = self._observe()
+        terminated = self._goal
+        truncated = not terminated and self.moves >= self.max_moves
+        return obs, float(terminated), terminated, truncated, {**info, "goal": self._goal, "moves": self.moves}
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return self.camera_image()
+        return None
+
+    # -- one move: physics ---------------------------------------------------------------
+
+    def _drive(self, target: np.ndarray) -> None:
+        c, pb, cfg = self._client, self._pb, self.config
+        for j, t, f in zip(ARM_JOINTS, target[:6], self._forces):
+            c.setJointMotorControl2(self.arm, j, pb.POSITION_CONTROL, targetPosition=float(t), force=f,
+                                    positionGain=cfg.position_gain, maxVelocity=cfg.max_joint_velocity)
+        c.setJointMotorControl2(self.arm, LOCKED_JOINT, pb.POSITION_CONTROL, targetPosition=0.0, force=87.0,
+                                positionGain=cfg.position_gain)
+        for j in FINGERS:
+            c.setJointMotorControl2(self.arm, j, pb.POSITION_CONTROL, targetPosition=float(target[6]), force=cfg.grip_force,
+                                    positionGain=cfg.position_gain, maxVelocity=0.2)
+
+    def joint_states(self):
+        """Positions (7,), speeds (7,) and finger motor forces (2,) of the commanded DOFs."""
+        st = self._client.getJointStates(self.arm, ARM_JOINTS + FINGERS)
+        q = np.array([s[0] for s in st])
+        v = np.array([s[1] for s in st])
+        return np.r_[q[:6], q[6:].mean()], np.abs(v), np.array([s[3] for s in st[6:]])
+
+    def _move(self, delta: np.ndarray) -> list[int]:
+        """Execute one (noisy, limit-checked) position step; return the joints a limit clipped."""
+        cfg, c = self.config, self._client
+        delta = delta * (1.0 + cfg.command_noise * self.np_random.standard_normal(N_CMD))
+        q, _, _ = self.joint_states()
+        # Step from the last target while the joint tracks it, from where it is when something
+        # holds it (the table, the block): no hidden wind-up builds behind a blocked joint.
+        tol = np.r_[[0.01] * 6, 0.001]
+        base = np.where(np.abs(q - self._target) < tol, self._target, q)
+        want = base + delta
+        target = np.clip(want, self.lower, self.upper)
+        limited = [int(j) for j in np.flatnonzero(np.abs(target - want) > 1e-12)]
+        for j, pos in self._frozen.items():
+            target[j] = pos
+        self._target = target
+        self._drive(target)
+        steps = 0
+        while steps < cfg.max_physics_steps:
+            c.stepSimulation()
+            steps += 1
+            if steps % 2 == 0:
+                _, speed, _ = self.joint_states()
+                if speed.max() < cfg.settle_velocity:
+                    break
+        self.counts["physics_steps"] += steps
+        self._goal = self._grips()
+        return limited
+
+    def _grips(self) -> bool:
+        """The goal of section II.C.1: trying to close with effort, but held apart."""
+        cfg = self.config
+        st = self._client.getJointStates(self.arm, FINGERS)
+        opening = min(s[0] for s in st)
+        effort = min(-s[3] for s in st)  # closing is toward 0, so a closing push is negative
+        return bool(effort >= cfg.goal_effort * cfg.grip_force and opening >= cfg.goal_min_opening)
+
+    # -- sensors ----------------------------------------------------------------------
+
+    def _observe(self) -> np.ndarray:
+        t0 = time.perf_counter()
+        labels = self.vision.capture(self._client)
+        t1 = time.perf_counter()
+        obs = np.zeros(self.layout.size, dtype=np.int8)
+        obs[:2500] = np.isin(labels, self._visible).ravel()
+        q, _, _ = self.joint_states()
+        width = self.config.joint_code_width
+        for k in range(N_CMD):
+            g = self.layout.groups[1 + k]
+            frac = (q[k] - self.lower[k]) / (self.upper[k] - self.lower[k])
+            b = min(max(int(frac * g.size), 0), g.size - 1)
+            lo, hi = max(b - (width - 1) // 2, 0), min(b + width // 2 + 1, g.size)
+            obs[g.offset + lo : g.offset + hi] = 1
+        obs[self.layout.offset("goal")] = int(self._goal)
+        for fault in self._faults:
+            if isinstance(fault, F.SensorFailure):
+                sl = self.layout.slice(fault.group)
+                if fault.mode == "off":
+                    obs[sl] = 0
+                elif fault.mode == "on":
+                    obs[sl] = 1
+                else:
+                    obs[sl] ^= (self.np_random.random(sl.stop - sl.start) < fault.rate).astype(np.int8)
+        self.timings["vision"] += t1 - t0
+        self.timings["encode"] += time.perf_counter() - t1
+        return obs
+
+    # -- faults -----------------------------------------------------------------------
+
+    def set_faults(self, faults, _keep_frozen: bool = True) -> None:
+        """Put ``faults`` in force now (replacing those in force); ``[]`` clears them all."""
+        parsed = F.parse(faults)
+        for fault in parsed:
+            if isinstance(fault, F.SensorFailure) and fault.group not in self.layout:
+                raise ValueError(f"no sensor group {fault.group!r}")
+        c = self._client
+        q, _, _ = self.joint_states()
+        frozen = {}
+        for fault in parsed:
+            if isinstance(fault, F.FrozenJoint):
+                keep = _keep_frozen and fault.joint in self._frozen and fault.position is None
+                frozen[fault.joint] = self._frozen[fault.joint] if keep else (
+                    q[fault.joint] if fault.position is None else fault.position)
+        self._frozen = frozen
+        cam = next((f for f in parsed if isinstance(f, F.CameraMisalignment)), F.CameraMisalignment())
+        self.vision.set_misalignment((cam.shift_x, cam.shift_y), cam.rotation)
+        obs_fault = next((f for f in parsed if isinstance(f, F.Obstruction)), None)
+        old = next((f for f in self._faults if isinstance(f, F.Obstruction)), None)
+        if obs_fault != old or (obs_fault is not None and self._obstruction_body is None):
+            if self._obstruction_body is not None:
+                self.vision.remove_body(self._obstruction_body)
+                c.removeBody(self._obstruction_body)
+                self._obstruction_body = None
+            if obs_fault is not None:
+                pb = self._pb
+                shape = c.createCollisionShape(pb.GEOM_BOX, halfExtents=list(obs_fault.half_extents))
+                vis = c.createVisualShape(pb.GEOM_BOX, halfExtents=list(obs_fault.half_extents), rgbaColor=[0.3, 0.3, 0.8, 1])
+                self._obstruction_body = c.createMultiBody(0, shape, vis, list(obs_fault.position))
+                self.vision.add_body(c, self._obstruction_body, V.OBSTRUCTION)
+        self._visible = [V.ARM, V.BLOCK] + ([V.OBSTRUCTION] if obs_fault is not None and obs_fault.visible else [])
+        self._faults = parsed
+
+    @property
+    def faults(self) -> list[dict]:
+        return [F.to_dict(f) for f in self._faults]
+
+    # -- pictures and ground truth for tools and tests (never sent to a learner) -----------------
+
+    def block_pose(self):
+        pos, orn = self._client.getBasePositionAndOrientation(self.block)
+        return np.asarray(pos), np.asarray(orn)
+
+    def camera_image(self, width: int = 480, height: int = 360, yaw: float = 50.0, pitch: float = -30.0):
+        """A perspective RGB frame of the scene, as in the paper's Fig. 3."""
+        c = self._client
+        view = c.computeViewMatrixFromYawPitchRoll([0.35, 0.0, 0.15], 1.5, yaw, pitch, 0, 2)
+        proj = c.computeProjectionMatrixFOV(45, width / height, 0.05, 5.0)
+        img = c.getCameraImage(width, height, view, proj, renderer=self._pb.ER_TINY_RENDERER)
+        return np.reshape(img[2], (height, width, 4))[:, :, :3].astype(np.uint8)
