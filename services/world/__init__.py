@@ -18,3 +18,12 @@ def make_world(name: str, seed: int | None = None, **config):
     mod = importlib.import_module(module)
     conf = getattr(mod, cfg)(**config) if config else None
     return getattr(mod, cls)(config=conf, seed=seed)
+
+
+def describe_world(name: str, **config) -> dict:
+    """What the protocol exports about a World kind (layout, command space), by building one."""
+    world = make_world(name, **config)
+    try:
+        return world.describe()
+    finally:
+        world.close()

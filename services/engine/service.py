@@ -1,0 +1,182 @@
+"""`slearn engine`: the S-Learning Engine as a Zenoh service, the library's single writer.
+
+It declares the queryables ``engine/<id>/{ingest,match,stats,snapshot,since}``, publishes
+``engine/<id>/changes`` and holds the liveliness token ``engine/<id>/alive`` (keys under
+``slearn/<namespace>/``, see docs/protocol.md). Zenoh callbacks only enqueue; one worker
+thread handles the queue, so the library has one writer and no locks, and ingest requests
+that arrive together are journaled with one fsync (group commit) before they are answered.
+
+    slearn engine --world arm --data runs/engine --connect tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+
+from services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
+from services.engine.engine import Engine, EngineConfig
+from shared import config as configfile
+from shared import keys
+from shared import schemas as S
+from shared.library import LibraryConfig
+
+log = logging.getLogger("slearn.engine")
+KINDS = ("ingest", "match", "stats", "snapshot", "since")
+TOPIC = {"ingest": keys.ENGINE_INGEST, "match": keys.ENGINE_MATCH, "stats": keys.ENGINE_STATS,
+         "snapshot": keys.ENGINE_SNAPSHOT, "since": keys.ENGINE_SINCE}
+MAX_QUEUE = 10_000
+MAX_BATCH = 256
+
+
+class EngineService:
+    """The Zenoh face of an :class:`Engine`: queryables in, replies and change publications out."""
+
+    def __init__(self, engine: Engine, session, ns: str):
+        self.engine = engine
+        self.session = session
+        self.ns = ns
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.dropped = 0
+        eid = engine.config.id
+        self._decls = [
+            session.declare_queryable(keys.key(ns, TOPIC[k], eid), self._enqueue(k)) for k in KINDS
+        ]
+        self.changes = session.declare_publisher(keys.key(ns, keys.ENGINE_CHANGES, eid))
+        self.token = session.liveliness().declare_token(keys.key(ns, keys.ENGINE_ALIVE, eid))
+
+    def _enqueue(self, kind: str):
+        def callback(query):  # runs on a Zenoh thread: no blocking, no Zenoh calls
+            if self.inbox.qsize() >= MAX_QUEUE:
+                self.dropped += 1
+                return
+            self.inbox.put((kind, query))
+
+        return callback
+
+    def serve(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                first = self.inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            batch = [first]
+            while len(batch) < MAX_BATCH:
+                try:
+                    batch.append(self.inbox.get_nowait())
+                except queue.Empty:
+                    break
+            self._handle(batch)
+
+    def _handle(self, batch) -> None:
+        ingest = [q for kind, q in batch if kind == "ingest"]
+        if ingest:
+            replies, pub = self.engine.ingest_batch([_payload(q) for q in ingest])
+            if pub is not None:
+                self.changes.put(pub)
+            for q, reply in zip(ingest, replies):
+                _answer(q, reply)
+        for kind, q in batch:
+            if kind == "ingest":
+                continue
+            if kind == "stats":
+                reply = _with_service_counts(self.engine.stats(_payload(q)), self)
+            else:
+                reply = getattr(self.engine, kind)(_payload(q))
+            _answer(q, reply)
+
+    def close(self) -> None:
+        self.token.undeclare()
+        for d in self._decls:
+            d.undeclare()
+        self.changes.undeclare()
+
+
+def _payload(query) -> bytes:
+    p = query.payload
+    return p.to_bytes() if p is not None else b""
+
+
+def _answer(query, reply: bytes) -> None:
+    try:
+        if S.is_error(reply):
+            query.reply_err(reply)
+        else:
+            query.reply(query.key_expr, reply)
+    except Exception as e:  # the client may be gone; never let that stop the engine
+        log.debug("reply failed: %s", e)
+    finally:
+        query.drop()
+
+
+def _with_service_counts(reply: bytes, service: EngineService) -> bytes:
+    if S.is_error(reply):
+        return reply
+    msg = S.unpack(reply, "changes")
+    msg["requests"]["dropped_overload"] = service.dropped
+    msg.pop("v", None)
+    return S.pack(msg)
+
+
+def add_arguments(p) -> None:
+    add_zenoh_arguments(p)
+    p.add_argument("--id", default=keys.DEFAULT_ENGINE, help="engine id (default: main)")
+    p.add_argument("--world", default="arm", help="the World kind whose layout the library stores (default: arm)")
+    p.add_argument("--data", default="runs/engine", help="journal and snapshot folder (default: runs/engine)")
+    p.add_argument("--memory", action="store_true", help="keep the library in memory only (no journal)")
+    p.add_argument("--snapshot-every", type=int, default=None, help="journal records between snapshots (default: 2000)")
+    p.add_argument("--no-fsync", action="store_true", help="do not fsync before acknowledging (benchmarks only)")
+    p.add_argument("--settings", help="TOML settings ([engine], [library]; see deploy/slearn.toml)")
+
+
+def config_from_args(args) -> EngineConfig:
+    data = configfile.load(args.settings)
+    cfg = configfile.build(EngineConfig, {k: v for k, v in data.get("engine", {}).items()}, "engine")
+    cfg.library = configfile.build(LibraryConfig, data.get("library"), "library")
+    cfg.id = keys.check_id(args.id)
+    cfg.data_dir = None if args.memory else args.data
+    if args.snapshot_every is not None:
+        cfg.snapshot_every = args.snapshot_every
+    if args.no_fsync:
+        cfg.fsync = False
+    return cfg
+
+
+def run(engine: Engine, conf, ns: str, stop: threading.Event) -> None:
+    import zenoh
+
+    with zenoh.open(conf) as session:
+        service = EngineService(engine, session, ns)
+        print(f"engine {engine.config.id} up: {len(engine.library)} sequences, version {engine.library.version}",
+              flush=True)
+        last = time.monotonic()
+        worker = threading.Thread(target=service.serve, args=(stop,), name="engine-worker")
+        worker.start()
+        try:
+            while not stop.wait(1.0):
+                if time.monotonic() - last > 30:
+                    last = time.monotonic()
+                    st = engine.library.stats()
+                    log.info("library: %d sequences, %d states, %d episodes, %d errors",
+                             st["sequences"], st["states"], st["episodes"], sum(engine.errors.values()))
+        finally:
+            stop.set()
+            worker.join()
+            service.close()
+            engine.close()
+    print(f"engine {engine.config.id} stopped: library saved at version {engine.library.version}", flush=True)
+
+
+def main(args) -> int:
+    from services.world import describe_world
+
+    cfg = config_from_args(args)
+    engine = Engine(describe_world(args.world), cfg)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    run(engine, zenoh_config(args), namespace(args), stop)
+    return 0

@@ -1,0 +1,144 @@
+"""A Planner's local replica of the Engine's library (DESIGN.md: the hot path never waits).
+
+The Planner matches against this replica on every move; the Engine, the only writer,
+publishes every change with the library version before and after it. The replica
+
+- starts from a paged snapshot (``engine/<id>/snapshot``), buffering the changes that
+  arrive meanwhile and applying those newer than the snapshot;
+- applies each published batch whose ``from`` equals its version, skips what it has, and
+  on a gap asks for the missing changes (``engine/<id>/since``), falling back to a fresh
+  snapshot when the Engine no longer holds them or its version went backwards.
+
+It is driven from the Planner's main thread: Zenoh callbacks only enqueue the payloads.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from shared import keys
+from shared import schemas as S
+from shared.library import LibraryConfig, SequenceLibrary
+
+log = logging.getLogger("slearn.planner.replica")
+MAX_BUFFER = 10_000
+
+
+class LibraryReplica:
+    """A SequenceLibrary kept equal to the Engine's by replaying its changes."""
+
+    def __init__(self, world: dict[str, Any], session, ns: str, engine_id: str = keys.DEFAULT_ENGINE,
+                 config: LibraryConfig | None = None, timeout: float = 5.0):
+        from shared.channels import ChannelLayout
+
+        self.world = world
+        self.layout = ChannelLayout.from_list(world["layout"])
+        self.n_actuators, self.n_magnitudes = int(world["n_actuators"]), int(world["n_magnitudes"])
+        self.session = session
+        self.config = config or LibraryConfig()
+        self.snapshot_key = keys.key(ns, keys.ENGINE_SNAPSHOT, engine_id)
+        self.since_key = keys.key(ns, keys.ENGINE_SINCE, engine_id)
+        self.timeout = timeout
+        self.library = SequenceLibrary(self.layout.size, self.config)
+        self.synced = False
+        self.library_id: str | None = None
+        """The Engine's library identity: a new one (data lost, another engine) forces a resync."""
+        self.generation = 0
+        """Bumped on every snapshot load: holders of ``library`` must pick up the new object."""
+        self.buffer: list[dict] = []
+        self.counts = {"snapshots": 0, "batches": 0, "changes": 0, "gaps": 0, "resyncs": 0, "bad": 0}
+
+    # -- requests to the engine (blocking; never from a Zenoh callback) ------------------
+
+    def _get(self, key: str, msg: dict, kind: str = "changes") -> dict | None:
+        for reply in self.session.get(key, payload=S.pack(msg), timeout=self.timeout):
+            if reply.ok is None:
+                log.warning("engine answered %s with an error", key)
+                return None
+            return S.unpack(reply.ok.payload.to_bytes(), kind)
+        return None
+
+    def sync(self) -> bool:
+        """Load a snapshot (all pages of one frozen version); True when in sync."""
+        first = self._get(self.snapshot_key, {"t": "snapshot", "page": 0})
+        if first is None:
+            return False
+        if first.get("world", {}).get("layout") != self.world["layout"]:
+            raise SystemExit("the engine stores another world layout than this planner's worlds")
+        version, pages = int(first["version"]), int(first["pages"])
+        lib = SequenceLibrary(self.layout.size, self.config)
+        page = first
+        for i in range(pages):
+            if i:
+                page = self._get(self.snapshot_key, {"t": "snapshot", "page": i, "version": version})
+                if page is None or page.get("stale"):
+                    log.info("snapshot moved on while paging; starting again")
+                    return False
+            for enc in page["sequences"]:
+                lib.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
+        lib.next_id = max(lib.next_id, int(first["next_id"]))
+        lib.version = version
+        self.library = lib
+        self.library_id = first.get("library")
+        self.generation += 1
+        self.synced = True
+        self.counts["snapshots"] += 1
+        buffered, self.buffer = self.buffer, []
+        for msg in buffered:
+            self._apply_batch(msg)
+        log.info("replica synced: %d sequences at version %d", len(lib), version)
+        return True
+
+    # -- published changes -------------------------------------------------------------
+
+    def on_changes(self, payload: bytes) -> None:
+        try:
+            msg = S.unpack(payload, "changes")
+            S.integer(msg, "from", 0, 2**62)
+            S.integer(msg, "to", 0, 2**62)
+            S.field(msg, "changes", list)
+        except S.ProtocolError as e:
+            self.counts["bad"] += 1
+            log.warning("bad library change batch: %s", e)
+            return
+        if not self.synced:
+            self.buffer = (self.buffer + [msg])[-MAX_BUFFER:]
+            return
+        self._apply_batch(msg)
+
+    def _apply_batch(self, msg: dict) -> None:
+        v0, v1, changes = int(msg["from"]), int(msg["to"]), msg["changes"]
+        if v1 - v0 != len(changes):
+            self.counts["bad"] += 1
+            return
+        if msg.get("library") != self.library_id:
+            self._resync("the engine serves another library now")
+            return
+        if v1 <= self.library.version:
+            return  # already have it
+        if v0 > self.library.version:
+            self.counts["gaps"] += 1
+            if not self.catch_up() or v1 <= self.library.version:
+                return
+        lib = self.library
+        for enc in changes[lib.version - v0 :]:
+            lib.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
+            self.counts["changes"] += 1
+        self.counts["batches"] += 1
+
+    def catch_up(self) -> bool:
+        reply = self._get(self.since_key, {"t": "since", "version": self.library.version})
+        if reply is None or reply.get("snapshot_needed"):
+            return self._resync("the engine no longer holds the missing changes")
+        if reply.get("library") != self.library_id or reply.get("from") != self.library.version:
+            return self._resync("catch-up answered from another version")
+        for enc in reply["changes"]:
+            self.library.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
+        return True
+
+    def _resync(self, why: str) -> bool:
+        log.warning("replica resync: %s", why)
+        self.counts["resyncs"] += 1
+        self.synced = False
+        return self.sync()

@@ -1,0 +1,314 @@
+"""`slearn planner`: Planner + Agent (sections II.A.1, II.A.2) for one or more Worlds.
+
+For every World it drives (discovered by their liveliness tokens) it keeps a Planner with
+its own curriculum p (Eq. 2) and runs the move loop: a state arrives, the Planner matches
+it against the local library replica (or explores), the command goes back; at the end of a
+task the episode goes to the Engine, retried until acknowledged, and the World is reset
+with a start drawn from [0, p]. The Agent's goals (default: the goal flag) are replaced or
+extended at run time by a message on ``planner/<id>/goals``. Progress (moves, p per World,
+success rate, library size) is published on ``planner/<id>/progress`` every second.
+
+    slearn planner --id p0 --worlds w0,w1 --connect tcp/127.0.0.1:7447
+    slearn planner --worlds all            # every World it finds, for a single planner
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
+from services.planner.replica import LibraryReplica
+from services.planner.sender import EpisodeSender
+from shared import config as configfile
+from shared import keys
+from shared import schemas as S
+from shared.agent import Agent
+from shared.curriculum import Curriculum, CurriculumConfig
+from shared.goals import GoalSet, flag_goal
+from shared.library import LibraryConfig
+from shared.planner import Planner, PlannerConfig
+
+log = logging.getLogger("slearn.planner")
+STALL_S = 5.0
+
+
+@dataclass
+class Slot:
+    """One World this Planner drives."""
+
+    wid: str
+    planner: Planner
+    curriculum: Curriculum
+    alive: bool = True
+    last_seq: int = 0
+    last_seen: float = field(default_factory=time.monotonic)
+    episodes: int = 0
+    successes: int = 0
+    generation: int = -1
+
+
+class PlannerService:
+    """The move loop of every World of this Planner, on one thread."""
+
+    def __init__(self, session, ns: str, pid: str, world: dict, worlds: list[str] | None,
+                 planner_cfg: PlannerConfig | None = None, curriculum_cfg: CurriculumConfig | None = None,
+                 library_cfg: LibraryConfig | None = None, engine_id: str = keys.DEFAULT_ENGINE, seed: int = 0):
+        self.session = session
+        self.ns = ns
+        self.pid = keys.check_id(pid, "planner id")
+        self.world = world
+        self.wanted = None if worlds is None else set(worlds)
+        self.planner_cfg = planner_cfg or PlannerConfig()
+        self.curriculum_cfg = curriculum_cfg or CurriculumConfig()
+        self.replica = LibraryReplica(world, session, ns, engine_id, library_cfg)
+        self.layout = self.replica.layout
+        self.n_actuators, self.n_magnitudes = self.replica.n_actuators, self.replica.n_magnitudes
+        self.agent = Agent(flag_goal(self.layout.offset("goal")))
+        self.rng = np.random.default_rng(seed)
+        self.boot = uuid.uuid4().hex[:8]
+        self.slots: dict[str, Slot] = {}
+        self.errors: dict[str, int] = {}
+        self.moves = 0
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.sender = EpisodeSender(session, keys.key(ns, keys.ENGINE_INGEST, engine_id))
+        put = self.inbox.put
+        self._decls = [
+            session.declare_subscriber(keys.key(ns, keys.WORLD_STATE), lambda s: put(("state", s.payload.to_bytes()))),
+            session.declare_subscriber(keys.key(ns, keys.ENGINE_CHANGES, engine_id),
+                                       lambda s: put(("changes", s.payload.to_bytes()))),
+            session.declare_subscriber(keys.key(ns, keys.PLANNER_GOALS, self.pid),
+                                       lambda s: put(("goals", s.payload.to_bytes()))),
+            session.liveliness().declare_subscriber(keys.key(ns, keys.WORLD_ALIVE),
+                                                    lambda s: put(("alive", (str(s.key_expr), str(s.kind)))),
+                                                    history=True),
+            session.declare_queryable(keys.key(ns, keys.PLANNER_STATS, self.pid), lambda q: put(("stats", q))),
+        ]
+        self.progress_pub = session.declare_publisher(keys.key(ns, keys.PLANNER_PROGRESS, self.pid))
+        self.token = session.liveliness().declare_token(keys.key(ns, keys.PLANNER_ALIVE, self.pid))
+        self._pubs: dict[str, tuple] = {}
+
+    # -- the loop ------------------------------------------------------------------------
+
+    def serve(self, stop: threading.Event) -> None:
+        self.sender.start()
+        next_sync = next_report = next_check = 0.0
+        while not stop.is_set():
+            now = time.monotonic()
+            if not self.replica.synced and now >= next_sync:
+                next_sync = now + 2.0
+                if self.replica.sync():
+                    print(f"planner {self.pid}: library replica at version {self.replica.library.version} "
+                          f"({len(self.replica.library)} sequences)", flush=True)
+            if now >= next_report:
+                next_report = now + 1.0
+                self.progress_pub.put(S.pack(self.progress()))
+            if now >= next_check:
+                next_check = now + 1.0
+                self._unstall(now)
+            try:
+                kind, item = self.inbox.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                getattr(self, "_on_" + kind)(item)
+            except S.ProtocolError as e:
+                key = f"{kind}.{e.code}"
+                self.errors[key] = self.errors.get(key, 0) + 1
+                log.warning("planner %s rejected %s: %s", self.pid, kind, e)
+
+    def _topic(self, wid: str, topic: str) -> str:
+        return keys.key(self.ns, topic, wid)
+
+    def _publisher(self, wid: str):
+        if wid not in self._pubs:
+            self._pubs[wid] = (self.session.declare_publisher(self._topic(wid, keys.WORLD_COMMAND)),
+                               self.session.declare_publisher(self._topic(wid, keys.WORLD_RESET)))
+        return self._pubs[wid]
+
+    def _on_alive(self, item) -> None:
+        key_expr, kind = item
+        wid = keys.id_of(key_expr)
+        if self.wanted is not None and wid not in self.wanted:
+            return
+        if "DELETE" in kind.upper():
+            if wid in self.slots:
+                self.slots[wid].alive = False
+                log.warning("world %s is gone", wid)
+                print(f"planner {self.pid}: world {wid} gone", flush=True)
+            return
+        slot = self.slots.get(wid)
+        if slot is None:
+            if not self._check_world(wid):
+                return
+            planner = Planner(self.replica.library, self.agent, self.n_actuators, self.n_magnitudes, self.planner_cfg,
+                              seed=int(self.rng.integers(2**31)), worker=wid, combine=self._combine)
+            slot = self.slots[wid] = Slot(wid, planner, Curriculum(self.curriculum_cfg))
+            print(f"planner {self.pid}: driving world {wid}", flush=True)
+        slot.alive = True
+        self._reset(slot)
+
+    def _check_world(self, wid: str) -> bool:
+        for reply in self.session.get(self._topic(wid, keys.WORLD_INFO), timeout=5.0):
+            if reply.ok is None:
+                break
+            info = S.unpack(reply.ok.payload.to_bytes(), "goals")
+            if info.get("layout") != self.world["layout"] or info.get("n_actuators") != self.n_actuators:
+                log.error("world %s has another layout or command space than this planner's; ignored", wid)
+                return False
+            return True
+        log.warning("world %s did not answer its info query", wid)
+        return False
+
+    def _combine(self, a, b):
+        mid = self.n_magnitudes // 2
+        return np.clip(np.asarray(a) + np.asarray(b) - mid, 0, self.n_magnitudes - 1)
+
+    def _reset(self, slot: Slot) -> None:
+        slot.last_seen = time.monotonic()
+        self._publisher(slot.wid)[1].put(S.pack({"t": "reset", "progress": slot.curriculum.p}))
+
+    def _unstall(self, now: float) -> None:
+        for slot in self.slots.values():
+            if slot.alive and now - slot.last_seen > STALL_S:
+                log.warning("world %s silent for %.0f s: resetting it", slot.wid, now - slot.last_seen)
+                slot.planner.end_episode()
+                self._reset(slot)
+
+    def _on_state(self, payload: bytes) -> None:
+        msg = S.unpack(payload, "state")
+        wid = S.field(msg, "world", str)
+        slot = self.slots.get(wid)
+        if slot is None:
+            return  # another planner's world
+        seq = S.integer(msg, "seq", 0, 2**62)
+        if seq <= slot.last_seq and S.integer(msg, "move", 0, 2**31) != 0:
+            return
+        state = S.decode_state(self.layout, S.field(msg, "state", dict))
+        slot.last_seq, slot.last_seen = seq, time.monotonic()
+        self._bind(slot)
+        p = slot.planner
+        if msg["move"] == 0:
+            p.begin_episode(state, slot.curriculum.p)
+        else:
+            if len(p.commands) != msg["move"]:
+                return  # a state for a command this planner did not send (e.g. before a restart)
+            reached = p.observe(state)
+            slot.curriculum.update(reached)
+            self.moves += 1
+            if reached or msg.get("terminated") or msg.get("truncated"):
+                self._finish(slot, reached)
+                return
+        cmd = p.act(state)
+        self._publisher(wid)[0].put(S.pack({"t": "command", "seq": seq, "command": S.encode_command(cmd)}))
+
+    def _bind(self, slot: Slot) -> None:
+        """After a replica resync, point the slot's Planner at the new library object."""
+        if slot.generation != self.replica.generation:
+            from shared.plans import GoalView
+
+            slot.planner.library = self.replica.library
+            slot.planner.view = GoalView(self.replica.library, self.agent.goals)
+            slot.generation = self.replica.generation
+
+    def _finish(self, slot: Slot, reached: bool) -> None:
+        episode = slot.planner.end_episode()
+        slot.episodes += 1
+        slot.successes += reached
+        ep_id = f"{self.pid}:{self.boot}:{slot.wid}:{slot.episodes}"
+        self.sender.submit(ep_id, S.encode_episode(episode, self.layout, ep_id))
+        self._reset(slot)
+
+    def _on_changes(self, payload: bytes) -> None:
+        self.replica.on_changes(payload)
+
+    def _on_goals(self, payload: bytes) -> None:
+        msg = S.unpack(payload, "goals")
+        mode = S.field(msg, "mode", str, "replace")
+        if mode not in ("replace", "add"):
+            raise S.ProtocolError("schema", "mode must be 'replace' or 'add'")
+        try:
+            goals = GoalSet.from_list(S.field(msg, "goals", list), self.layout.size)
+        except ValueError as e:
+            raise S.ProtocolError("schema", f"goals: {e}") from None
+        if mode == "add":
+            goals = GoalSet([*self.agent.goals.goals, *goals.goals])
+        self.agent.set_goals(goals)
+        log.info("goals now %s", goals.to_list())
+        print(f"planner {self.pid}: {len(goals.goals)} goal(s) in force ({goals.fingerprint})", flush=True)
+
+    def _on_stats(self, query) -> None:
+        try:
+            query.reply(query.key_expr, S.pack({"t": "stats", **self.progress(), "errors": dict(self.errors),
+                                                "replica": dict(self.replica.counts), "sender": dict(self.sender.counts),
+                                                "goals": self.agent.goals.to_list()}))
+        except Exception as e:
+            log.debug("stats reply failed: %s", e)
+        finally:
+            query.drop()
+
+    def progress(self) -> dict:
+        worlds = {
+            s.wid: {"p": s.curriculum.p, "moves": s.curriculum.moves, "episodes": s.episodes, "successes": s.successes,
+                    "success_rate": s.curriculum.success_rate, "alive": s.alive, "plans": s.planner.plans_found}
+            for s in self.slots.values()
+        }
+        return {"t": "progress", "planner": self.pid, "time": time.time(), "moves": self.moves, "worlds": worlds,
+                "library": len(self.replica.library), "version": self.replica.library.version,
+                "synced": self.replica.synced, "pending_episodes": self.sender.pending(),
+                "errors_total": sum(self.errors.values())}
+
+    def close(self) -> None:
+        self.sender.stop()
+        self.token.undeclare()
+        for d in self._decls:
+            d.undeclare()
+        self.progress_pub.undeclare()
+        for pubs in self._pubs.values():
+            for p in pubs:
+                p.undeclare()
+
+
+def add_arguments(p) -> None:
+    add_zenoh_arguments(p)
+    p.add_argument("--id", default="p0", help="planner id (default: p0)")
+    p.add_argument("--worlds", default="all", help="comma-separated world ids to drive, or 'all' (default: all)")
+    p.add_argument("--world", default="arm", help="World kind, for its layout (default: arm)")
+    p.add_argument("--engine", default=keys.DEFAULT_ENGINE, help="engine id (default: main)")
+    p.add_argument("--seed", type=int, default=0, help="seed of exploration (default: 0)")
+    p.add_argument("--rematch", action="store_true", help="re-match at every move instead of executing plans")
+    p.add_argument("--settings", help="TOML settings ([planner], [curriculum], [library]; see deploy/slearn.toml)")
+
+
+def main(args) -> int:
+    import zenoh
+
+    from services.world import describe_world
+
+    data = configfile.load(args.settings)
+    pcfg = configfile.build(PlannerConfig, data.get("planner"), "planner")
+    if args.rematch:
+        pcfg.rematch = True
+    ccfg = configfile.build(CurriculumConfig, data.get("curriculum"), "curriculum")
+    lcfg = configfile.build(LibraryConfig, data.get("library"), "library")
+    world = describe_world(args.world, **data.get("world", {}))
+    worlds = None if args.worlds == "all" else [keys.check_id(w, "world id") for w in args.worlds.split(",") if w]
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    with zenoh.open(zenoh_config(args)) as session:
+        service = PlannerService(session, namespace(args), args.id, world, worlds, pcfg, ccfg, lcfg, args.engine, args.seed)
+        print(f"planner {args.id} up, driving {args.worlds}", flush=True)
+        try:
+            service.serve(stop)
+        finally:
+            service.close()
+    print(f"planner {args.id} stopped after {service.moves} moves", flush=True)
+    return 0

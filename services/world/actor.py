@@ -1,0 +1,160 @@
+"""The World actor: one World (section II.A.3) on Zenoh.
+
+It holds the liveliness token ``world/<id>/alive`` so Planners discover it and notice when
+it dies, answers ``world/<id>/info`` (its layout and command space), takes resets on
+``world/<id>/reset`` and commands on ``world/<id>/command``, and publishes every state on
+``world/<id>/state``. Each state carries a sequence number ``seq``; a command must name the
+``seq`` of the state it answers, so a late or duplicated command is counted and ignored
+instead of moving the arm twice. Without a Planner it simply waits.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+
+from services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
+from shared import config as configfile
+from shared import keys
+from shared import schemas as S
+
+log = logging.getLogger("slearn.world")
+
+
+class WorldActor:
+    """Serves one World over a Zenoh session; ``serve`` runs until ``stop`` is set."""
+
+    def __init__(self, world, session, ns: str, wid: str):
+        self.world = world
+        self.layout = world.layout
+        self.session = session
+        self.wid = keys.check_id(wid, "world id")
+        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.seq = 0
+        self.episode = 0
+        self.moves = 0
+        self.done = True
+        self.counts = {"resets": 0, "moves": 0, "stale_commands": 0, "commands_after_end": 0}
+        self.errors: dict[str, int] = {}
+        k = lambda topic: keys.key(ns, topic, self.wid)  # noqa: E731
+        self.pub = session.declare_publisher(k(keys.WORLD_STATE))
+        self._decls = [
+            session.declare_subscriber(k(keys.WORLD_COMMAND), lambda s: self.inbox.put(("command", s.payload.to_bytes()))),
+            session.declare_subscriber(k(keys.WORLD_RESET), lambda s: self.inbox.put(("reset", s.payload.to_bytes()))),
+            session.declare_queryable(k(keys.WORLD_INFO), lambda q: self.inbox.put(("info", q))),
+        ]
+        self.token = session.liveliness().declare_token(k(keys.WORLD_ALIVE))
+
+    def _error(self, kind: str, err: S.ProtocolError) -> None:
+        key = f"{kind}.{err.code}"
+        self.errors[key] = self.errors.get(key, 0) + 1
+        log.warning("world %s rejected %s: %s", self.wid, kind, err)
+
+    def serve(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                kind, item = self.inbox.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            if kind == "info":
+                self._info(item)
+            else:
+                try:
+                    (self._reset if kind == "reset" else self._command)(item)
+                except S.ProtocolError as e:
+                    self._error(kind, e)
+
+    def _reset(self, payload: bytes) -> None:
+        msg = S.unpack(payload, "reset")
+        options = {"progress": S.number(msg, "progress", 0.0, 100.0, 0.0)}
+        faults = S.field(msg, "faults", list, None)
+        if faults is not None:
+            options["faults"] = faults
+        seed = S.field(msg, "seed", int, None)
+        try:
+            obs, info = self.world.reset(seed=seed, options=options)
+        except (ValueError, TypeError, KeyError) as e:
+            raise S.ProtocolError("schema", f"reset refused by the world: {e}") from None
+        self.episode += 1
+        self.moves = 0
+        self.done = False
+        self.counts["resets"] += 1
+        self._publish(obs, False, False, 0.0, info)
+
+    def _command(self, payload: bytes) -> None:
+        msg = S.unpack(payload, "command")
+        seq = S.integer(msg, "seq", 0, 2**62)
+        cmd = S.decode_command(S.field(msg, "command", bytes), self.world.n_actuators, self.world.n_magnitudes)
+        if seq != self.seq:
+            self.counts["stale_commands"] += 1
+            return
+        if self.done:
+            self.counts["commands_after_end"] += 1
+            return
+        obs, reward, terminated, truncated, info = self.world.step(cmd)
+        self.moves += 1
+        self.counts["moves"] += 1
+        self.done = terminated or truncated
+        self._publish(obs, terminated, truncated, reward, info)
+
+    def _publish(self, obs, terminated, truncated, reward, info) -> None:
+        self.seq += 1
+        state = self.layout.from_dense(obs)
+        self.pub.put(S.pack({
+            "t": "state", "world": self.wid, "seq": self.seq, "episode": self.episode, "move": self.moves,
+            "state": S.encode_state(self.layout, state), "goal": bool(info.get("goal", False)),
+            "terminated": bool(terminated), "truncated": bool(truncated), "reward": float(reward),
+            "progress": float(info.get("progress", 0.0)) if self.moves == 0 else None,
+        }))
+
+    def _info(self, query) -> None:
+        try:
+            body = {"t": "info", "id": self.wid, **self.world.describe(), "seq": self.seq, "episode": self.episode,
+                    "counts": dict(self.counts), "errors": dict(self.errors)}
+            query.reply(query.key_expr, S.pack(body))
+        except Exception as e:  # a vanished client must not stop the world
+            log.debug("info reply failed: %s", e)
+        finally:
+            query.drop()
+
+    def close(self) -> None:
+        self.token.undeclare()
+        for d in self._decls:
+            d.undeclare()
+        self.pub.undeclare()
+
+
+def add_arguments(p) -> None:
+    add_zenoh_arguments(p)
+    p.add_argument("--id", default="w0", help="world id, unique on the network (default: w0)")
+    p.add_argument("--world", default="arm", help="World kind: arm (PyBullet) or planar (default: arm)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the World's noise and starts")
+    p.add_argument("--settings", help="TOML settings; its [world] section sets the World's config")
+
+
+def run(world, conf, ns: str, wid: str, stop: threading.Event) -> None:
+    import zenoh
+
+    with zenoh.open(conf) as session:
+        actor = WorldActor(world, session, ns, wid)
+        print(f"world {wid} ({world.name}) up: {world.layout.size} channels", flush=True)
+        try:
+            actor.serve(stop)
+        finally:
+            actor.close()
+    world.close()
+    print(f"world {wid} stopped after {actor.counts['moves']} moves", flush=True)
+
+
+def main(args) -> int:
+    from services.world import make_world
+
+    data = configfile.load(args.settings)
+    world = make_world(args.world, seed=args.seed, **data.get("world", {}))
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    run(world, zenoh_config(args), namespace(args), args.id, stop)
+    return 0

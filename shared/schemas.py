@@ -1,0 +1,231 @@
+"""Message schemas: msgpack maps with a schema version, validated on the way in.
+
+Every payload is a msgpack map with ``"v": 1``. States travel as ``{"f": form, "d": bytes}``
+(form ``"packed"`` or ``"sparse"``, see :mod:`shared.channels`), commands as bytes of
+one uint8 magnitude index per actuator. :func:`unpack` refuses oversized payloads before
+parsing, and every ``decode_*`` raises :class:`ProtocolError` with a short code
+(``size``, ``msgpack``, ``version``, ``schema``) and a message naming the bad field: the
+services count it, log it, answer it where it was a query, and go on. docs/protocol.md
+shows one example of every message.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from shared.channels import ChannelLayout
+from shared.episode import Episode, PlanOutcome
+from shared.library import KINDS
+
+VERSION = 1
+KB = 1024
+MB = 1024 * KB
+# Largest payload accepted per message kind (bytes), checked before parsing.
+LIMITS = {
+    "state": 64 * KB,
+    "command": 4 * KB,
+    "reset": 16 * KB,
+    "goals": 256 * KB,
+    "episode": 4 * MB,
+    "match": 256 * KB,
+    "query": 16 * KB,
+    "changes": 64 * MB,
+}
+
+
+class ProtocolError(ValueError):
+    """A payload that breaks the protocol; ``code`` is one of size, msgpack, version, schema."""
+
+    def __init__(self, code: str, message: str):
+        super().__init__(f"{code}: {message}")
+        self.code = code
+        self.message = message
+
+
+def pack(msg: dict[str, Any]) -> bytes:
+    return msgpack.packb({"v": VERSION, **msg}, use_bin_type=True)
+
+
+def unpack(data: bytes, kind: str) -> dict[str, Any]:
+    """Parse a payload of ``kind`` (a key of LIMITS) into a map, or raise ProtocolError."""
+    limit = LIMITS[kind]
+    if data is None:
+        raise ProtocolError("schema", "empty payload")
+    if len(data) > limit:
+        raise ProtocolError("size", f"{kind} payload of {len(data)} bytes exceeds {limit}")
+    try:
+        msg = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
+    except Exception as e:  # msgpack raises several exception types for garbage
+        raise ProtocolError("msgpack", f"not msgpack: {type(e).__name__}") from None
+    if not isinstance(msg, dict):
+        raise ProtocolError("schema", f"{kind} payload must be a map")
+    if msg.get("v") != VERSION:
+        raise ProtocolError("version", f"schema version {msg.get('v')!r} is not {VERSION}")
+    return msg
+
+
+def field(msg: dict, name: str, types, default=...):
+    if name not in msg:
+        if default is ...:
+            raise ProtocolError("schema", f"missing field {name!r}")
+        return default
+    v = msg[name]
+    if isinstance(v, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
+        raise ProtocolError("schema", f"field {name!r} must be {types}, got bool")
+    if not isinstance(v, types):
+        raise ProtocolError("schema", f"field {name!r} must be {types}, got {type(v).__name__}")
+    return v
+
+
+def number(msg: dict, name: str, lo: float, hi: float, default=...) -> float:
+    v = field(msg, name, (int, float), default)
+    if not (isinstance(v, (int, float)) and math.isfinite(v) and lo <= v <= hi):
+        raise ProtocolError("schema", f"field {name!r} must be a number in [{lo}, {hi}]")
+    return float(v)
+
+
+def integer(msg: dict, name: str, lo: int, hi: int, default=...) -> int:
+    v = field(msg, name, int, default)
+    if not lo <= v <= hi:
+        raise ProtocolError("schema", f"field {name!r} must be an integer in [{lo}, {hi}]")
+    return int(v)
+
+
+# -- states and commands ------------------------------------------------------------------
+
+
+def encode_state(layout: ChannelLayout, state: np.ndarray, form: str | None = None) -> dict[str, Any]:
+    f, d = layout.encode(state, form)
+    return {"f": f, "d": d}
+
+
+def decode_state(layout: ChannelLayout, obj: Any, what: str = "state") -> np.ndarray:
+    if not isinstance(obj, dict) or not isinstance(obj.get("f"), str) or not isinstance(obj.get("d"), bytes):
+        raise ProtocolError("schema", f"{what} must be a map {{f: form, d: bytes}}")
+    try:
+        return layout.decode(obj["f"], obj["d"])
+    except ValueError as e:
+        raise ProtocolError("schema", f"{what}: {e}") from None
+
+
+def encode_command(cmd: np.ndarray) -> bytes:
+    return np.asarray(cmd, dtype=np.uint8).tobytes()
+
+
+def decode_command(data: Any, n_actuators: int, n_magnitudes: int, what: str = "command") -> np.ndarray:
+    if not isinstance(data, bytes) or len(data) != n_actuators:
+        raise ProtocolError("schema", f"{what} must be {n_actuators} bytes")
+    cmd = np.frombuffer(data, dtype=np.uint8).astype(np.int64)
+    if cmd.max(initial=0) >= n_magnitudes:
+        raise ProtocolError("schema", f"{what} magnitudes must be < {n_magnitudes}")
+    return cmd
+
+
+def decode_commands(data: Any, n: int, n_actuators: int, n_magnitudes: int) -> np.ndarray:
+    if not isinstance(data, bytes) or len(data) != n * n_actuators:
+        raise ProtocolError("schema", f"commands must be {n} x {n_actuators} bytes")
+    cmds = np.frombuffer(data, dtype=np.uint8).astype(np.int64).reshape(n, n_actuators)
+    if cmds.size and cmds.max() >= n_magnitudes:
+        raise ProtocolError("schema", f"command magnitudes must be < {n_magnitudes}")
+    return cmds
+
+
+# -- episodes (Planner -> Engine) ---------------------------------------------------------
+
+
+def encode_episode(ep: Episode, layout: ChannelLayout, episode_id: str) -> dict[str, Any]:
+    return {
+        "t": "episode",
+        "id": episode_id,
+        "worker": ep.worker,
+        "progress": float(ep.progress),
+        "goal": bool(ep.goal_reached),
+        "states": [encode_state(layout, s) for s in ep.states],
+        "commands": encode_command(ep.commands.reshape(-1)) if ep.commands.size else b"",
+        "plans": [[p.seq_id, p.offset, p.start, p.expected, p.end, bool(p.success)] for p in ep.plans],
+    }
+
+
+def decode_episode(msg: dict, layout: ChannelLayout, n_actuators: int, n_magnitudes: int, max_moves: int = 1000):
+    """An (episode id, Episode) from a validated map."""
+    ep_id = field(msg, "id", str)
+    if not 0 < len(ep_id) <= 200:
+        raise ProtocolError("schema", "episode id must be 1-200 characters")
+    states_raw = field(msg, "states", list)
+    if not 1 <= len(states_raw) <= max_moves + 1:
+        raise ProtocolError("schema", f"an episode holds 1 to {max_moves + 1} states")
+    states = [decode_state(layout, s, f"states[{i}]") for i, s in enumerate(states_raw)]
+    n = len(states) - 1
+    commands = decode_commands(field(msg, "commands", bytes), n, n_actuators, n_magnitudes)
+    plans = []
+    for i, p in enumerate(field(msg, "plans", list, [])):
+        if (not isinstance(p, list) or len(p) != 6 or not all(isinstance(x, int) and not isinstance(x, bool) for x in p[:5])
+                or not isinstance(p[5], bool)):
+            raise ProtocolError("schema", f"plans[{i}] must be [seq_id, offset, start, expected, end, success]")
+        seq_id, offset, start, expected, end, success = p
+        if seq_id < 0 or offset < 0 or not 0 <= start <= end <= n or expected < 1:
+            raise ProtocolError("schema", f"plans[{i}] is out of range")
+        plans.append(PlanOutcome(seq_id, offset, start, expected, end, success))
+    worker = field(msg, "worker", str, "")
+    if len(worker) > 200:
+        raise ProtocolError("schema", "worker must be at most 200 characters")
+    ep = Episode(states, commands, bool(field(msg, "goal", bool)), plans, worker, number(msg, "progress", 0, 100, 0.0))
+    return ep_id, ep
+
+
+# -- library changes (Engine -> replicas) -------------------------------------------------
+
+
+def encode_change(change: dict[str, Any], layout: ChannelLayout) -> dict[str, Any]:
+    if change["op"] != "add":
+        return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in change.items()}
+    out = {k: v for k, v in change.items() if k not in ("states", "commands")}
+    out["states"] = [encode_state(layout, s) for s in change["states"]]
+    cmds = np.asarray(change["commands"])
+    out["commands"] = encode_command(cmds.reshape(-1)) if cmds.size else b""
+    out["weight"] = float(out["weight"])
+    return out
+
+
+def decode_change(obj: Any, layout: ChannelLayout, n_actuators: int, n_magnitudes: int) -> dict[str, Any]:
+    if not isinstance(obj, dict):
+        raise ProtocolError("schema", "a change must be a map")
+    op = field(obj, "op", str)
+    seq_id = integer(obj, "id", 0, 2**62)
+    if op == "remove":
+        return {"op": op, "id": seq_id}
+    if op == "weight":
+        return {"op": op, "id": seq_id, "weight": number(obj, "weight", -1e9, 1e9),
+                "successes": integer(obj, "successes", 0, 2**62), "failures": integer(obj, "failures", 0, 2**62)}
+    if op != "add":
+        raise ProtocolError("schema", f"unknown change op {op!r}")
+    kind = field(obj, "kind", str)
+    if kind not in KINDS:
+        raise ProtocolError("schema", f"kind must be one of {KINDS}")
+    states = [decode_state(layout, s) for s in field(obj, "states", list)]
+    if not states:
+        raise ProtocolError("schema", "a sequence holds at least one state")
+    return {
+        "op": op, "id": seq_id, "kind": kind, "states": states,
+        "commands": decode_commands(field(obj, "commands", bytes), len(states) - 1, n_actuators, n_magnitudes),
+        "weight": number(obj, "weight", -1e9, 1e9),
+        "successes": integer(obj, "successes", 0, 2**62, 0), "failures": integer(obj, "failures", 0, 2**62, 0),
+        "source": integer(obj, "source", -1, 2**62, -1), "source_offset": integer(obj, "source_offset", 0, 2**31, 0),
+        "worker": field(obj, "worker", str, ""),
+    }
+
+
+def error_reply(err: ProtocolError) -> bytes:
+    return pack({"t": "error", "code": err.code, "error": err.message})
+
+
+_ERROR_PREFIX = pack({"t": "error"})[1:]  # after the map header: "v": 1, "t": "error"
+
+
+def is_error(reply: bytes) -> bool:
+    """Whether a reply built by :func:`pack` is an error (without parsing a large reply)."""
+    return reply[1 : 1 + len(_ERROR_PREFIX)] == _ERROR_PREFIX
