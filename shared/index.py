@@ -1,0 +1,506 @@
+"""The similarity index under the sequence library: every stored state that matches (Eq. 1).
+
+The paper's S-Learning Engine compares each new state with every stored one,
+``sigma = N_s / min(N_A, N_B) >= 0.93`` (Eq. 1, section II.B). :class:`SimilarityIndex`
+returns exactly the rows that this brute-force comparison (:class:`BruteForceIndex`,
+``shared.similarity.match_mask_packed``) returns, without looking at every stored state.
+
+Structure: a forest of *cluster trees* over the packed rows. Each tree node holds a
+representative set P (the channels active in most of its rows), the largest numbers of
+channels by which a row below it lacks P (``A``) or adds to P (``B``), and the range of the
+rows' sizes. A query computes the exact overlap ``s = |q & P|`` of every node it visits
+from its parent's (a node stores only its difference from its parent, a few channels),
+so that each row x below has ``s - A <= N_s(q, x) <= s + B``. Because
+``required_overlap(m)`` never decreases with m, a subtree in which even the worst row
+clears the requirement of the largest row is accepted whole; one in which even the best
+row misses the requirement of the smallest is skipped whole; only undecided leaves look at
+their rows, each coded as its difference from the leaf's P (its bounds first, then the few
+channels). All decisions are integer comparisons against the same ``required_overlap``
+table that the brute force uses, so the index is exact, not approximate.
+
+Trees are built by splitting rows in two (two-means in Hamming distance with majority-vote
+centroids) until a node holds ``leaf_size`` rows. Adding stays cheap: new rows sit in a
+tail that is scanned brute force; every ``flush_rows`` rows the tail becomes a small tree,
+and once the small trees hold ``segment_rows`` rows they are rebuilt as one large tree.
+Removal is a tombstone (a cleared bit in the live mask); rebuilds leave removed rows out.
+
+The hot loops run in :mod:`shared.index_numba` when numba is importable; the functions
+here are their readable numpy twins, used without numba and by the tests.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from shared.similarity import DEFAULT_THRESHOLD, match_mask_packed, required_overlap
+
+# Columns of the node table and of the row table that build_tree returns.
+LO, HI, LEFT, RIGHT, A, B, SMIN, SMAX, DSTART, DMID, DEND = range(11)
+ROW, RSTART, RMID, REND, SIZE, ABS = range(6)
+
+
+class _Growable:
+    """A numpy array that grows by doubling, so that appending k items costs O(k) amortized."""
+
+    def __init__(self, dtype, width: int | None = None):
+        self._a = np.zeros((16,) if width is None else (16, width), dtype)
+        self.n = 0
+
+    def reserve(self, k: int) -> None:
+        if self.n + k > len(self._a):
+            grown = np.zeros((max(2 * len(self._a), self.n + k),) + self._a.shape[1:], self._a.dtype)
+            grown[: self.n] = self._a[: self.n]
+            self._a = grown
+
+    def append(self, values) -> None:
+        values = np.asarray(values)
+        k = len(values)
+        self.reserve(k)
+        self._a[self.n : self.n + k] = values
+        self.n += k
+
+    def grow_zeroed(self, k: int) -> np.ndarray:
+        """k more zeroed items, returned as a writable view."""
+        self.reserve(k)
+        self._a[self.n : self.n + k] = 0
+        self.n += k
+        return self._a[self.n - k : self.n]
+
+    @property
+    def view(self) -> np.ndarray:
+        return self._a[: self.n]
+
+    def nbytes(self) -> int:
+        return self._a.nbytes
+
+
+class _Forest:
+    """Trees over disjoint rows, their tables concatenated so that one walk covers them all."""
+
+    def __init__(self, ent_dtype):
+        self.roots = _Growable(np.int64)
+        self.nodes = _Growable(np.int64, 11)
+        self.d_ent = _Growable(ent_dtype)
+        self.rows = _Growable(np.int64, 6)
+        self.r_ent = _Growable(ent_dtype)
+
+    def add(self, tree, row_ids: np.ndarray) -> None:
+        """Append one tree whose local row i is the index's row ``row_ids[i]``."""
+        nodes, d_ent, rows, r_ent = (np.array(t) for t in tree)
+        nodes[:, [LO, HI]] += self.rows.n
+        for col in (LEFT, RIGHT):
+            nodes[nodes[:, col] >= 0, col] += self.nodes.n
+        nodes[:, [DSTART, DMID, DEND]] += self.d_ent.n
+        rows[:, ROW] = row_ids[rows[:, ROW]]
+        rows[:, [RSTART, RMID, REND]] += self.r_ent.n
+        self.roots.append([self.nodes.n])
+        self.nodes.append(nodes)
+        self.d_ent.append(d_ent)
+        self.rows.append(rows)
+        self.r_ent.append(r_ent)
+
+    def clear(self) -> None:
+        for g in (self.roots, self.nodes, self.d_ent, self.rows, self.r_ent):
+            g.n = 0
+
+    def tables(self):
+        return self.roots.view, self.nodes.view, self.d_ent.view, self.rows.view, self.r_ent.view
+
+    def nbytes(self) -> int:
+        return sum(g.nbytes() for g in (self.roots, self.nodes, self.d_ent, self.rows, self.r_ent))
+
+
+class _RowStore:
+    """Packed rows, their sizes and a live mask: what both indexes keep, and validation."""
+
+    def __init__(self, n_channels: int, threshold: float, pad: int):
+        if int(n_channels) < 1:
+            raise ValueError(f"n_channels must be positive, got {n_channels}")
+        threshold = float(threshold)
+        if not math.isfinite(threshold):
+            raise ValueError(f"threshold must be finite, got {threshold}")
+        self.n_channels = int(n_channels)
+        self.threshold = threshold
+        self.n_bytes = (self.n_channels + 7) // 8
+        self._stride = -(-self.n_bytes // pad) * pad
+        self._packed = _Growable(np.uint8, self._stride)
+        self._sizes = _Growable(np.int64)
+        self._live = _Growable(np.uint64)  # bit r % 64 of word r // 64: row r not removed
+        self._n_live = 0
+        self._req_cache: dict[float, np.ndarray] = {}
+
+    # -- the API both share -----------------------------------------------------------
+
+    @property
+    def n_rows(self) -> int:
+        """Rows ever added; row ids are 0 .. n_rows - 1."""
+        return self._sizes.n
+
+    def __len__(self) -> int:
+        return self._n_live
+
+    def packed_rows(self) -> np.ndarray:
+        """All rows ever added as packed bits, ``(n_rows, n_bytes)`` uint8 (a view)."""
+        return self._packed.view[:, : self.n_bytes]
+
+    def add(self, state: np.ndarray) -> int:
+        return int(self.add_many([state])[0])
+
+    def add_many(self, states) -> np.ndarray:
+        """Append states (sorted unique channel indices each); their new row ids."""
+        checked = [self._check(s) for s in states]
+        first, k = self.n_rows, len(checked)
+        if k == 0:
+            return np.empty(0, np.int64)
+        lengths = np.array([len(s) for s in checked], np.int64)
+        channels = np.concatenate(checked) if lengths.sum() else np.empty(0, np.int64)
+        block = self._packed.grow_zeroed(k)
+        owner = np.repeat(np.arange(k), lengths)
+        np.bitwise_or.at(block, (owner, channels >> 3), (0x80 >> (channels & 7)).astype(np.uint8))
+        self._sizes.append(lengths)
+        self._live.grow_zeroed(-(-self.n_rows // 64) - self._live.n)
+        ids = np.arange(first, first + k)
+        np.bitwise_or.at(self._live.view, ids >> 6, np.uint64(1) << (ids & 63).astype(np.uint64))
+        self._n_live += k
+        self._after_add()
+        return ids
+
+    def remove(self, row: int) -> None:
+        """Tombstone a row: it is never returned again. Removing it twice is harmless."""
+        row = int(row)
+        if not 0 <= row < self.n_rows:
+            raise IndexError(f"row {row} was never added (n_rows = {self.n_rows})")
+        word, bit = self._live.view[row >> 6], np.uint64(1) << np.uint64(row & 63)
+        if word & bit:
+            self._live.view[row >> 6] = word & ~bit
+            self._n_live -= 1
+
+    def overlaps(self, state: np.ndarray, rows) -> np.ndarray:
+        """N_s of the state with each given row (removed rows included), for ranking."""
+        q = self._pack(self._check(state))
+        rows = np.asarray(rows, dtype=np.int64).ravel()
+        if rows.size and (rows.min() < 0 or rows.max() >= self.n_rows):
+            raise IndexError("row id outside 0 .. n_rows - 1")
+        return np.bitwise_count(self._packed.view[rows] & q).sum(axis=1, dtype=np.int64)
+
+    # -- helpers ----------------------------------------------------------------------
+
+    def _after_add(self) -> None:
+        pass
+
+    def _check(self, state) -> np.ndarray:
+        arr = np.asarray(state)
+        if arr.ndim != 1:
+            raise ValueError(f"a state is a 1-d array of channel indices, got shape {arr.shape}")
+        if arr.size == 0:
+            return np.empty(0, np.int64)
+        if not np.issubdtype(arr.dtype, np.integer):
+            raise ValueError(f"channel indices must be integers, got {arr.dtype}")
+        arr = arr.astype(np.int64)
+        if arr[0] < 0 or arr[-1] >= self.n_channels or np.any(arr[1:] <= arr[:-1]):
+            raise ValueError(f"a state must be strictly increasing channel indices in [0, {self.n_channels})")
+        return arr
+
+    def _pack(self, q: np.ndarray) -> np.ndarray:
+        packed = np.zeros(self._stride, np.uint8)
+        np.bitwise_or.at(packed, q >> 3, (0x80 >> (q & 7)).astype(np.uint8))
+        return packed
+
+    def _req(self, threshold) -> np.ndarray:
+        """required_overlap(m, t) for m = 0 .. n_channels, after checking t."""
+        t = self.threshold if threshold is None else float(threshold)
+        if not t >= self.threshold:  # also refuses NaN
+            raise ValueError(f"threshold {t} is below the index's build threshold {self.threshold}")
+        if t not in self._req_cache:
+            if len(self._req_cache) > 16:
+                self._req_cache.clear()
+            self._req_cache[t] = required_overlap(np.arange(self.n_channels + 1, dtype=np.int64), t)
+        return self._req_cache[t]
+
+    def _live_mask(self, lo: int = 0, hi: int | None = None) -> np.ndarray:
+        """Whether each row lo..hi-1 is live, as bools."""
+        hi = self.n_rows if hi is None else hi
+        words = self._live.view[lo >> 6 : (hi + 63) >> 6]
+        bits = np.unpackbits(words.view(np.uint8), bitorder="little")
+        return bits[lo & 63 : (lo & 63) + hi - lo].astype(bool)
+
+
+class BruteForceIndex(_RowStore):
+    """Eq. 1 against every stored state with ``match_mask_packed``: the oracle and the baseline."""
+
+    def __init__(self, n_channels: int, threshold: float = DEFAULT_THRESHOLD):
+        super().__init__(n_channels, threshold, pad=1)
+
+    def query(self, state: np.ndarray, threshold: float | None = None) -> np.ndarray:
+        """Sorted ids of every live row x with sigma(state, x) >= threshold."""
+        self._req(threshold)  # refuses a threshold below the build threshold
+        t = self.threshold if threshold is None else float(threshold)
+        q = self._pack(self._check(state))
+        mask = match_mask_packed(self.packed_rows(), self._sizes.view, q[: self.n_bytes], t)
+        return np.flatnonzero(mask & self._live_mask()).astype(np.int64)
+
+
+class SimilarityIndex(_RowStore):
+    """Exact index for Eq. 1 matches: cluster trees with overlap bounds (see the module doc).
+
+    ``leaf_size``, ``flush_rows``, ``segment_rows`` and ``split_iterations`` trade build
+    time against query time and never change a result. ``backend`` is ``"numba"``,
+    ``"numpy"`` (the readable twins, slow) or ``"auto"`` (numba when importable).
+    """
+
+    def __init__(
+        self,
+        n_channels: int,
+        threshold: float = DEFAULT_THRESHOLD,
+        *,
+        leaf_size: int = 32,
+        flush_rows: int = 2048,
+        segment_rows: int = 131072,
+        split_iterations: int = 2,
+        backend: str = "auto",
+    ):
+        super().__init__(n_channels, threshold, pad=8)  # rows as whole uint64 words
+        if not (leaf_size >= 1 and 1 <= flush_rows <= segment_rows):
+            raise ValueError("need 1 <= leaf_size and 1 <= flush_rows <= segment_rows")
+        self.leaf_size, self.flush_rows, self.segment_rows = int(leaf_size), int(flush_rows), int(segment_rows)
+        self.split_iterations = int(split_iterations)
+        self._nb = _numba_kernels(backend)
+        self._ent_dtype = np.uint16 if self.n_channels <= 1 << 16 else np.uint32
+        self._big, self._small = _Forest(self._ent_dtype), _Forest(self._ent_dtype)
+        # Rows [0, small_start) are in big trees, [small_start, tail_start) in small ones,
+        # [tail_start, n_rows) in the tail.
+        self._small_start = self._tail_start = 0
+
+    @property
+    def backend(self) -> str:
+        return "numpy" if self._nb is None else "numba"
+
+    def query(self, state: np.ndarray, threshold: float | None = None) -> np.ndarray:
+        """Sorted int64 ids of every live row x with sigma(state, x) >= threshold.
+
+        Decided as shared.similarity: ``N_s >= required_overlap(min(|q|, |x|), t)``;
+        empty states match nothing; the default threshold is the build threshold and a
+        lower one raises ValueError.
+        """
+        req = self._req(threshold)
+        q = self._check(state)
+        if q.size == 0 or self.n_rows == 0:
+            return np.empty(0, np.int64)
+        qd = np.zeros(self.n_channels, np.uint8)
+        qd[q] = 1
+        qp, nq, nb = self._pack(q), len(q), self._nb
+        words, sizes = self._words(), self._sizes.view
+        if nb is None:
+            out = np.zeros(self.n_rows, bool)
+            scan_rows(self._packed.view, sizes, self._tail_start, self.n_rows, qp, nq, req, out)
+            for forest in (self._big, self._small):
+                query_forest(*forest.tables(), qd, nq, req, out)
+            return np.flatnonzero(out & self._live_mask()).astype(np.int64)
+        out = np.zeros(self._live.n, np.uint64)
+        nb.scan_rows(words, sizes, self._tail_start, self.n_rows, qp.view(np.uint64), nq, req, out)
+        for forest in (self._big, self._small):
+            if forest.roots.n:
+                nb.query_forest(*forest.tables(), qd, nq, req, out)
+        return nb.bits_to_rows(out, self._live.view)
+
+    def overlaps(self, state: np.ndarray, rows) -> np.ndarray:
+        if self._nb is None:
+            return super().overlaps(state, rows)
+        rows = np.asarray(rows, dtype=np.int64).ravel()
+        if rows.size and (rows.min() < 0 or rows.max() >= self.n_rows):
+            raise IndexError("row id outside 0 .. n_rows - 1")
+        q = self._pack(self._check(state))
+        return self._nb.overlaps(self._words(), rows, q.view(np.uint64))
+
+    def info(self) -> dict:
+        """Sizes of the parts, for benchmarks and the engine's stats."""
+        return {
+            "rows": self.n_rows, "live": len(self), "tail_rows": self.n_rows - self._tail_start,
+            "big_trees": self._big.roots.n, "small_trees": self._small.roots.n,
+            "nodes": self._big.nodes.n + self._small.nodes.n,
+            "bytes": self._packed.nbytes() + self._sizes.nbytes() + self._live.nbytes()
+            + self._big.nbytes() + self._small.nbytes(),
+        }
+
+    # -- keeping the trees up to date -------------------------------------------------
+
+    def _words(self) -> np.ndarray:
+        return self._packed.view.view(np.uint64)
+
+    def _after_add(self) -> None:
+        """Turn a long enough tail into trees; each row is built at most twice."""
+        while self.n_rows - self._tail_start >= self.flush_rows:
+            end = min(self.n_rows, self._small_start + self.segment_rows)
+            if end - self._small_start >= self.segment_rows:
+                # The small trees and the tail make one big tree (straight away in a bulk load).
+                self._small.clear()
+                self._build(self._big, self._small_start, end)
+                self._small_start = self._tail_start = end
+            else:
+                self._build(self._small, self._tail_start, end)
+                self._tail_start = end
+
+    def _build(self, forest: _Forest, lo: int, hi: int) -> None:
+        ids = np.arange(lo, hi)
+        keep = (self._sizes.view[lo:hi] > 0) & self._live_mask(lo, hi)  # the others never match
+        ids = ids[keep]
+        if ids.size == 0:
+            return
+        sizes = self._sizes.view[ids]
+        if self._nb is None:
+            tree = build_tree(self._packed.view[ids], sizes, self.n_channels, self.leaf_size,
+                              self.split_iterations, self._ent_dtype)
+        else:
+            tree = self._nb.build_tree(self._words()[ids], sizes, self.n_channels, self.leaf_size,
+                                       self.split_iterations, np.empty(0, self._ent_dtype))
+        forest.add(tree, ids)
+
+
+def _numba_kernels(backend: str):
+    if backend not in ("auto", "numba", "numpy"):
+        raise ValueError(f"backend must be auto, numba or numpy, got {backend!r}")
+    if backend == "numpy":
+        return None
+    try:
+        from shared import index_numba
+    except ImportError:
+        if backend == "numba":
+            raise
+        return None
+    return index_numba
+
+
+# -- the readable twins of shared.index_numba --------------------------------------------
+
+
+def _ranges(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """The positions start..end-1 of several slices, concatenated."""
+    lengths = ends - starts
+    return np.arange(lengths.sum()) + np.repeat(starts - np.cumsum(lengths) + lengths, lengths)
+
+
+def _hits(qd: np.ndarray, ent: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """For each slice ent[start:end] of channels, how many of them the query has."""
+    owner = np.repeat(np.arange(len(starts)), ends - starts)
+    hits = qd[ent[_ranges(starts, ends)]]
+    return np.bincount(owner, weights=hits, minlength=len(starts)).astype(np.int64)
+
+
+def _channels(packed: np.ndarray, n_channels: int) -> np.ndarray:
+    return np.flatnonzero(np.unpackbits(packed, count=n_channels))
+
+
+def _majority(packed: np.ndarray, rows: np.ndarray, n_channels: int) -> np.ndarray:
+    """Packed set of the channels active in more than half of rows (the node's P)."""
+    counts = np.zeros(n_channels, np.int64)
+    for lo in range(0, len(rows), 4096):  # bounded memory: unpack 4096 rows at a time
+        counts += np.unpackbits(packed[rows[lo : lo + 4096]], axis=1, count=n_channels).sum(axis=0, dtype=np.int64)
+    rep = np.zeros(packed.shape[1], np.uint8)
+    rep[: (n_channels + 7) // 8] = np.packbits(2 * counts > len(rows))
+    return rep
+
+
+def _distance(packed: np.ndarray, rows: np.ndarray, c: np.ndarray) -> np.ndarray:
+    return np.bitwise_count(packed[rows] ^ c).sum(axis=1, dtype=np.int64)
+
+
+def _split(packed, rows, n_channels, n_iter):
+    """Two-means in Hamming distance, seeded by a far-apart pair: (left, right) or None."""
+    c1 = packed[rows[np.argmax(_distance(packed, rows, packed[rows[0]]))]]
+    c0 = packed[rows[np.argmax(_distance(packed, rows, c1))]]
+    for it in range(n_iter + 1):
+        side = _distance(packed, rows, c1) < _distance(packed, rows, c0)
+        if not 0 < side.sum() < len(rows):
+            return None
+        if it < n_iter:
+            c0, c1 = _majority(packed, rows[~side], n_channels), _majority(packed, rows[side], n_channels)
+    return rows[~side], rows[side]
+
+
+def build_tree(packed, sizes, n_channels, leaf_size=32, n_iter=2, ent_dtype=np.uint16):
+    """The cluster tree over rows 0..S-1 of ``packed`` (S, stride) uint8, none of them empty.
+
+    Returns ``(nodes, d_ent, rows, r_ent)``: the node table (columns LO..DEND, nodes in
+    depth-first order, left child first), each node's difference from its parent's P in
+    ``d_ent[DSTART:DMID]`` (channels it adds) and ``[DMID:DEND]`` (channels it drops); the
+    row table in leaf order (columns ROW..ABS), each row's difference from its leaf's P
+    in ``r_ent`` (or, flagged ABS, its own channels when those are fewer).
+    """
+    S = len(packed)
+    nodes, d_ent, rows_t, r_ent, reps = [], [], [], [], []
+    perm = np.arange(S)
+    stack = [(0, S, -1, False)]
+    zero = np.zeros(packed.shape[1], np.uint8)
+    n_d = n_r = 0
+    while stack:
+        lo, hi, par, is_right = stack.pop()
+        v = len(nodes)
+        if par >= 0:
+            nodes[par][RIGHT if is_right else LEFT] = v
+        rows = perm[lo:hi]
+        rep = _majority(packed, rows, n_channels)
+        reps.append(rep)
+        inter = np.bitwise_count(packed[rows] & rep).sum(axis=1, dtype=np.int64)
+        rep_size = int(np.bitwise_count(rep).sum())
+        a_max, b_max = int((rep_size - inter).max()), int((sizes[rows] - inter).max())
+        parent = reps[par] if par >= 0 else zero
+        adds, drops = _channels(rep & ~parent, n_channels), _channels(parent & ~rep, n_channels)
+        d_ent += [adds, drops]
+        node = [lo, hi, -1, -1, a_max, b_max, int(sizes[rows].min()), int(sizes[rows].max()),
+                n_d, n_d + len(adds), n_d + len(adds) + len(drops)]
+        nodes.append(node)
+        n_d = node[DEND]
+        halves = None
+        if hi - lo > leaf_size and a_max + b_max > 0:
+            halves = _split(packed, rows, n_channels, n_iter)
+        if halves is None:  # a leaf: its rows, coded against its representative
+            for i in range(lo, hi):
+                r = perm[i]
+                plus, minus = _channels(packed[r] & ~rep, n_channels), _channels(rep & ~packed[r], n_channels)
+                absolute = len(plus) + len(minus) >= sizes[r]
+                if absolute:  # the row is shorter than its difference
+                    plus, minus = _channels(packed[r], n_channels), plus[:0]
+                rows_t.append([r, n_r, n_r + len(plus), n_r + len(plus) + len(minus), sizes[r], absolute])
+                r_ent += [plus, minus]
+                n_r += len(plus) + len(minus)
+        else:
+            perm[lo:hi] = np.concatenate(halves)
+            mid = lo + len(halves[0])
+            stack += [(mid, hi, v, True), (lo, mid, v, False)]
+    cat = lambda parts: np.concatenate(parts).astype(ent_dtype) if parts else np.empty(0, ent_dtype)  # noqa: E731
+    return np.array(nodes, np.int64), cat(d_ent), np.array(rows_t, np.int64).reshape(-1, 6), cat(r_ent)
+
+
+def query_forest(roots, nodes, d_ent, rows, r_ent, qd, nq, req, out) -> None:
+    """Mark in the bool mask ``out`` every row of the trees that matches, level by level.
+
+    For a node with exact overlap s = |q & P| (its parent's s plus the hits of what it
+    adds, minus the hits of what it drops), every row x below has
+    s - A <= N_s(q, x) <= s + B. Since req is non-decreasing, the subtree matches wholly
+    when s - A >= req[min(nq, SMAX)] and not at all when s + B < req[min(nq, SMIN)].
+    """
+    frontier, s_parent = np.asarray(roots), np.zeros(len(roots), np.int64)
+    while frontier.size:
+        nd = nodes[frontier]
+        s = s_parent + _hits(qd, d_ent, nd[:, DSTART], nd[:, DMID]) - _hits(qd, d_ent, nd[:, DMID], nd[:, DEND])
+        accept = s - nd[:, A] >= req[np.minimum(nq, nd[:, SMAX])]
+        reject = s + nd[:, B] < req[np.minimum(nq, nd[:, SMIN])]
+        out[rows[_ranges(nd[accept, LO], nd[accept, HI]), ROW]] = True
+        open_ = ~accept & ~reject
+        leaf = open_ & (nd[:, LEFT] < 0)
+        rt = rows[_ranges(nd[leaf, LO], nd[leaf, HI])]
+        base = np.where(rt[:, ABS] == 1, 0, np.repeat(s[leaf], nd[leaf, HI] - nd[leaf, LO]))
+        sx = base + _hits(qd, r_ent, rt[:, RSTART], rt[:, RMID]) - _hits(qd, r_ent, rt[:, RMID], rt[:, REND])
+        out[rt[sx >= req[np.minimum(nq, rt[:, SIZE])], ROW]] = True
+        inner = open_ & ~leaf
+        frontier = np.concatenate([nd[inner, LEFT], nd[inner, RIGHT]])
+        s_parent = np.concatenate([s[inner], s[inner]])
+
+
+def scan_rows(packed, sizes, lo, hi, q_packed, nq, req, out) -> None:
+    """Brute force over rows lo..hi-1 (the unindexed tail), marking matches in out."""
+    shared = np.bitwise_count(packed[lo:hi] & q_packed).sum(axis=1, dtype=np.int64)
+    m = np.minimum(nq, sizes[lo:hi])
+    out[lo:hi] |= (m > 0) & (shared >= req[m])
