@@ -1,0 +1,239 @@
+"""`slearn up`: the embedded default: router, engine, planner(s) and N worlds, each its own process.
+
+The parallel runner of the system (Sample Factory's ``runner_parallel``): the same services
+a user starts by hand on several machines, started here on one, talking over a local Zenoh
+router on loopback with multicast scouting off. It shows one live progress line (moves,
+moves/s, p per world and overall, success rate over the last 100 moves, library size),
+stops cleanly after ``--moves`` or ``--minutes`` or on Ctrl-C (the engine saves the
+library), and writes into the run folder ``metrics.jsonl``, ``progress.png`` (the paper's
+Fig. 4: progress p against moves, overall and per world), ``summary.json`` and the logs of
+every process (``logs/``). The library stays in ``engine/`` for the next run or for
+`slearn engine --data`.
+
+    slearn up --workers 2 --moves 20000
+    slearn up --world planar --workers 4 --planners 2 --minutes 5
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+import threading
+import time
+from pathlib import Path
+
+from services.common.processes import ServiceProcess, free_port, port_open, wait_until, zenoh_flags
+from shared import keys
+from shared import schemas as S
+from shared.metrics import MetricsLog, ProgressPrinter, plot_progress
+
+log = logging.getLogger("slearn.up")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--workers", type=int, default=2, help="World workers (default: 2)")
+    p.add_argument("--planners", type=int, default=1, help="Planner processes; worlds are dealt out (default: 1)")
+    p.add_argument("--world", default="arm", help="World kind: arm (PyBullet) or planar (default: arm)")
+    p.add_argument("--moves", type=int, default=None, help="stop after this many moves in all (default: 20000)")
+    p.add_argument("--minutes", type=float, default=None, help="stop after this many minutes")
+    p.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
+    p.add_argument("--namespace", default=keys.DEFAULT_NAMESPACE, help="experiment namespace (default: default)")
+    p.add_argument("--seed", type=int, default=0, help="base seed of worlds and planners (default: 0)")
+    p.add_argument("--settings", help="TOML settings passed to every service (see deploy/slearn.toml)")
+    p.add_argument("--rematch", action="store_true", help="planners re-match at every move")
+    p.add_argument("--out", help="run folder (default: runs/up-<world>-<time>)")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+
+
+class Cluster:
+    """The processes of one local deployment, started in dependency order."""
+
+    def __init__(self, out: Path, world: str, workers: int, planners: int = 1, port: int = 0,
+                 namespace: str = keys.DEFAULT_NAMESPACE, seed: int = 0, settings: str | None = None,
+                 rematch: bool = False):
+        self.out = out
+        self.world, self.workers, self.n_planners = world, workers, max(1, min(planners, workers))
+        self.port = port or free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.namespace, self.seed, self.settings, self.rematch = namespace, seed, settings, rematch
+        self.procs: dict[str, ServiceProcess] = {}
+        self.world_ids = [f"w{i}" for i in range(workers)]
+
+    def _flags(self) -> list[str]:
+        return zenoh_flags(self.endpoint, self.namespace) + (["--settings", self.settings] if self.settings else [])
+
+    def start_router(self) -> None:
+        self._start("router", ["router", "--listen", self.endpoint])
+        wait_until(lambda: port_open(self.port) or self._died("router"), 20, "the router to listen")
+
+    def start_engine(self) -> None:
+        self._start("engine", ["engine", "--world", self.world, "--data", str(self.out / "engine"), *self._flags()])
+
+    def planner_worlds(self, k: int) -> list[str]:
+        return self.world_ids[k :: self.n_planners]
+
+    def start_planner(self, k: int) -> None:
+        extra = ["--rematch"] if self.rematch else []
+        self._start(f"p{k}", ["planner", "--id", f"p{k}", "--world", self.world, "--worlds",
+                              ",".join(self.planner_worlds(k)), "--seed", str(self.seed + 1000 + k), *extra,
+                              *self._flags()])
+
+    def start_world(self, wid: str) -> None:
+        i = self.world_ids.index(wid)
+        self._start(wid, ["world", "--id", wid, "--world", self.world, "--seed", str(self.seed + i), *self._flags()])
+
+    def start_all(self) -> None:
+        self.start_router()
+        self.start_engine()
+        for k in range(self.n_planners):
+            self.start_planner(k)
+        for wid in self.world_ids:
+            self.start_world(wid)
+
+    def _start(self, name: str, args: list[str]) -> ServiceProcess:
+        proc = ServiceProcess(name, args, self.out / "logs" / f"{name}.log")
+        self.procs[name] = proc
+        log.info("started %s (pid %d): slearn %s", name, proc.pid, " ".join(args))
+        return proc
+
+    def _died(self, name: str) -> bool:
+        proc = self.procs[name]
+        if not proc.alive():
+            raise RuntimeError(f"{name} exited with {proc.proc.returncode}:\n{proc.log_text()[-2000:]}")
+        return False
+
+    def check(self) -> None:
+        for name in list(self.procs):
+            self._died(name)
+
+    def stop(self) -> dict[str, int]:
+        """Stop in reverse dependency order: worlds, planners (drain), engine (snapshot), router."""
+        codes = {}
+        order = [*self.world_ids, *[f"p{k}" for k in range(self.n_planners)], "engine", "router"]
+        for name in order:
+            if name in self.procs:
+                codes[name] = self.procs[name].stop(grace=20 if name == "engine" else 10)
+        return codes
+
+
+class Monitor:
+    """Listens to the planners' progress and the engine's stats: the live figures of the run."""
+
+    def __init__(self, session, namespace: str):
+        import zenoh
+
+        self.session = session
+        self.ns = namespace
+        self.sub = session.declare_subscriber(keys.key(namespace, keys.PLANNER_PROGRESS),
+                                              zenoh.handlers.RingChannel(256))
+        self.latest: dict[str, dict] = {}
+        self.library = 0
+
+    def poll(self) -> None:
+        while True:
+            sample = self.sub.try_recv()
+            if sample is None:
+                break
+            try:
+                msg = S.unpack(sample.payload.to_bytes(), "goals")
+                self.latest[str(msg["planner"])] = msg
+            except (S.ProtocolError, KeyError):
+                continue
+
+    def engine_library(self) -> int | None:
+        for reply in self.session.get(keys.key(self.ns, keys.ENGINE_STATS, keys.DEFAULT_ENGINE),
+                                      payload=S.pack({"t": "stats"}), timeout=2.0):
+            if reply.ok is not None:
+                return int(S.unpack(reply.ok.payload.to_bytes(), "changes")["library"]["sequences"])
+        return None
+
+    def row(self, t0: float, world_ids: list[str]) -> dict:
+        worlds = {}
+        for msg in self.latest.values():
+            worlds.update(msg.get("worlds", {}))
+        ps = [worlds[w]["p"] if w in worlds else 0.0 for w in world_ids]
+        rates = [worlds[w]["success_rate"] for w in world_ids if w in worlds]
+        moves = sum(int(m.get("moves", 0)) for m in self.latest.values())
+        elapsed = time.monotonic() - t0
+        library = max([int(m.get("library", 0)) for m in self.latest.values()] or [0])
+        return {"moves": moves, "seconds": round(elapsed, 2), "moves_per_s": moves / max(elapsed, 1e-9),
+                "p": sum(ps) / len(ps) if ps else 0.0, "p_workers": ps,
+                "success_rate": sum(rates) / len(rates) if rates else 0.0, "library": library,
+                "pending_episodes": sum(int(m.get("pending_episodes", 0)) for m in self.latest.values())}
+
+    def close(self) -> None:
+        self.sub.undeclare()
+
+
+def run(args, stop: threading.Event) -> dict:
+    import zenoh
+
+    from services.common.zenoh_config import zenoh_config
+
+    out = Path(args.out or f"runs/up-{args.world}-{time.strftime('%Y%m%d-%H%M%S')}")
+    out.mkdir(parents=True, exist_ok=True)
+    budget = args.moves if args.moves is not None else (None if args.minutes else 20000)
+    cluster = Cluster(out, args.world, args.workers, args.planners, args.port, args.namespace, args.seed,
+                      args.settings, args.rematch)
+    printer = ProgressPrinter(quiet=args.quiet, interval=1.0)
+    metrics = MetricsLog(out / "metrics.jsonl")
+    print(f"slearn up: router {cluster.endpoint}, engine, {cluster.n_planners} planner(s), {args.workers} "
+          f"{args.world} world(s); run folder {out}", flush=True)
+    row: dict = {}
+    try:
+        cluster.start_all()
+        with zenoh.open(zenoh_config(mode="client", connect=[cluster.endpoint])) as session:
+            monitor = Monitor(session, args.namespace)
+            t0 = None
+            deadline = time.monotonic() + args.minutes * 60 if args.minutes else None
+            last_row = 0.0
+            while not stop.is_set():
+                time.sleep(0.2)
+                cluster.check()
+                monitor.poll()
+                if t0 is None:
+                    if monitor.latest:
+                        t0 = time.monotonic()  # the clock starts when the first planner reports
+                    continue
+                now = time.monotonic()
+                if now - last_row >= 1.0:
+                    last_row = now
+                    row = monitor.row(t0, cluster.world_ids)
+                    metrics.write(row)
+                    printer(row)
+                if (budget is not None and row.get("moves", 0) >= budget) or (deadline and now >= deadline):
+                    break
+            monitor.poll()
+            if t0 is not None:
+                row = monitor.row(t0, cluster.world_ids)
+                lib = monitor.engine_library()
+                if lib is not None:
+                    row["library"] = lib
+                metrics.write(row)
+                printer(row, force=True)
+            monitor.close()
+    finally:
+        codes = cluster.stop()
+        metrics.close()
+    summary = {**row, "workers": args.workers, "planners": cluster.n_planners, "world": args.world,
+               "exit_codes": codes, "run_folder": str(out)}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if metrics.rows:
+        runs = {"overall": metrics.rows}
+        for i, wid in enumerate(cluster.world_ids):
+            runs[wid] = [{"moves": r["moves"], "p": r["p_workers"][i]} for r in metrics.rows]
+        plot_progress(runs, out / "progress.png", title=f"Progress p against moves: {args.workers} {args.world} worlds")
+    print(f"stopped; run folder: {out} (metrics.jsonl, progress.png, summary.json, logs/, engine/)", flush=True)
+    return summary
+
+
+def main(args) -> int:
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    summary = run(args, stop)
+    bad = {k: v for k, v in summary["exit_codes"].items() if v not in (0, None)}
+    if bad:
+        print(f"processes that did not exit cleanly: {bad}", flush=True)
+    return 0 if not bad else 1
