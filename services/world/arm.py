@@ -21,7 +21,7 @@ from shared.world import World
 
 ARM_JOINTS = (0, 1, 3, 4, 5, 6)  # Panda joints 1, 2, 4, 5, 6, 7: the six commanded rotary joints
 LOCKED_JOINT = 2  # Panda joint 3, the redundant upper-arm roll, locked at 0
-FINGERS = (9, 10)  # driven as one DOF through a gear constraint, like a real parallel gripper
+FINGERS = (9, 10)  # one commanded DOF: both finger motors get the same target
 TCP_LINK = 11  # panda_grasptarget: between the fingertips
 N_CMD = 7
 
@@ -50,22 +50,31 @@ class ArmConfig:
     """Nominal block position on the table, m, robot base at the origin."""
     block_size: tuple[float, float, float] = (0.03, 0.03, 0.08)
     """The salt-shaker-sized block, m."""
-    block_mass: float = 0.1
+    block_mass: float = 0.3
     """Block mass, kg."""
-    grasp_height: float = 0.025
-    """Height of the fingertips above the table in the grasp-ready pose, m."""
+    grasp_height: float = 0.05
+    """Height of the fingertips above the table in the grasp-ready pose, m: the palm then
+    clears the 8 cm block by about a centimetre, and 3 cm of finger pad reach the block."""
     ready_opening: float = 0.03
     """Finger travel (each finger, m) in the start poses: a 6 cm gap around a 3 cm block."""
     lift_height: float = 0.15
     """The start path first lifts the hand this far straight up from the grasp-ready pose, m."""
-    far_pose: tuple[float, ...] = (-0.9, -0.35, -1.9, 0.0, 1.7, 0.785)
-    """The six rotary joints at the maximum initial distance (p = 100), rad."""
+    far_pose: tuple[float, ...] = (-1.3, -0.3, -1.6, 0.0, 1.6, 0.785)
+    """The six rotary joints at the maximum initial distance (p = 100), rad: raised, turned 75 deg right."""
     grip_force: float = 20.0
     """Finger motor force limit, N (the Panda's)."""
     goal_effort: float = 0.5
     """Goal: both finger motors push closed with at least this fraction of ``grip_force``..."""
     goal_min_opening: float = 0.005
     """...while each finger is still at least this far open, m (the block holds them apart)."""
+    table_friction: float = 0.1
+    """Table friction coefficient (combined by product with the block's and the fingers' 1.0)."""
+    guard_torque: float = 0.25
+    """A moving joint stops where it is when contacts load it against its motion by more than
+    this fraction of its motor's force limit (section II.C: "if the forces or torques at any
+    given joint exceeded a threshold in the direction of that joint's movement, they
+    prevented the joint from moving against that load"): the gripper cannot be driven into
+    the table nor crush the block, and a joint may always move away from the load."""
     time_step: float = 1 / 240
     """Physics time step, s."""
     max_physics_steps: int = 120
@@ -74,7 +83,7 @@ class ArmConfig:
     """A move ends when every joint moves slower than this (rad/s or m/s)."""
     position_gain: float = 0.3
     """Position-control gain of the joint motors (stiff, fast settling)."""
-    max_joint_velocity: float = 5.0
+    max_joint_velocity: float = 3.0
     """Joint speed limit during a move, rad/s (links are nearly inertia-free, as in the paper)."""
     joint_code_width: int = 1
     """Active channels per joint position (1 in the paper); >1 turns on that many neighbours."""
@@ -147,9 +156,15 @@ class ArmWorld(World):
             [*cfg.block_xy, bh[2]],
         )
         c.changeDynamics(self.block, -1, lateralFriction=1.0)
-        gear = c.createConstraint(self.arm, FINGERS[0], self.arm, FINGERS[1], pb.JOINT_GEAR, [1, 0, 0], [0, 0, 0], [0, 0, 0])
-        c.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=50)
+        # No gear between the fingers: coupled fingers stop together when one of them meets the
+        # table, and that would look to the gripper's sensors like a grasp. Free fingers with one
+        # target close fully on that side instead; only an object between them holds both.
+        # A slippery table (combined friction 0.1) keeps fingertips pressed on it from being
+        # held by friction alone.
+        c.changeDynamics(self.table, -1, lateralFriction=cfg.table_friction)
         c.changeDynamics(self.arm, LOCKED_JOINT, jointLowerLimit=0.0, jointUpperLimit=0.0)
+        for j in FINGERS:  # the URDF's soft finger pads let the fingertips sink 5 mm into the table
+            c.changeDynamics(self.arm, j, contactStiffness=1e6, contactDamping=1e3)
         info = [c.getJointInfo(self.arm, j) for j in ARM_JOINTS + FINGERS[:1]]
         self.lower = np.array([i[8] for i in info])
         self.upper = np.array([i[9] for i in info])
@@ -174,9 +189,24 @@ class ArmWorld(World):
         for j in FINGERS:
             self._client.resetJointState(self.arm, j, float(q7[6]))
 
+    def ik(self, pos, q7: np.ndarray | None = None, iters: int = 100) -> np.ndarray:
+        """The seven commanded DOFs (gripper kept) that put the point between the fingertips at
+        ``pos`` with the hand pointing straight down, fingers closing along y.
+
+        Damped least squares on the six unlocked joints, from ``q7`` (default: where the arm
+        is): PyBullet's own IK cannot keep joint 3 exactly locked. The simulation is left as
+        it was: joint positions and speeds are put back after."""
+        c = self._client
+        joints = list(range(7)) + list(FINGERS)
+        saved = c.getJointStates(self.arm, joints)
+        try:
+            seed = self.joint_states()[0] if q7 is None else np.asarray(q7, dtype=np.float64)
+            return self._ik(np.asarray(pos, dtype=np.float64), seed, iters)
+        finally:
+            for j, st in zip(joints, saved):
+                c.resetJointState(self.arm, j, st[0], st[1])
+
     def _ik(self, pos: np.ndarray, q7: np.ndarray, iters: int = 100) -> np.ndarray:
-        """Damped least squares on the six unlocked joints: the hand pointing straight down,
-        fingers closing along y. PyBullet's own IK cannot keep joint 3 exactly locked."""
         c, q = self._client, q7.copy()
         down = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])  # Euler (pi, 0, 0)
         for _ in range(iters):
@@ -201,8 +231,8 @@ class ArmWorld(World):
             cfg = self.config
             seed_q = np.array([0.0, 0.45, -2.35, 0.0, 2.8, 0.785, cfg.ready_opening])
             tcp = np.array([block_xy[0], block_xy[1], cfg.grasp_height])
-            ready = self._ik(tcp, seed_q)
-            lifted = self._ik(tcp + [0, 0, cfg.lift_height], ready)
+            ready = self.ik(tcp, seed_q)
+            lifted = self.ik(tcp + [0, 0, cfg.lift_height], ready)
             far = np.r_[cfg.far_pose, cfg.ready_opening]
             if len(self._ready_cache) > 256:
                 self._ready_cache.clear()
@@ -340,17 +370,51 @@ class ArmWorld(World):
             target[j] = pos
         self._target = target
         self._drive(target)
-        steps = 0
+        direction = np.sign(target[:6] - q[:6])
+        limit = cfg.guard_torque * np.asarray(self._forces[:6])
+        steps, still = 0, 0
         while steps < cfg.max_physics_steps:
             c.stepSimulation()
             steps += 1
+            if direction.any():
+                load = self._contact_torques()
+                stop = (direction * load < -limit) if load is not None else None
+                if stop is not None and stop.any():
+                    q_now, _, _ = self.joint_states()
+                    self._target[:6][stop] = q_now[:6][stop]
+                    direction[stop] = 0.0
+                    self._drive(self._target)
             if steps % 2 == 0:
-                _, speed, _ = self.joint_states()
-                if speed.max() < cfg.settle_velocity:
+                q_now, speed, _ = self.joint_states()
+                # Still for two checks running: a joint at the turning point of an overshoot
+                # is still for an instant only.
+                still = still + 1 if speed.max() < cfg.settle_velocity else 0
+                if still >= 2 and (still >= 4 or np.abs(q_now - self._target).max() < 0.005):
                     break
         self.counts["physics_steps"] += steps
         self._goal = self._grips()
         return limited
+
+    def _contact_torques(self) -> np.ndarray | None:
+        """Joint torques (6,) that the contact forces on the arm exert, or None without contact."""
+        c = self._client
+        by_link: dict[int, list] = {}
+        for p in c.getContactPoints(self.arm):
+            if p[9] > 0 and p[3] >= 0:
+                # The normal on B points from B to A, the arm: the push on the arm is along it.
+                by_link.setdefault(p[3], []).append((np.asarray(p[5]), p[9] * np.asarray(p[7])))
+        if not by_link:
+            return None
+        st = c.getJointStates(self.arm, list(range(7)) + list(FINGERS))
+        q_full = [s[0] for s in st]
+        tau = np.zeros(9)
+        for link, pushes in by_link.items():
+            com = np.asarray(c.getLinkState(self.arm, link)[0])
+            force = sum(f for _, f in pushes)
+            moment = sum(np.cross(x - com, f) for x, f in pushes)
+            lin, ang = c.calculateJacobian(self.arm, link, [0, 0, 0], q_full, [0.0] * 9, [0.0] * 9)
+            tau += np.asarray(lin).T @ force + np.asarray(ang).T @ moment
+        return tau[[0, 1, 3, 4, 5, 6]]
 
     def _grips(self) -> bool:
         """The goal of section II.C.1: trying to close with effort, but held apart."""
@@ -430,6 +494,10 @@ class ArmWorld(World):
         return [F.to_dict(f) for f in self._faults]
 
     # -- pictures and ground truth for tools and tests (never sent to a learner) -----------------
+
+    def tcp_position(self) -> np.ndarray:
+        """Where the point between the fingertips is, m."""
+        return np.asarray(self._client.getLinkState(self.arm, TCP_LINK, computeForwardKinematics=1)[4])
 
     def block_pose(self):
         pos, orn = self._client.getBasePositionAndOrientation(self.block)
