@@ -53,6 +53,8 @@ class Slot:
     episodes: int = 0
     successes: int = 0
     generation: int = -1
+    first_plan_episode: int | None = None
+    """The episode (1-based) in which this World's Planner first found a plan."""
 
 
 class PlannerService:
@@ -221,6 +223,8 @@ class PlannerService:
     def _finish(self, slot: Slot, reached: bool) -> None:
         episode = slot.planner.end_episode()
         slot.episodes += 1
+        if slot.first_plan_episode is None and slot.planner.plans_found:
+            slot.first_plan_episode = slot.episodes
         slot.successes += reached
         ep_id = f"{self.pid}:{self.boot}:{slot.wid}:{slot.episodes}"
         self.sender.submit(ep_id, S.encode_episode(episode, self.layout, ep_id))
@@ -257,7 +261,8 @@ class PlannerService:
     def progress(self) -> dict:
         worlds = {
             s.wid: {"p": s.curriculum.p, "moves": s.curriculum.moves, "episodes": s.episodes, "successes": s.successes,
-                    "success_rate": s.curriculum.success_rate, "alive": s.alive, "plans": s.planner.plans_found}
+                    "success_rate": s.curriculum.success_rate, "alive": s.alive, "plans": s.planner.plans_found,
+                    "first_plan_episode": s.first_plan_episode}
             for s in self.slots.values()
         }
         return {"t": "progress", "planner": self.pid, "time": time.time(), "moves": self.moves, "worlds": worlds,
