@@ -33,7 +33,7 @@ LIMITS = {
     "episode": 4 * MB,
     "match": 256 * KB,
     "query": 16 * KB,
-    "changes": 64 * MB,
+    "changes": 16 * MB,
 }
 
 

@@ -35,6 +35,8 @@ from shared.plans import SELECT_RULES, GoalView, select_plan
 log = logging.getLogger("slearn.engine")
 MAX_BATCH = 256
 """Most episodes one ingest request may carry."""
+MAX_SINCE = 5000
+"""Most changes one catch-up reply carries (ask again from its ``to`` while ``more``)."""
 
 
 @dataclass
@@ -222,8 +224,9 @@ class Engine:
         if version < now and (not self.history or self.history[0][0] > version + 1):
             return S.pack({"t": "changes", "library": self.library_id, "from": version, "to": now,
                            "snapshot_needed": True, "changes": []})
-        changes = [enc for k, enc in self.history if k > version]
-        return S.pack({"t": "changes", "library": self.library_id, "from": version, "to": now, "changes": changes})
+        changes = [enc for k, enc in self.history if k > version][:MAX_SINCE]
+        return S.pack({"t": "changes", "library": self.library_id, "from": version, "to": version + len(changes),
+                       "changes": changes, "more": version + len(changes) < now})
 
     def _frozen_copy(self) -> list[dict]:
         if self._frozen is None or self._frozen[0] != self.library.version:

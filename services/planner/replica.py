@@ -128,14 +128,16 @@ class LibraryReplica:
         self.counts["batches"] += 1
 
     def catch_up(self) -> bool:
-        reply = self._get(self.since_key, {"t": "since", "version": self.library.version})
-        if reply is None or reply.get("snapshot_needed"):
-            return self._resync("the engine no longer holds the missing changes")
-        if reply.get("library") != self.library_id or reply.get("from") != self.library.version:
-            return self._resync("catch-up answered from another version")
-        for enc in reply["changes"]:
-            self.library.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
-        return True
+        while True:
+            reply = self._get(self.since_key, {"t": "since", "version": self.library.version})
+            if reply is None or reply.get("snapshot_needed"):
+                return self._resync("the engine no longer holds the missing changes")
+            if reply.get("library") != self.library_id or reply.get("from") != self.library.version:
+                return self._resync("catch-up answered from another version")
+            for enc in reply["changes"]:
+                self.library.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
+            if not reply.get("more"):
+                return True
 
     def _resync(self, why: str) -> bool:
         log.warning("replica resync: %s", why)
