@@ -174,6 +174,10 @@ class ArmWorld(World):
             self.vision.add_body(c, body, label)
         self._ready_cache: dict = {}
         self._clean_state = c.saveState()
+        # BulletClient looks each method up through __getattr__ on every call; the hot ones
+        # are bound once (a measurable share of a move otherwise).
+        self._step_sim, self._joint_states = c.stepSimulation, c.getJointStates
+        self._contacts, self._motor = c.getContactPoints, c.setJointMotorControl2
 
     def close(self) -> None:
         if self._client is not None:
@@ -337,22 +341,21 @@ class ArmWorld(World):
     # -- one move: physics ---------------------------------------------------------------
 
     def _drive(self, target: np.ndarray) -> None:
-        c, pb, cfg = self._client, self._pb, self.config
+        pb, cfg, motor = self._pb, self.config, self._motor
         for j, t, f in zip(ARM_JOINTS, target[:6], self._forces):
-            c.setJointMotorControl2(self.arm, j, pb.POSITION_CONTROL, targetPosition=float(t), force=f,
-                                    positionGain=cfg.position_gain, maxVelocity=cfg.max_joint_velocity)
-        c.setJointMotorControl2(self.arm, LOCKED_JOINT, pb.POSITION_CONTROL, targetPosition=0.0, force=87.0,
-                                positionGain=cfg.position_gain)
+            motor(self.arm, j, pb.POSITION_CONTROL, targetPosition=float(t), force=f,
+                  positionGain=cfg.position_gain, maxVelocity=cfg.max_joint_velocity)
+        motor(self.arm, LOCKED_JOINT, pb.POSITION_CONTROL, targetPosition=0.0, force=87.0, positionGain=cfg.position_gain)
         for j in FINGERS:
-            c.setJointMotorControl2(self.arm, j, pb.POSITION_CONTROL, targetPosition=float(target[6]), force=cfg.grip_force,
-                                    positionGain=cfg.position_gain, maxVelocity=0.2)
+            motor(self.arm, j, pb.POSITION_CONTROL, targetPosition=float(target[6]), force=cfg.grip_force,
+                  positionGain=cfg.position_gain, maxVelocity=0.2)
 
     def joint_states(self):
-        """Positions (7,), speeds (7,) and finger motor forces (2,) of the commanded DOFs."""
-        st = self._client.getJointStates(self.arm, ARM_JOINTS + FINGERS)
-        q = np.array([s[0] for s in st])
-        v = np.array([s[1] for s in st])
-        return np.r_[q[:6], q[6:].mean()], np.abs(v), np.array([s[3] for s in st[6:]])
+        """Positions (7,: the gripper as the mean finger travel), speeds (8,: both fingers)
+        and finger motor forces (2,) of the commanded DOFs."""
+        st = self._joint_states(self.arm, ARM_JOINTS + FINGERS)
+        q = np.array([s[0] for s in st[:6]] + [0.5 * (st[6][0] + st[7][0])])
+        return q, np.array([abs(s[1]) for s in st]), np.array([st[6][3], st[7][3]])
 
     def _move(self, delta: np.ndarray) -> list[int]:
         """Execute one (noisy, limit-checked) position step; return the joints a limit clipped."""
@@ -373,8 +376,10 @@ class ArmWorld(World):
         direction = np.sign(target[:6] - q[:6])
         limit = cfg.guard_torque * np.asarray(self._forces[:6])
         steps, still = 0, 0
+        watched = ARM_JOINTS + FINGERS
+        tracked = [*self._target[:6], self._target[6], self._target[6]]  # a list: fast to zip
         while steps < cfg.max_physics_steps:
-            c.stepSimulation()
+            self._step_sim()
             steps += 1
             if direction.any():
                 load = self._contact_torques()
@@ -384,12 +389,13 @@ class ArmWorld(World):
                     self._target[:6][stop] = q_now[:6][stop]
                     direction[stop] = 0.0
                     self._drive(self._target)
+                    tracked = [*self._target[:6], self._target[6], self._target[6]]
             if steps % 2 == 0:
-                q_now, speed, _ = self.joint_states()
+                st = self._joint_states(self.arm, watched)
                 # Still for two checks running: a joint at the turning point of an overshoot
                 # is still for an instant only.
-                still = still + 1 if speed.max() < cfg.settle_velocity else 0
-                if still >= 2 and (still >= 4 or np.abs(q_now - self._target).max() < 0.005):
+                still = still + 1 if max(abs(x[1]) for x in st) < cfg.settle_velocity else 0
+                if still >= 2 and (still >= 4 or max(abs(x[0] - t) for x, t in zip(st, tracked)) < 0.005):
                     break
         self.counts["physics_steps"] += steps
         self._goal = self._grips()
@@ -399,7 +405,7 @@ class ArmWorld(World):
         """Joint torques (6,) that the contact forces on the arm exert, or None without contact."""
         c = self._client
         by_link: dict[int, list] = {}
-        for p in c.getContactPoints(self.arm):
+        for p in self._contacts(self.arm):
             if p[9] > 0 and p[3] >= 0:
                 # The normal on B points from B to A, the arm: the push on the arm is along it.
                 by_link.setdefault(p[3], []).append((np.asarray(p[5]), p[9] * np.asarray(p[7])))
