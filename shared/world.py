@@ -29,12 +29,15 @@ DEFAULT_MAX_MOVES = 10
 
 
 class World(gym.Env):
-    """Base class of every World; subclasses set ``layout``, ``n_actuators``, ``n_magnitudes``."""
+    """Base class of every World; subclasses set ``layout``, ``n_actuators``, ``n_magnitudes``
+    and ``magnitudes`` (the step each command index stands for, per actuator)."""
 
     metadata = {"render_modes": ["rgb_array"]}
     layout: ChannelLayout
     n_actuators: int
     n_magnitudes: int
+    magnitudes: np.ndarray
+    """Shape (n_actuators, n_magnitudes): the position step of each command index."""
     max_moves: int = DEFAULT_MAX_MOVES
     name: str = "world"
 
@@ -62,4 +65,21 @@ class World(gym.Env):
             "n_actuators": self.n_actuators,
             "n_magnitudes": self.n_magnitudes,
             "max_moves": self.max_moves,
+            "magnitudes": np.asarray(self.magnitudes, dtype=float).tolist(),
         }
+
+    def combine(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """The one command that executes ``a`` and ``b`` at once (see :func:`combine_commands`)."""
+        return combine_commands(a, b, self.magnitudes)
+
+
+def combine_commands(a, b, magnitudes) -> np.ndarray:
+    """Two subsequent commands as one (the paper's "carelessness", section II.C).
+
+    Each actuator gets the command index whose step is nearest to the sum of the two steps,
+    so the combination is right for any step ladder (linear or geometric).
+    """
+    mags = np.asarray(magnitudes, dtype=float)
+    rows = np.arange(len(mags))
+    want = mags[rows, np.asarray(a)] + mags[rows, np.asarray(b)]
+    return np.abs(mags - want[:, None]).argmin(axis=1).astype(np.int64)

@@ -139,3 +139,13 @@ def test_carelessness_merges_two_plan_commands():
     planner.begin_episode(st(1))
     first = planner.act(st(1))
     assert int(first[0]) == 11 and len(merged) == 1 and planner.plan_step == 2
+
+
+def test_combine_commands_adds_step_values_on_any_ladder():
+    from shared.world import combine_commands
+
+    ladder = np.array([[-0.4, -0.1, -0.025, 0.0, 0.025, 0.1, 0.4], [-3, -2, -1, 0, 1, 2, 3]], dtype=float)
+    # 0.1 + 0.1 = 0.2: nearest is 0.1 (index 5) on the geometric ladder; -1 + 3 = 2 on the linear one.
+    assert list(combine_commands([5, 2], [5, 6], ladder)) == [5, 5]
+    assert list(combine_commands([3, 3], [6, 0], ladder)) == [6, 0]  # a no-step adds nothing
+    assert list(combine_commands([6, 6], [6, 6], ladder)) == [6, 6]  # clipped at the largest step

@@ -35,6 +35,7 @@ from shared.curriculum import Curriculum, CurriculumConfig
 from shared.goals import GoalSet, flag_goal
 from shared.library import LibraryConfig
 from shared.planner import Planner, PlannerConfig
+from shared.world import combine_commands
 
 log = logging.getLogger("slearn.planner")
 STALL_S = 5.0
@@ -170,8 +171,7 @@ class PlannerService:
         return False
 
     def _combine(self, a, b):
-        mid = self.n_magnitudes // 2
-        return np.clip(np.asarray(a) + np.asarray(b) - mid, 0, self.n_magnitudes - 1)
+        return combine_commands(a, b, self.world["magnitudes"])
 
     def _reset(self, slot: Slot) -> None:
         slot.last_seen = time.monotonic()

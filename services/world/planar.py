@@ -71,6 +71,8 @@ class PlanarArmWorld(World):
         self.n_magnitudes = c.n_magnitudes
         self.max_moves = c.max_moves
         self.limits = np.array([[0.0, math.pi], [-2.6, 2.6], [0.0, 1.0]])
+        units = np.arange(c.n_magnitudes) - c.n_magnitudes // 2
+        self.magnitudes = np.outer([c.joint_step, c.joint_step, c.gripper_step], units)
         self._declare_spaces()
         self._rng = np.random.default_rng(seed)
         self.ready = self._ik(np.array(c.block))
@@ -116,9 +118,10 @@ class PlanarArmWorld(World):
     def step(self, action):
         cmd = self.validate_command(action)
         c = self.config
-        steps = (cmd - self.n_magnitudes // 2).astype(float)
-        steps += self._rng.normal(0.0, c.command_noise, 3) * (steps != 0)
-        target = self.q + steps * np.array([c.joint_step, c.joint_step, c.gripper_step])
+        units = (cmd - self.n_magnitudes // 2).astype(float)
+        units += self._rng.normal(0.0, c.command_noise, 3) * (units != 0)
+        steps = units * self.magnitudes[:, -1] / (self.n_magnitudes // 2)
+        target = self.q + steps
         clipped = np.clip(target, self.limits[:, 0], self.limits[:, 1])
         limited = np.flatnonzero(clipped != target).tolist()
         self.q[:2] = clipped[:2]
@@ -160,8 +163,3 @@ class PlanarArmWorld(World):
             dense[grp.offset + k] = 1
         dense[L.offset("goal")] = int(self.goal)
         return dense
-
-    def combine(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """The one command that executes ``a`` and ``b`` at once (for carelessness)."""
-        mid = self.n_magnitudes // 2
-        return np.clip(np.asarray(a) + np.asarray(b) - mid, 0, self.n_magnitudes - 1)
