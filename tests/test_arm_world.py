@@ -58,6 +58,17 @@ def test_channels_are_table_one(world):
     assert 50 < obs[:2500].sum() < 1000  # the arm and the block, not the table
 
 
+def test_wider_joint_code_is_an_option():
+    w = ArmWorld(ArmConfig(joint_code_width=3), seed=0)
+    try:
+        obs, _ = w.reset(seed=1)
+        for g in w.layout.groups[1:8]:
+            active = np.flatnonzero(obs[g.offset : g.stop])
+            assert len(active) == 3 and np.all(np.diff(active) == 1)  # neighbours
+    finally:
+        w.close()
+
+
 def test_step_magnitudes_are_symmetric_with_zero_in_the_middle(world):
     m = world.magnitudes
     assert m.shape == (7, 33) and np.all(m[:, 16] == 0)

@@ -89,11 +89,14 @@ def channel_figure(layout, obs: np.ndarray, title: str = ""):
         ax.imshow(bits[None, :], cmap="Greys", vmin=0, vmax=1, aspect="auto", interpolation="nearest")
         for c in np.flatnonzero(bits):
             ax.axvline(c, color="tab:red", lw=1.5)
-        active = ", ".join(str(int(c)) for c in np.flatnonzero(bits)[:6]) or "none"
-        ax.set_title(f"{g.name} ({g.size}): {active}", fontsize=8, loc="left")
+        if g.size == 1:
+            label = "ON" if bits[0] else "off"
+        else:
+            label = "active " + (", ".join(str(int(c)) for c in np.flatnonzero(bits)[:6]) or "none")
+        ax.set_title(f"{g.name} ({g.size} channels): {label}", fontsize=8, loc="left")
         ax.set_yticks([])
         ax.set_xlim(-0.5, g.size - 0.5)
-        ax.set_xticks([0, g.size - 1])
+        ax.set_xticks([0, g.size - 1] if g.size > 1 else [])
         ax.tick_params(labelsize=6, length=2, pad=1)
     fig.suptitle(title, fontsize=10)
     return fig
@@ -121,7 +124,11 @@ def main(args) -> int:
             obs, reward, terminated, truncated, info = world.step(policy(world, rng))
             frames.append(world.camera_image(args.width, args.height))
             states.append(obs)
-            notes.append(f"move {info['moves']}" + (" (careless)" if info["careless"] else "") + (" GOAL" if info["goal"] else ""))
+            if info["careless_with"] == "next":
+                note = "held: careless"
+            else:
+                note = f"move {info['moves']}" + (" (2 commands)" if info["careless"] else "")
+            notes.append(note + (" GOAL" if info["goal"] else ""))
             if terminated or truncated:
                 break
         for k, (frame, state, note) in enumerate(zip(frames, states, notes)):
