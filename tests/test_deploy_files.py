@@ -476,3 +476,28 @@ def test_kubernetes_manifests_match_the_cli_and_the_router_port():
     assert (args.id, args.zenoh_config) == ("w3", "/etc/slearn/auth/world-w3.json5")
     mounts = {m["mountPath"] for m in container["volumeMounts"]}
     assert mounts == {"/etc/slearn/auth", "/etc/slearn/tls"}
+
+
+def test_every_router_enforces_the_message_size_limits_of_shared_schemas():
+    """The routers drop what the services would refuse anyway: the same numbers, one source."""
+    from shared.schemas import LIMITS
+
+    any_key = lambda topic: f"{keys.ROOT}/*/{topic.format(id='*')}"  # noqa: E731  (any namespace)
+    expected = {
+        "state": ({"put"}, {any_key(keys.WORLD_STATE)}, LIMITS["state"]),
+        "command": ({"put"}, {any_key(keys.WORLD_COMMAND)}, LIMITS["command"]),
+        "reset": ({"put"}, {any_key(keys.WORLD_RESET)}, LIMITS["reset"]),
+        "goals": ({"put"}, {any_key(keys.PLANNER_GOALS)}, LIMITS["goals"]),
+        "episode": ({"query"}, {any_key(keys.ENGINE_INGEST)}, LIMITS["episode"]),
+        "match": ({"query"}, {any_key(keys.ENGINE_MATCH)}, LIMITS["match"]),
+        "query": ({"query"}, {any_key(t) for t in (keys.ENGINE_STATS, keys.ENGINE_SNAPSHOT, keys.ENGINE_SINCE,
+                                                   keys.PLANNER_STATS, keys.WORLD_INFO)}, LIMITS["query"]),
+        "changes": ({"put"}, {any_key(keys.ENGINE_CHANGES)}, LIMITS["changes"]),
+    }
+    routers = [f for f in ZENOH.rglob("*.json5") if zenoh_json(f, "mode") == "router"]
+    assert len(routers) == 5
+    for f in routers:
+        got = {r["id"]: (set(r["messages"]), set(r["key_exprs"]), r["size_limit"]) for r in zenoh_json(f, "low_pass_filter")}
+        assert got == expected, f
+        assert all(r["flows"] == ["ingress"] for r in zenoh_json(f, "low_pass_filter")), f
+        assert max(LIMITS.values()) < zenoh_json(f, "transport/link/rx/max_message_size"), f

@@ -168,6 +168,22 @@ _ROUTER_HEAD = {
   listen: { endpoints: ["tls/0.0.0.0:7447"] },
   connect: { endpoints: [], timeout_ms: -1, exit_on_failure: false },
   scouting: { multicast: { enabled: false }, gossip: { enabled: true } },
+  // Per-message size limits, enforced here before a message goes any further: the same
+  // numbers as shared/schemas.py LIMITS, which every service checks again on arrival
+  // (docs/security.md). A bigger message is dropped at the router.
+  low_pass_filter: [
+    { id: "state", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/world/*/state"], size_limit: 65536 },
+    { id: "command", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/world/*/command"], size_limit: 4096 },
+    { id: "reset", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/world/*/reset"], size_limit: 16384 },
+    { id: "goals", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/planner/*/goals"], size_limit: 262144 },
+    { id: "episode", messages: ["query"], flows: ["ingress"], key_exprs: ["slearn/*/engine/*/ingest"], size_limit: 4194304 },
+    { id: "match", messages: ["query"], flows: ["ingress"], key_exprs: ["slearn/*/engine/*/match"], size_limit: 262144 },
+    { id: "query", messages: ["query"], flows: ["ingress"], size_limit: 16384,
+      key_exprs: ["slearn/*/engine/*/stats", "slearn/*/engine/*/snapshot", "slearn/*/engine/*/since",
+                  "slearn/*/planner/*/stats", "slearn/*/world/*/info"] },
+    { id: "changes", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/engine/*/changes"], size_limit: 67108864 },
+  ],
+
   transport: {
     unicast: { max_sessions: 1000, max_links: 1, accept_timeout: 10000 },
     link: {
@@ -209,6 +225,22 @@ _ROUTER_HEAD = {
   // Other routers, e.g. "tls/router-b.example.org:7447".
   connect: { endpoints: [], timeout_ms: -1, exit_on_failure: false },
   scouting: { multicast: { enabled: false }, gossip: { enabled: true } },
+  // Per-message size limits, enforced here before a message goes any further: the same
+  // numbers as shared/schemas.py LIMITS, which every service checks again on arrival
+  // (docs/security.md). A bigger message is dropped at the router.
+  low_pass_filter: [
+    { id: "state", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/world/*/state"], size_limit: 65536 },
+    { id: "command", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/world/*/command"], size_limit: 4096 },
+    { id: "reset", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/world/*/reset"], size_limit: 16384 },
+    { id: "goals", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/planner/*/goals"], size_limit: 262144 },
+    { id: "episode", messages: ["query"], flows: ["ingress"], key_exprs: ["slearn/*/engine/*/ingest"], size_limit: 4194304 },
+    { id: "match", messages: ["query"], flows: ["ingress"], key_exprs: ["slearn/*/engine/*/match"], size_limit: 262144 },
+    { id: "query", messages: ["query"], flows: ["ingress"], size_limit: 16384,
+      key_exprs: ["slearn/*/engine/*/stats", "slearn/*/engine/*/snapshot", "slearn/*/engine/*/since",
+                  "slearn/*/planner/*/stats", "slearn/*/world/*/info"] },
+    { id: "changes", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/engine/*/changes"], size_limit: 67108864 },
+  ],
+
   transport: {
     unicast: { max_sessions: 1000, max_links: 1, accept_timeout: 10000 },
     link: {
