@@ -181,7 +181,7 @@ _ROUTER_HEAD = {
     { id: "query", messages: ["query"], flows: ["ingress"], size_limit: 16384,
       key_exprs: ["slearn/*/engine/*/stats", "slearn/*/engine/*/snapshot", "slearn/*/engine/*/since",
                   "slearn/*/planner/*/stats", "slearn/*/world/*/info"] },
-    { id: "changes", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/engine/*/changes"], size_limit: 67108864 },
+    { id: "changes", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/engine/*/changes"], size_limit: 16777216 },
   ],
 
   transport: {
@@ -238,7 +238,7 @@ _ROUTER_HEAD = {
     { id: "query", messages: ["query"], flows: ["ingress"], size_limit: 16384,
       key_exprs: ["slearn/*/engine/*/stats", "slearn/*/engine/*/snapshot", "slearn/*/engine/*/since",
                   "slearn/*/planner/*/stats", "slearn/*/world/*/info"] },
-    { id: "changes", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/engine/*/changes"], size_limit: 67108864 },
+    { id: "changes", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/engine/*/changes"], size_limit: 16777216 },
   ],
 
   transport: {
