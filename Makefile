@@ -11,8 +11,9 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
+# The main job: the embedded default (router, engine, planner, 2 arm worlds as processes).
 run: $(STAMP)
-	$(VENV)/bin/slearn learn
+	$(VENV)/bin/slearn up --workers 2 --moves 20000
 
 test: $(STAMP)
 	$(VENV)/bin/pytest -q

@@ -30,6 +30,7 @@ COMMANDS: dict[str, object] = {
         "pipeline": "services.bench.pipeline",
     },
     "experiment": "services.experiments.cli",
+    "settings": "services.settings",
 }
 
 # Short help per command, so `slearn --help` needs no imports.
@@ -46,6 +47,7 @@ HELP = {
     "match": "match latency against library size: index against brute force",
     "pipeline": "moves/s over Zenoh against one process; workers; engine capacity",
     "experiment": "the paper's experiments and ours (Fig. 4, baseline, pooling, ...)",
+    "settings": "print every setting with its default (deploy/slearn.toml)",
 }
 
 

@@ -162,8 +162,9 @@ class SerialRunner:
 
 
 def config_from_args(args) -> LearnConfig:
-    data = configfile.load(getattr(args, "config", None))
-    configfile.check_sections(data, {"learn", "library", "planner", "curriculum", "qlearn", "world"})
+    data = configfile.load(getattr(args, "settings", None))
+    # [engine] configures the Engine service (storage, catch-up); in one process it has no use.
+    configfile.check_sections(data, {"learn", "library", "planner", "curriculum", "qlearn", "world", "engine"})
     cfg = configfile.build(LearnConfig, data.get("learn"), "learn")
     cfg.library = configfile.build(LibraryConfig, data.get("library"), "library")
     cfg.planner = configfile.build(PlannerConfig, data.get("planner"), "planner")
@@ -184,7 +185,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--moves", type=int, help="move budget (default: 20000)")
     p.add_argument("--seed", type=int, help="seed (default: 0)")
     p.add_argument("--rematch", action="store_true", help="re-match at every move instead of executing plans")
-    p.add_argument("--config", help="TOML config file (see deploy/slearn.toml for every default)")
+    p.add_argument("--settings", help="TOML settings file (see deploy/slearn.toml for every default)")
     p.add_argument("--out", help="run folder (default: runs/learn-<world>-<learner>-<time>)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
 

@@ -24,6 +24,7 @@ class CurriculumConfig:
     window: int = 100
     """n_s counts the successes of the last this-many moves."""
     p_min: float = 0.0
+    """p is clamped to [p_min, p_max] (the paper's [0, 100])."""
     p_max: float = 100.0
     p_start: float = 0.0
     """Progress at the first move."""

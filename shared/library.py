@@ -60,11 +60,13 @@ class LibraryConfig:
     duplicate_threshold: float = DEFAULT_THRESHOLD
     """Eq. 1 threshold under which a trail's state counts as different from a stored one."""
     initial_weight: float = 1.0
+    """Weight of a newly appended sequence."""
     reinforce: float = 1.0
     """Added to a sequence's weight when its plan reaches the goal as predicted."""
     weaken: float = 0.25
     """Taken from a sequence's weight when its plan does not reach the goal."""
     max_weight: float = 10.0
+    """Reinforcement stops here, so an old favourite can still be weakened away."""
     floor: float = 0.25
     """A sequence whose weight falls below this is removed (after 4 straight failures when new)."""
     store_failures: bool = True

@@ -33,7 +33,7 @@ class PlannerConfig:
     select: str = "length"
     """Plan selection: "length" (fewest moves to the goal, then weight) or "weight"."""
     rematch: bool = False
-    """Re-match at every move instead of executing a plan to its end (the paper's way)."""
+    """Re-match at every move; False executes each plan to its end, as the paper does."""
     history: int = 1
     """How many most recent states a candidate must match (1: the newest only)."""
     explore_epsilon: float = 0.0

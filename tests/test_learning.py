@@ -72,11 +72,11 @@ def test_config_file_sets_defaults_and_rejects_typos(tmp_path):
     add_arguments(p)
     f = tmp_path / "c.toml"
     f.write_text("[library]\nmax_length = 5\n[curriculum]\nalpha = 0.01\n[learn]\nmoves = 10\n")
-    cfg = config_from_args(p.parse_args(["--config", str(f), "--moves", "20"]))
+    cfg = config_from_args(p.parse_args(["--settings", str(f), "--moves", "20"]))
     assert cfg.library.max_length == 5 and cfg.curriculum.alpha == 0.01 and cfg.moves == 20
     f.write_text("[library]\nmax_lenght = 5\n")
     with pytest.raises(ValueError, match="max_lenght"):
-        config_from_args(p.parse_args(["--config", str(f)]))
+        config_from_args(p.parse_args(["--settings", str(f)]))
 
 
 def test_planar_world_passes_gymnasium_env_checker():

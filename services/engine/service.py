@@ -125,7 +125,7 @@ def add_arguments(p) -> None:
     add_zenoh_arguments(p)
     p.add_argument("--id", default=keys.DEFAULT_ENGINE, help="engine id (default: main)")
     p.add_argument("--world", default="arm", help="the World kind whose layout the library stores (default: arm)")
-    p.add_argument("--data", default="runs/engine", help="journal and snapshot folder (default: runs/engine)")
+    p.add_argument("--data", help="journal and snapshot folder (default: [engine] data_dir, runs/engine)")
     p.add_argument("--memory", action="store_true", help="keep the library in memory only (no journal)")
     p.add_argument("--snapshot-every", type=int, default=None, help="journal records between snapshots (default: 2000)")
     p.add_argument("--no-fsync", action="store_true", help="do not fsync before acknowledging (benchmarks only)")
@@ -137,7 +137,10 @@ def config_from_args(args) -> EngineConfig:
     cfg = configfile.build(EngineConfig, {k: v for k, v in data.get("engine", {}).items()}, "engine")
     cfg.library = configfile.build(LibraryConfig, data.get("library"), "library")
     cfg.id = keys.check_id(args.id)
-    cfg.data_dir = None if args.memory else args.data
+    if args.data:
+        cfg.data_dir = args.data
+    if args.memory:
+        cfg.data_dir = None
     if args.snapshot_every is not None:
         cfg.snapshot_every = args.snapshot_every
     if args.no_fsync:
