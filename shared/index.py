@@ -39,6 +39,8 @@ from shared.similarity import DEFAULT_THRESHOLD, match_mask_packed, required_ove
 # Columns of the node table and of the row table that build_tree returns.
 LO, HI, LEFT, RIGHT, A, B, SMIN, SMAX, DSTART, DMID, DEND = range(11)
 ROW, RSTART, RMID, REND, SIZE, ABS = range(6)
+MAJORITY_SAMPLE = 256  # a node's representative is voted by about this many of its rows
+_CHUNK = 1024  # states packed at a time by add_many: small temporaries, no page faults
 
 
 class _Growable:
@@ -146,25 +148,51 @@ class _RowStore:
         return self._packed.view[:, : self.n_bytes]
 
     def add(self, state: np.ndarray) -> int:
-        return int(self.add_many([state])[0])
+        """Append one state (sorted unique channel indices); its row id. O(|state|) amortized."""
+        q = self._check(state)
+        row = self._packed.grow_zeroed(1)[0]
+        np.bitwise_or.at(row, q >> 3, (0x80 >> (q & 7)).astype(np.uint8))
+        return self._added(np.array([len(q)]))[0]
 
     def add_many(self, states) -> np.ndarray:
-        """Append states (sorted unique channel indices each); their new row ids."""
-        checked = [self._check(s) for s in states]
-        first, k = self.n_rows, len(checked)
-        if k == 0:
-            return np.empty(0, np.int64)
-        lengths = np.array([len(s) for s in checked], np.int64)
-        channels = np.concatenate(checked) if lengths.sum() else np.empty(0, np.int64)
-        block = self._packed.grow_zeroed(k)
-        owner = np.repeat(np.arange(k), lengths)
+        """Append states; their new row ids. If any state is malformed, none is added."""
+        arrays = [self._check(s, full=False) for s in states]
+        first, lengths = self._packed.n, []
+        try:
+            for lo in range(0, len(arrays), _CHUNK):
+                chunk = arrays[lo : lo + _CHUNK]
+                sizes = np.fromiter(map(len, chunk), np.int64, len(chunk))
+                channels = np.concatenate(chunk).astype(np.int64) if sizes.sum() else np.empty(0, np.int64)
+                self._pack_chunk(sizes, channels, self._packed.grow_zeroed(len(chunk)))
+                lengths.append(sizes)
+        except ValueError:
+            self._packed.n = first
+            raise
+        return self._added(np.concatenate(lengths) if lengths else np.empty(0, np.int64))
+
+    def _pack_chunk(self, sizes: np.ndarray, channels: np.ndarray, block: np.ndarray) -> None:
+        """Check states given as sizes and concatenated channels, and pack them into block."""
+        if channels.size:
+            step = np.diff(channels)
+            step[np.cumsum(sizes)[:-1][sizes[1:] > 0] - 1] = 1  # a new state may start lower
+            if channels.min() < 0 or channels.max() >= self.n_channels or np.any(step <= 0):
+                raise ValueError(f"a state must be strictly increasing channel indices in [0, {self.n_channels})")
+        owner = np.repeat(np.arange(len(sizes)), sizes)
         np.bitwise_or.at(block, (owner, channels >> 3), (0x80 >> (channels & 7)).astype(np.uint8))
+
+    def _added(self, lengths: np.ndarray) -> np.ndarray:
+        """Book the rows just packed: sizes, live bits, then let the index catch up."""
+        first, k = self.n_rows, len(lengths)
         self._sizes.append(lengths)
         self._live.grow_zeroed(-(-self.n_rows // 64) - self._live.n)
         ids = np.arange(first, first + k)
-        np.bitwise_or.at(self._live.view, ids >> 6, np.uint64(1) << (ids & 63).astype(np.uint64))
+        if k == 1:
+            self._live.view[first >> 6] |= np.uint64(1) << np.uint64(first & 63)
+        else:
+            np.bitwise_or.at(self._live.view, ids >> 6, np.uint64(1) << (ids & 63).astype(np.uint64))
         self._n_live += k
-        self._after_add()
+        if k:
+            self._after_add()
         return ids
 
     def remove(self, row: int) -> None:
@@ -190,7 +218,8 @@ class _RowStore:
     def _after_add(self) -> None:
         pass
 
-    def _check(self, state) -> np.ndarray:
+    def _check(self, state, full: bool = True) -> np.ndarray:
+        """A state as an int64 array; ValueError unless sorted unique indices in range."""
         arr = np.asarray(state)
         if arr.ndim != 1:
             raise ValueError(f"a state is a 1-d array of channel indices, got shape {arr.shape}")
@@ -198,9 +227,10 @@ class _RowStore:
             return np.empty(0, np.int64)
         if not np.issubdtype(arr.dtype, np.integer):
             raise ValueError(f"channel indices must be integers, got {arr.dtype}")
-        arr = arr.astype(np.int64)
-        if arr[0] < 0 or arr[-1] >= self.n_channels or np.any(arr[1:] <= arr[:-1]):
-            raise ValueError(f"a state must be strictly increasing channel indices in [0, {self.n_channels})")
+        if full:
+            arr = arr.astype(np.int64)
+            if arr[0] < 0 or arr[-1] >= self.n_channels or np.any(arr[1:] <= arr[:-1]):
+                raise ValueError(f"a state must be strictly increasing channel indices in [0, {self.n_channels})")
         return arr
 
     def _pack(self, q: np.ndarray) -> np.ndarray:
@@ -305,6 +335,12 @@ class SimilarityIndex(_RowStore):
                 nb.query_forest(*forest.tables(), qd, nq, req, out)
         return nb.bits_to_rows(out, self._live.view)
 
+    def _pack_chunk(self, sizes, channels, block) -> None:
+        if self._nb is None:
+            return super()._pack_chunk(sizes, channels, block)
+        if not self._nb.pack_states(sizes, channels, self.n_channels, block):
+            raise ValueError(f"a state must be strictly increasing channel indices in [0, {self.n_channels})")
+
     def overlaps(self, state: np.ndarray, rows) -> np.ndarray:
         if self._nb is None:
             return super().overlaps(state, rows)
@@ -393,12 +429,15 @@ def _channels(packed: np.ndarray, n_channels: int) -> np.ndarray:
 
 
 def _majority(packed: np.ndarray, rows: np.ndarray, n_channels: int) -> np.ndarray:
-    """Packed set of the channels active in more than half of rows (the node's P)."""
+    """Packed set of the channels active in more than half of the voters: evenly spaced
+    rows, at least MAJORITY_SAMPLE of them (any set would do for exactness; this one is
+    close to the rows, so the bounds are tight)."""
+    voters = rows[:: max(1, len(rows) // MAJORITY_SAMPLE)]
     counts = np.zeros(n_channels, np.int64)
-    for lo in range(0, len(rows), 4096):  # bounded memory: unpack 4096 rows at a time
-        counts += np.unpackbits(packed[rows[lo : lo + 4096]], axis=1, count=n_channels).sum(axis=0, dtype=np.int64)
+    for lo in range(0, len(voters), 4096):  # bounded memory: unpack 4096 rows at a time
+        counts += np.unpackbits(packed[voters[lo : lo + 4096]], axis=1, count=n_channels).sum(axis=0, dtype=np.int64)
     rep = np.zeros(packed.shape[1], np.uint8)
-    rep[: (n_channels + 7) // 8] = np.packbits(2 * counts > len(rows))
+    rep[: (n_channels + 7) // 8] = np.packbits(2 * counts > len(voters))
     return rep
 
 

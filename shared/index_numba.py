@@ -15,7 +15,7 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
-from shared.index import ABS, DEND, DMID, DSTART, HI, LEFT, LO, REND, RIGHT, RMID, ROW, RSTART, SIZE, SMAX, SMIN, A, B
+from shared.index import MAJORITY_SAMPLE, ABS, DEND, DMID, DSTART, HI, LEFT, LO, REND, RIGHT, RMID, ROW, RSTART, SIZE, SMAX, SMIN, A, B
 
 
 @intrinsic
@@ -69,6 +69,22 @@ def scan_rows(words, sizes, lo, hi, q_words, nq, req, out):
 
 
 @numba.njit(cache=True)
+def pack_states(sizes, channels, n_channels, out):
+    """Pack states (sizes, concatenated channels) into rows of out; False if one is malformed."""
+    k = 0
+    for i in range(sizes.shape[0]):
+        prev = -1
+        for _ in range(sizes[i]):
+            c = channels[k]
+            k += 1
+            if c <= prev or c >= n_channels:  # also catches c < 0
+                return False
+            out[i, c >> 3] |= np.uint8(0x80 >> (c & 7))
+            prev = c
+    return True
+
+
+@numba.njit(cache=True)
 def overlaps(words, rows, q_words):
     """N_s of the query with each given row."""
     out = np.empty(rows.shape[0], np.int64)
@@ -99,9 +115,10 @@ def bits_to_rows(bits, live):
 
 @numba.njit(cache=True)
 def _majority(out, words, rows, counts):
-    """Pack into out the channels active in more than half of rows; their number."""
+    """Pack into out the channels active in more than half of the voters; their number."""
     counts[:] = 0
-    for r in rows:
+    voters = rows[:: max(1, rows.shape[0] // MAJORITY_SAMPLE)]
+    for r in voters:
         for w in range(words.shape[1]):
             x = words[r, w]
             while x:
@@ -110,7 +127,7 @@ def _majority(out, words, rows, counts):
                 x &= x - np.uint64(1)
     out[:] = 0
     buf = out.view(np.uint8)
-    n, size = rows.shape[0], 0
+    n, size = voters.shape[0], 0
     for c in range(counts.shape[0]):
         if 2 * counts[c] > n:
             buf[c >> 3] |= np.uint8(0x80 >> (c & 7))
@@ -182,7 +199,8 @@ def build_tree(words, sizes, n_channels, leaf_size, n_iter, ent_proto):
     rows_t = np.zeros((S, 6), np.int64)
     d_ent = np.empty(4 * n_channels + 16, ent_proto.dtype)
     r_ent = np.empty(sizes.sum() + n_channels + 16, ent_proto.dtype)
-    reps = np.zeros((max_nodes, nw), np.uint64)
+    rep = np.zeros(nw, np.uint64)
+    prep = np.zeros((64, nw), np.uint64)  # the parent's representative of each stack entry
     counts = np.zeros(n_channels, np.int64)
     zero = np.zeros(nw, np.uint64)
     stack = np.empty((max_nodes, 4), np.int64)  # (lo, hi, parent, is the right child)
@@ -196,7 +214,6 @@ def build_tree(words, sizes, n_channels, leaf_size, n_iter, ent_proto):
         if par >= 0:
             nodes[par, RIGHT if is_right else LEFT] = v
         rows = perm[lo:hi]
-        rep = reps[v]
         rep_size = _majority(rep, words, rows, counts)
         a_max, b_max, s_lo, s_hi = 0, 0, n_channels + 1, 0
         for r in rows:
@@ -207,7 +224,7 @@ def build_tree(words, sizes, n_channels, leaf_size, n_iter, ent_proto):
             s_hi = max(s_hi, sizes[r])
         nodes[v, LO], nodes[v, HI], nodes[v, A], nodes[v, B] = lo, hi, a_max, b_max
         nodes[v, SMIN], nodes[v, SMAX] = s_lo, s_hi
-        parent_rep = reps[par] if par >= 0 else zero
+        parent_rep = prep[sp] if par >= 0 else zero
         if dk + 2 * n_channels > d_ent.shape[0]:
             grown = np.empty(2 * (dk + 2 * n_channels), ent_proto.dtype)
             grown[:dk] = d_ent[:dk]
@@ -233,6 +250,12 @@ def build_tree(words, sizes, n_channels, leaf_size, n_iter, ent_proto):
                 rows_t[i, RMID], rows_t[i, REND] = k, k2
                 rk = k2
         else:
+            if sp + 2 > prep.shape[0]:
+                grown_p = np.zeros((2 * prep.shape[0], nw), np.uint64)
+                grown_p[: prep.shape[0]] = prep
+                prep = grown_p
+            prep[sp] = rep
+            prep[sp + 1] = rep
             stack[sp, 0], stack[sp, 1], stack[sp, 2], stack[sp, 3] = mid, hi, v, 1
             stack[sp + 1, 0], stack[sp + 1, 1], stack[sp + 1, 2], stack[sp + 1, 3] = lo, mid, v, 0
             sp += 2
