@@ -169,6 +169,25 @@ def test_joint_limits_are_respected(world):
             assert np.all(q >= world.lower - 0.01) and np.all(q <= world.upper + 0.01)
 
 
+def test_random_commands_from_p0_succeed_now_and_then():
+    # The learner starts from random exploration (section II): it must find the goal from
+    # the grasp-ready pose now and then, but not nearly always (about 5 % of episodes).
+    w = ArmWorld(seed=3)
+    rng = np.random.default_rng(3)
+    try:
+        wins = 0
+        for _ in range(60):
+            w.reset(options={"progress": 0})
+            for _ in range(10):
+                _, _, terminated, truncated, _ = w.step(rng.integers(0, 33, 7))
+                if terminated or truncated:
+                    break
+            wins += int(terminated)
+        assert 1 <= wins <= 15
+    finally:
+        w.close()
+
+
 def test_truncated_after_ten_moves(world):
     world.reset(seed=5, options={"progress": 100})
     for k in range(1, 11):
