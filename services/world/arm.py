@@ -368,9 +368,9 @@ class ArmWorld(World):
         base = np.where(np.abs(q - self._target) < tol, self._target, q)
         want = base + delta
         target = np.clip(want, self.lower, self.upper)
-        limited = [int(j) for j in np.flatnonzero(np.abs(target - want) > 1e-12)]
         for j, pos in self._frozen.items():
-            target[j] = pos
+            target[j] = want[j] = pos  # a frozen joint is not moved, so no limit clips it
+        limited = [int(j) for j in np.flatnonzero(np.abs(target - want) > 1e-12)]
         self._target = target
         self._drive(target)
         direction = np.sign(target[:6] - q[:6])
