@@ -31,6 +31,8 @@ RUN pip install --no-cache-dir --no-index --find-links /wheels slearn \
     && mkdir -p /var/lib/slearn/engine /etc/slearn/tls /etc/slearn/auth \
     && chown -R slearn:slearn /var/lib/slearn
 COPY deploy/zenoh /etc/slearn/zenoh
+# Every setting with its default: `--settings /etc/slearn/slearn.toml` (copy and edit it).
+COPY deploy/slearn.toml /etc/slearn/slearn.toml
 # The engine's library (journal and snapshots) lives here: mount a volume on it.
 WORKDIR /var/lib/slearn
 USER 10001:10001
