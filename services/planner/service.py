@@ -132,7 +132,7 @@ class PlannerService:
 
     def _publisher(self, wid: str):
         if wid not in self._pubs:
-            self._pubs[wid] = (self.session.declare_publisher(self._topic(wid, keys.WORLD_COMMAND)),
+            self._pubs[wid] = (self.session.declare_publisher(self._topic(wid, keys.WORLD_COMMAND), express=True),
                                self.session.declare_publisher(self._topic(wid, keys.WORLD_RESET)))
         return self._pubs[wid]
 

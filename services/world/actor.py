@@ -39,7 +39,8 @@ class WorldActor:
         self.counts = {"resets": 0, "moves": 0, "stale_commands": 0, "commands_after_end": 0}
         self.errors: dict[str, int] = {}
         k = lambda topic: keys.key(ns, topic, self.wid)  # noqa: E731
-        self.pub = session.declare_publisher(k(keys.WORLD_STATE))
+        # express: the hot path sends each state at once instead of waiting to batch it.
+        self.pub = session.declare_publisher(k(keys.WORLD_STATE), express=True)
         self._decls = [
             session.declare_subscriber(k(keys.WORLD_COMMAND), lambda s: self.inbox.put(("command", s.payload.to_bytes()))),
             session.declare_subscriber(k(keys.WORLD_RESET), lambda s: self.inbox.put(("reset", s.payload.to_bytes()))),

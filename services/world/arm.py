@@ -39,7 +39,10 @@ class ArmConfig:
     command_noise: float = 0.1
     """Std of the multiplicative noise on every executed joint step (0.1 = 10 % of the step)."""
     careless_rate: float = 0.05
-    """Chance that a command is held and executed together with the next one ("carelessness")."""
+    """Chance that a command is held and executed together with the next one ("carelessness"),
+    as execution noise. It sets how often random commands from p = 0 grasp (about 5 % of
+    episodes; 0.8 % with it off), so how soon learning starts. The plan-level carelessness
+    that shortens stored sequences is the Planner's (``PlannerConfig.careless``)."""
     max_moves: int = 10
     """Moves without the goal before the task is truncated (section II.C.1)."""
     joint_jitter: float = math.pi / 4000
