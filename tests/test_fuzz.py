@@ -385,10 +385,9 @@ def test_planner_takes_thousands_of_bad_goals_states_and_changes_and_keeps_a_tru
         token.undeclare()
 
 
-# -- known crashes, found by this fuzz (see the report of the deployment issue) ---------------
+# -- crashes this fuzz found once, fixed in the services: they stay fixed -------------------
 
 
-@pytest.mark.xfail(reason="services/world/actor.py _reset lets gymnasium.error.Error (negative seed) through", strict=False)
 def test_world_survives_a_reset_with_a_negative_seed(stack):
     with Service(stack["tmp"] / "world-seed.log", "world", *stack["flags"], "--world", "planar", "--id", "w5",
                  ready="world w5 .* up") as w:
@@ -399,7 +398,6 @@ def test_world_survives_a_reset_with_a_negative_seed(stack):
             assert replies and w.alive(), "the world died of a reset with seed -1"
 
 
-@pytest.mark.xfail(reason="services/planner/service.py _on_alive lets keys.check_id's ValueError through", strict=False)
 def test_planner_survives_a_liveliness_token_with_an_invalid_world_id(stack):
     with Service(stack["tmp"] / "planner-alive.log", "planner", *stack["flags"], "--world", "planar", "--id", "p5",
                  ready="planner p5 up") as planner:
@@ -410,7 +408,6 @@ def test_planner_survives_a_liveliness_token_with_an_invalid_world_id(stack):
             assert replies and planner.alive(), "the planner died of a world id it cannot use"
 
 
-@pytest.mark.xfail(reason="services/planner/service.py _on_state reads msg['move'] before validating it", strict=False)
 def test_planner_survives_a_state_without_a_move_number(stack, planar):
     world, info = planar
     with zenoh.open(client_conf(stack["ep"])) as s:

@@ -72,6 +72,16 @@ class EngineService:
             self._handle(batch)
 
     def _handle(self, batch) -> None:
+        try:
+            self._dispatch(batch)
+        except Exception as e:  # a bug must not take the Engine down: answer, count, log, go on
+            log.exception("engine: internal error on a batch of %d requests", len(batch))
+            err = S.ProtocolError("internal", f"{type(e).__name__}: {e}")
+            self.engine.errors["internal"] = self.engine.errors.get("internal", 0) + 1
+            for _, q in batch:
+                _answer(q, S.error_reply(err))
+
+    def _dispatch(self, batch) -> None:
         ingest = [q for kind, q in batch if kind == "ingest"]
         if ingest:
             replies, pub = self.engine.ingest_batch([_payload(q) for q in ingest])

@@ -123,9 +123,15 @@ class PlannerService:
             try:
                 getattr(self, "_on_" + kind)(item)
             except S.ProtocolError as e:
-                key = f"{kind}.{e.code}"
-                self.errors[key] = self.errors.get(key, 0) + 1
+                self._count(kind, e.code)
                 log.warning("planner %s rejected %s: %s", self.pid, kind, e)
+            except Exception:  # a bug must not take the Planner down: count it, log it, go on
+                self._count(kind, "internal")
+                log.exception("planner %s: internal error on %s", self.pid, kind)
+
+    def _count(self, kind: str, code: str) -> None:
+        key = f"{kind}.{code}"
+        self.errors[key] = self.errors.get(key, 0) + 1
 
     def _topic(self, wid: str, topic: str) -> str:
         return keys.key(self.ns, topic, wid)
@@ -138,7 +144,10 @@ class PlannerService:
 
     def _on_alive(self, item) -> None:
         key_expr, kind = item
-        wid = keys.id_of(key_expr)
+        try:
+            wid = keys.check_id(keys.id_of(key_expr), "world id")
+        except ValueError as e:
+            raise S.ProtocolError("schema", f"liveliness token {key_expr}: {e}") from None
         if self.wanted is not None and wid not in self.wanted:
             return
         if "DELETE" in kind.upper():
@@ -191,21 +200,22 @@ class PlannerService:
         if slot is None:
             return  # another planner's world
         seq = S.integer(msg, "seq", 0, 2**62)
-        if seq <= slot.last_seq and S.integer(msg, "move", 0, 2**31) != 0:
-            return
+        move = S.integer(msg, "move", 0, 2**31)
         state = S.decode_state(self.layout, S.field(msg, "state", dict))
+        if seq <= slot.last_seq and move != 0:
+            return
         slot.last_seq, slot.last_seen = seq, time.monotonic()
         self._bind(slot)
         p = slot.planner
-        if msg["move"] == 0:
+        if move == 0:
             p.begin_episode(state, slot.curriculum.p)
         else:
-            if len(p.commands) != msg["move"]:
+            if len(p.commands) != move:
                 return  # a state for a command this planner did not send (e.g. before a restart)
             reached = p.observe(state)
             slot.curriculum.update(reached)
             self.moves += 1
-            if reached or msg.get("terminated") or msg.get("truncated"):
+            if reached or msg.get("terminated") is True or msg.get("truncated") is True:
                 self._finish(slot, reached)
                 return
         cmd = p.act(state)

@@ -61,11 +61,14 @@ class WorldActor:
                 continue
             if kind == "info":
                 self._info(item)
-            else:
-                try:
-                    (self._reset if kind == "reset" else self._command)(item)
-                except S.ProtocolError as e:
-                    self._error(kind, e)
+                continue
+            try:
+                (self._reset if kind == "reset" else self._command)(item)
+            except S.ProtocolError as e:
+                self._error(kind, e)
+            except Exception as e:  # a bug must not take the World down: count it, log it, go on
+                log.exception("world %s: internal error on %s", self.wid, kind)
+                self._error(kind, S.ProtocolError("internal", f"{type(e).__name__}: {e}"))
 
     def _reset(self, payload: bytes) -> None:
         msg = S.unpack(payload, "reset")
@@ -74,9 +77,11 @@ class WorldActor:
         if faults is not None:
             options["faults"] = faults
         seed = S.field(msg, "seed", int, None)
+        if seed is not None and not 0 <= seed < 2**63:
+            raise S.ProtocolError("schema", "seed must be an integer in [0, 2**63)")
         try:
             obs, info = self.world.reset(seed=seed, options=options)
-        except (ValueError, TypeError, KeyError) as e:
+        except Exception as e:  # e.g. a fault the World cannot apply
             raise S.ProtocolError("schema", f"reset refused by the world: {e}") from None
         self.episode += 1
         self.moves = 0
