@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.agent import Agent
+from shared.chaining import chain_plan
 from shared.episode import Episode, PlanOutcome
 from shared.library import SequenceLibrary
 from shared.plans import SELECT_RULES, GoalView, Plan, select_plan
@@ -42,6 +43,9 @@ class PlannerConfig:
     """"Carelessness" (section II.C): the chance that two subsequent commands of a plan are
     executed as one (the World's ``combine``), which drives sequences toward their optimal
     length: a shorter trail that still reaches the goal is new, so it is stored and preferred."""
+    daisy_chain: bool = False
+    """When no single sequence leads from the current state to the goals, chain several
+    through matching stored states (section II.B's daisy-chaining; ``shared/chaining.py``)."""
 
     def __post_init__(self):
         if self.select not in SELECT_RULES:
@@ -103,6 +107,8 @@ class Planner:
         """The command for this move."""
         if self.plan is None or self.config.rematch:
             found = select_plan(self.library, self.view, self.states[-self.config.history :], self.config.select, self.config.history)
+            if found is None and self.config.daisy_chain:
+                found = chain_plan(self.library, self.view, self.states[-1])
             if found is not None and not self._continues(found):
                 self.plan, self.plan_start, self.plan_step = found, len(self.commands), 0
                 self.plans_found += 1
