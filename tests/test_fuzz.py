@@ -7,8 +7,8 @@ mutated bytes, and now and then one over the size limit. 3,300 in all. Afterward
 service is still up and still does its job, every query got exactly one answer, every
 bad payload was counted, and the engine's library (version, content, journal files) is
 what it was. tests/test_bad_input.py checks one payload of each kind of error exactly;
-this is the volume. The last test checks the size limits that deploy/zenoh/router.json5
-enforces at the router, at the byte.
+this is the volume. Three crashes it found (now fixed) have a test each; the last test
+checks the size limits that deploy/zenoh/router.json5 enforces at the router, at the byte.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from shared import keys
 from shared import schemas as S
 
 NS = "fuzz"
+BLOCK = zenoh.CongestionControl.BLOCK  # a put waits rather than being dropped when queues fill
 SEED = int(os.environ.get("SLEARN_FUZZ_SEED", "20240611"))  # another seed: another 3,300 payloads
 N_ENGINE, N_WORLD, N_PLANNER = 300, 500, 300  # per input key: 5 x 300 + 2 x 500 + 3 x 300 + 100 stats queries
 FIELDS = ["v", "t", "id", "seq", "command", "commands", "states", "state", "f", "d", "goals", "mode", "progress",
@@ -268,14 +269,6 @@ def test_engine_takes_thousands_of_bad_requests_and_its_library_does_not_move(st
         assert ack["ids"] == ["fuzz:after"] and ack["version"] > library0[0]["version"]
 
 
-def negative_seed(payload: bytes) -> bool:
-    try:
-        msg = S.unpack(payload, "reset")
-    except S.ProtocolError:
-        return False
-    return isinstance(msg.get("seed"), int) and not isinstance(msg.get("seed"), bool) and msg["seed"] < 0
-
-
 def test_world_takes_thousands_of_bad_commands_and_resets_and_still_moves(stack, planar):
     with Service(stack["tmp"] / "world.log", "world", *stack["flags"], "--world", "planar", "--id", "w0", "--seed", "1",
                  ready="world w0 .* up") as w:
@@ -305,9 +298,7 @@ def test_world_takes_thousands_of_bad_commands_and_resets_and_still_moves(stack,
             fuzz, sent = Fuzzer(SEED + 1), 0
             for topic, (limit, msgs) in valid.items():
                 for payload in fuzz.payloads(msgs, N_WORLD, S.LIMITS[limit]):
-                    if topic == keys.WORLD_RESET and negative_seed(payload):
-                        continue  # a known crash: test_world_survives_a_reset_with_a_negative_seed
-                    s.put(k(topic, "w0"), payload)
+                    s.put(k(topic, "w0"), payload, congestion_control=BLOCK)
                     sent += 1
             # Every payload was handled: a reset, a move, a stale command, or a counted error.
             final = wait_for(lambda: (i := info()) and handled(i) >= before + sent and i, 60, 0.2, "every payload handled")
@@ -319,14 +310,6 @@ def test_world_takes_thousands_of_bad_commands_and_resets_and_still_moves(stack,
             wait_for(lambda: len(states) > n and states[-1]["move"] == 0, 10, what="a fresh episode")
             s.put(k(keys.WORLD_COMMAND, "w0"), S.pack({"t": "command", "seq": states[-1]["seq"], "command": bytes([4, 4, 4])}))
             wait_for(lambda: states[-1]["move"] == 1, 10, what="one move")
-
-
-def no_move(payload: bytes) -> bool:
-    try:
-        msg = S.unpack(payload, "state")
-    except S.ProtocolError:
-        return False
-    return not isinstance(msg.get("move"), int) or isinstance(msg.get("move"), bool)
 
 
 def test_planner_takes_thousands_of_bad_goals_states_and_changes_and_keeps_a_true_replica(stack, planar):
@@ -369,9 +352,7 @@ def test_planner_takes_thousands_of_bad_goals_states_and_changes_and_keeps_a_tru
             fuzz = Fuzzer(SEED + 2)
             for key, (limit, msgs) in valid.items():
                 for payload in fuzz.payloads(msgs, N_PLANNER, S.LIMITS[limit]):
-                    if key == k(keys.WORLD_STATE, "w9") and no_move(payload):
-                        continue  # a known crash: test_planner_survives_a_state_without_a_move_number
-                    s.put(key, payload)
+                    s.put(key, payload, congestion_control=BLOCK)
             for payload in fuzz.payloads([{"v": 1, "t": "stats"}], 100, S.LIMITS["query"]):
                 assert ask(s, k(keys.PLANNER_STATS, "p0"), payload).ok is not None  # answered, whatever was asked
             # Still up, errors counted, and its replica is the engine's library, not the fuzzer's.
@@ -442,8 +423,8 @@ def test_router_json5_drops_messages_over_the_limits_at_the_byte(tmp_path):
                                 (keys.PLANNER_GOALS, "goals"), (keys.ENGINE_CHANGES, "changes")):
                 key = k(topic, "main" if topic == keys.ENGINE_CHANGES else ("p0" if "planner" in topic else "w0"))
                 limit = S.LIMITS[kind]
-                tx.put(key, os.urandom(limit + 1))
-                tx.put(key, os.urandom(limit))
+                tx.put(key, os.urandom(limit + 1), congestion_control=BLOCK)
+                tx.put(key, os.urandom(limit), congestion_control=BLOCK)
                 wait_for(lambda: (key, limit) in got, 20, what=f"a {kind} of exactly {limit} bytes")
                 assert (key, limit + 1) not in got, f"a {kind} over {limit} bytes passed the router"
             limit = S.LIMITS["episode"]

@@ -172,7 +172,7 @@ def acl(tmp_path_factory, pki):
     stack.close()
 
 
-def query(session, key: str, payload: bytes | None = None, timeout: float = 5.0) -> list:
+def query(session, key: str, payload: bytes | None = None, timeout: float = 10.0) -> list:
     return list(session.get(key, payload=payload, timeout=timeout))
 
 
@@ -281,7 +281,7 @@ def test_the_engine_planner_world_and_status_run_under_the_acl(acl):
             acl.service("planner", "planner-p0", "--world", "planar", "--id", "p0", ready="planner p0 up"):
         with zenoh.open(acl.login("client")) as client:
             def planner_stats():
-                replies = [r for r in query(client, k(keys.PLANNER_STATS, "p0"), timeout=3) if r.ok]
+                replies = [r for r in query(client, k(keys.PLANNER_STATS, "p0")) if r.ok]
                 return S.unpack(replies[0].ok.payload.to_bytes(), "changes") if replies else None
 
             def episodes_acked():
@@ -292,7 +292,7 @@ def test_the_engine_planner_world_and_status_run_under_the_acl(acl):
             assert st["worlds"]["w0"]["moves"] > 0 and st["errors_total"] == 0
             info = [S.unpack(r.ok.payload.to_bytes(), "goals") for r in query(client, k(keys.WORLD_INFO, "w0")) if r.ok]
             assert info and info[0]["id"] == "w0"
-        status = subprocess.run([sys.executable, "-m", "services.cli", "status", "--json", "--config",
+        status = subprocess.run([sys.executable, "-m", "services.cli", "status", "--json", "--timeout", "10", "--config",
                                  str(acl.service_config("client"))], cwd=REPO, capture_output=True, text=True, timeout=60)
         assert status.returncode == 0, status.stderr
         seen = json.loads(status.stdout)
@@ -323,8 +323,8 @@ def test_two_experiments_on_one_router_do_not_see_each_other(tmp_path, pki):
         return Service(tmp_path / f"{ns}.engine.log", "engine", "--config", str(cfg), "--namespace", ns,
                        "--world", "planar", "--memory", ready="engine main up")
 
-    def version(session, ns):
-        replies = [r for r in query(session, k(keys.ENGINE_STATS, "main", ns), S.pack({"t": "stats"}), DENIED_WAIT * 3) if r.ok]
+    def version(session, ns, timeout=10.0):
+        replies = [r for r in query(session, k(keys.ENGINE_STATS, "main", ns), S.pack({"t": "stats"}), timeout) if r.ok]
         return S.unpack(replies[0].ok.payload.to_bytes(), "changes")["library"]["version"] if replies else None
 
     with router(tmp_path, conf, ep), engine("expA"), engine("expB"):
@@ -338,7 +338,7 @@ def test_two_experiments_on_one_router_do_not_see_each_other(tmp_path, pki):
             assert version(client_a, "expA") == 1 and version(client_b, "expB") == 0
             # A's planner cannot reach B's engine, even by its full key.
             assert [r for r in query(plan_a, k(keys.ENGINE_INGEST, "main", "expB"), planar_episode("A:2"), DENIED_WAIT) if r.ok] == []
-            assert version(client_a, "expB") is None and version(client_b, "expB") == 0
+            assert version(client_a, "expB", DENIED_WAIT) is None and version(client_b, "expB") == 0
             # Liveliness: each experiment sees its own engine only.
             alive = lambda s, ns: sorted(str(r.ok.key_expr) for r in s.liveliness().get(k(keys.ENGINE_ALIVE, "*", ns), timeout=2) if r.ok)  # noqa: E731
             assert alive(client_a, "expA") == [k(keys.ENGINE_ALIVE, "main", "expA")]
