@@ -36,9 +36,9 @@ import numpy as np
 
 from shared.similarity import DEFAULT_THRESHOLD, match_mask_packed, required_overlap
 
-# Columns of the node table and of the row table that build_tree returns.
-LO, HI, LEFT, RIGHT, A, B, SMIN, SMAX, DSTART, DMID, DEND = range(11)
-ROW, RSTART, RMID, REND, SIZE, ABS = range(6)
+# Columns of the node table and of the per-row table that build_tree returns.
+LO, HI, LEFT, RIGHT, A, B, SMIN, SMAX, DSTART, DMID, DEND, RSTART = range(12)
+NPLUS, NMINUS, SIZE, ABS = range(4)
 MAJORITY_SAMPLE = 256  # a node's representative is voted by about this many of its rows
 _CHUNK = 1024  # states packed at a time by add_many: small temporaries, no page faults
 
@@ -83,35 +83,38 @@ class _Forest:
 
     def __init__(self, ent_dtype):
         self.roots = _Growable(np.int64)
-        self.nodes = _Growable(np.int64, 11)
+        self.nodes = _Growable(np.int64, 12)
         self.d_ent = _Growable(ent_dtype)
-        self.rows = _Growable(np.int64, 6)
+        self.perm = _Growable(np.int64)
+        self.meta = _Growable(ent_dtype, 4)
         self.r_ent = _Growable(ent_dtype)
+        self._parts = (self.roots, self.nodes, self.d_ent, self.perm, self.meta, self.r_ent)
 
     def add(self, tree, row_ids: np.ndarray) -> None:
         """Append one tree whose local row i is the index's row ``row_ids[i]``."""
-        nodes, d_ent, rows, r_ent = (np.array(t) for t in tree)
-        nodes[:, [LO, HI]] += self.rows.n
+        nodes, d_ent, perm, meta, r_ent = tree
+        nodes = np.array(nodes)
+        nodes[:, [LO, HI]] += self.perm.n
         for col in (LEFT, RIGHT):
             nodes[nodes[:, col] >= 0, col] += self.nodes.n
         nodes[:, [DSTART, DMID, DEND]] += self.d_ent.n
-        rows[:, ROW] = row_ids[rows[:, ROW]]
-        rows[:, [RSTART, RMID, REND]] += self.r_ent.n
+        nodes[:, RSTART] += self.r_ent.n
         self.roots.append([self.nodes.n])
         self.nodes.append(nodes)
         self.d_ent.append(d_ent)
-        self.rows.append(rows)
+        self.perm.append(row_ids[perm])
+        self.meta.append(meta)
         self.r_ent.append(r_ent)
 
     def clear(self) -> None:
-        for g in (self.roots, self.nodes, self.d_ent, self.rows, self.r_ent):
+        for g in self._parts:
             g.n = 0
 
     def tables(self):
-        return self.roots.view, self.nodes.view, self.d_ent.view, self.rows.view, self.r_ent.view
+        return tuple(g.view for g in self._parts)
 
     def nbytes(self) -> int:
-        return sum(g.nbytes() for g in (self.roots, self.nodes, self.d_ent, self.rows, self.r_ent))
+        return sum(g.nbytes() for g in self._parts)
 
 
 class _RowStore:
@@ -461,14 +464,16 @@ def _split(packed, rows, n_channels, n_iter):
 def build_tree(packed, sizes, n_channels, leaf_size=32, n_iter=2, ent_dtype=np.uint16):
     """The cluster tree over rows 0..S-1 of ``packed`` (S, stride) uint8, none of them empty.
 
-    Returns ``(nodes, d_ent, rows, r_ent)``: the node table (columns LO..DEND, nodes in
-    depth-first order, left child first), each node's difference from its parent's P in
-    ``d_ent[DSTART:DMID]`` (channels it adds) and ``[DMID:DEND]`` (channels it drops); the
-    row table in leaf order (columns ROW..ABS), each row's difference from its leaf's P
-    in ``r_ent`` (or, flagged ABS, its own channels when those are fewer).
+    Returns ``(nodes, d_ent, perm, meta, r_ent)``. ``nodes`` has a row per node (columns
+    LO..RSTART), in depth-first order, left child first; a node's difference from its
+    parent's P is ``d_ent[DSTART:DMID]`` (channels it adds) and ``[DMID:DEND]`` (channels
+    it drops). Leaf positions LO..HI-1 hold rows ``perm[LO:HI]``; row i's difference from
+    its leaf's P follows the previous row's in ``r_ent`` from the leaf's RSTART: NPLUS
+    added channels, then NMINUS dropped ones (or, flagged ABS, the row's own channels,
+    when those are fewer). ``meta`` holds NPLUS, NMINUS, SIZE, ABS per position.
     """
     S = len(packed)
-    nodes, d_ent, rows_t, r_ent, reps = [], [], [], [], []
+    nodes, d_ent, meta, r_ent, reps = [], [], [], [], []
     perm = np.arange(S)
     stack = [(0, S, -1, False)]
     zero = np.zeros(packed.shape[1], np.uint8)
@@ -488,20 +493,19 @@ def build_tree(packed, sizes, n_channels, leaf_size=32, n_iter=2, ent_dtype=np.u
         adds, drops = _channels(rep & ~parent, n_channels), _channels(parent & ~rep, n_channels)
         d_ent += [adds, drops]
         node = [lo, hi, -1, -1, a_max, b_max, int(sizes[rows].min()), int(sizes[rows].max()),
-                n_d, n_d + len(adds), n_d + len(adds) + len(drops)]
+                n_d, n_d + len(adds), n_d + len(adds) + len(drops), n_r]
         nodes.append(node)
         n_d = node[DEND]
         halves = None
         if hi - lo > leaf_size and a_max + b_max > 0:
             halves = _split(packed, rows, n_channels, n_iter)
         if halves is None:  # a leaf: its rows, coded against its representative
-            for i in range(lo, hi):
-                r = perm[i]
+            for r in rows:
                 plus, minus = _channels(packed[r] & ~rep, n_channels), _channels(rep & ~packed[r], n_channels)
                 absolute = len(plus) + len(minus) >= sizes[r]
                 if absolute:  # the row is shorter than its difference
                     plus, minus = _channels(packed[r], n_channels), plus[:0]
-                rows_t.append([r, n_r, n_r + len(plus), n_r + len(plus) + len(minus), sizes[r], absolute])
+                meta.append([len(plus), len(minus), sizes[r], absolute])
                 r_ent += [plus, minus]
                 n_r += len(plus) + len(minus)
         else:
@@ -509,10 +513,11 @@ def build_tree(packed, sizes, n_channels, leaf_size=32, n_iter=2, ent_dtype=np.u
             mid = lo + len(halves[0])
             stack += [(mid, hi, v, True), (lo, mid, v, False)]
     cat = lambda parts: np.concatenate(parts).astype(ent_dtype) if parts else np.empty(0, ent_dtype)  # noqa: E731
-    return np.array(nodes, np.int64), cat(d_ent), np.array(rows_t, np.int64).reshape(-1, 6), cat(r_ent)
+    meta = np.array(meta, np.int64).reshape(-1, 4).astype(ent_dtype)
+    return np.array(nodes, np.int64), cat(d_ent), perm, meta, cat(r_ent)
 
 
-def query_forest(roots, nodes, d_ent, rows, r_ent, qd, nq, req, out) -> None:
+def query_forest(roots, nodes, d_ent, perm, meta, r_ent, qd, nq, req, out) -> None:
     """Mark in the bool mask ``out`` every row of the trees that matches, level by level.
 
     For a node with exact overlap s = |q & P| (its parent's s plus the hits of what it
@@ -521,18 +526,27 @@ def query_forest(roots, nodes, d_ent, rows, r_ent, qd, nq, req, out) -> None:
     when s - A >= req[min(nq, SMAX)] and not at all when s + B < req[min(nq, SMIN)].
     """
     frontier, s_parent = np.asarray(roots), np.zeros(len(roots), np.int64)
+    meta = meta.astype(np.int64)
     while frontier.size:
         nd = nodes[frontier]
         s = s_parent + _hits(qd, d_ent, nd[:, DSTART], nd[:, DMID]) - _hits(qd, d_ent, nd[:, DMID], nd[:, DEND])
         accept = s - nd[:, A] >= req[np.minimum(nq, nd[:, SMAX])]
         reject = s + nd[:, B] < req[np.minimum(nq, nd[:, SMIN])]
-        out[rows[_ranges(nd[accept, LO], nd[accept, HI]), ROW]] = True
+        out[perm[_ranges(nd[accept, LO], nd[accept, HI])]] = True
         open_ = ~accept & ~reject
+        # Undecided leaves: every row exactly, from its leaf's s and its own difference.
         leaf = open_ & (nd[:, LEFT] < 0)
-        rt = rows[_ranges(nd[leaf, LO], nd[leaf, HI])]
-        base = np.where(rt[:, ABS] == 1, 0, np.repeat(s[leaf], nd[leaf, HI] - nd[leaf, LO]))
-        sx = base + _hits(qd, r_ent, rt[:, RSTART], rt[:, RMID]) - _hits(qd, r_ent, rt[:, RMID], rt[:, REND])
-        out[rt[sx >= req[np.minimum(nq, rt[:, SIZE])], ROW]] = True
+        counts = nd[leaf, HI] - nd[leaf, LO]
+        pos = _ranges(nd[leaf, LO], nd[leaf, HI])
+        mt = meta[pos]
+        length = mt[:, NPLUS] + mt[:, NMINUS]
+        first = np.cumsum(counts) - counts  # where each leaf's rows begin in pos
+        within = np.cumsum(length) - length
+        start = np.repeat(nd[leaf, RSTART], counts) + within - np.repeat(within[first[counts > 0]], counts[counts > 0])
+        base = np.where(mt[:, ABS] == 1, 0, np.repeat(s[leaf], counts))
+        plus_end = start + mt[:, NPLUS]
+        sx = base + _hits(qd, r_ent, start, plus_end) - _hits(qd, r_ent, plus_end, plus_end + mt[:, NMINUS])
+        out[perm[pos[sx >= req[np.minimum(nq, mt[:, SIZE])]]]] = True
         inner = open_ & ~leaf
         frontier = np.concatenate([nd[inner, LEFT], nd[inner, RIGHT]])
         s_parent = np.concatenate([s[inner], s[inner]])

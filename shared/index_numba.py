@@ -15,7 +15,9 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
-from shared.index import MAJORITY_SAMPLE, ABS, DEND, DMID, DSTART, HI, LEFT, LO, REND, RIGHT, RMID, ROW, RSTART, SIZE, SMAX, SMIN, A, B
+from shared.index import (
+    ABS, DEND, DMID, DSTART, HI, LEFT, LO, MAJORITY_SAMPLE, NMINUS, NPLUS, RIGHT, RSTART, SIZE, SMAX, SMIN, A, B,
+)
 
 
 @intrinsic
@@ -59,7 +61,7 @@ def _set(bits, r):
     bits[r >> 6] |= np.uint64(1) << np.uint64(r & 63)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def scan_rows(words, sizes, lo, hi, q_words, nq, req, out):
     """Brute force over rows lo..hi-1 (the unindexed tail): set each match's bit in out."""
     for r in range(lo, hi):
@@ -84,7 +86,7 @@ def pack_states(sizes, channels, n_channels, out):
     return True
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def overlaps(words, rows, q_words):
     """N_s of the query with each given row."""
     out = np.empty(rows.shape[0], np.int64)
@@ -93,7 +95,7 @@ def overlaps(words, rows, q_words):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def bits_to_rows(bits, live):
     """Sorted row ids whose bit is set in both masks."""
     n = 0
@@ -193,10 +195,10 @@ def build_tree(words, sizes, n_channels, leaf_size, n_iter, ent_proto):
     S, nw = words.shape
     perm = np.arange(S).astype(np.int64)
     max_nodes = 2 * S
-    nodes = np.zeros((max_nodes, 11), np.int64)
+    nodes = np.zeros((max_nodes, 12), np.int64)
     nodes[:, LEFT] = -1
     nodes[:, RIGHT] = -1
-    rows_t = np.zeros((S, 6), np.int64)
+    meta = np.zeros((S, 4), ent_proto.dtype)
     d_ent = np.empty(4 * n_channels + 16, ent_proto.dtype)
     r_ent = np.empty(sizes.sum() + n_channels + 16, ent_proto.dtype)
     rep = np.zeros(nw, np.uint64)
@@ -234,20 +236,20 @@ def build_tree(words, sizes, n_channels, leaf_size, n_iter, ent_proto):
         nodes[v, DMID] = dk
         dk = _diff(parent_rep, rep, d_ent, dk)
         nodes[v, DEND] = dk
+        nodes[v, RSTART] = rk
         mid = lo
         if hi - lo > leaf_size and a_max + b_max > 0:
             mid = _split(words, perm, lo, hi, counts, n_iter)
         if mid == lo or mid == hi:  # a leaf: its rows, coded against its representative
             for i in range(lo, hi):
                 r = perm[i]
-                rows_t[i, ROW], rows_t[i, SIZE], rows_t[i, RSTART] = r, sizes[r], rk
                 k = _diff(words[r], rep, r_ent, rk)
                 k2 = _diff(rep, words[r], r_ent, k)
                 if k2 - rk >= sizes[r]:  # the row is shorter than its difference
                     k = _diff(words[r], zero, r_ent, rk)
                     k2 = k
-                    rows_t[i, ABS] = 1
-                rows_t[i, RMID], rows_t[i, REND] = k, k2
+                    meta[i, ABS] = 1
+                meta[i, NPLUS], meta[i, NMINUS], meta[i, SIZE] = k - rk, k2 - k, sizes[r]
                 rk = k2
         else:
             if sp + 2 > prep.shape[0]:
@@ -259,14 +261,14 @@ def build_tree(words, sizes, n_channels, leaf_size, n_iter, ent_proto):
             stack[sp, 0], stack[sp, 1], stack[sp, 2], stack[sp, 3] = mid, hi, v, 1
             stack[sp + 1, 0], stack[sp + 1, 1], stack[sp + 1, 2], stack[sp + 1, 3] = lo, mid, v, 0
             sp += 2
-    return nodes[:n_nodes].copy(), d_ent[:dk].copy(), rows_t, r_ent[:rk].copy()
+    return nodes[:n_nodes].copy(), d_ent[:dk].copy(), perm, meta, r_ent[:rk].copy()
 
 
 # -- querying a forest ------------------------------------------------------------------
 
 
-@numba.njit(cache=True)
-def query_forest(roots, nodes, d_ent, rows_t, r_ent, qd, nq, req, out):
+@numba.njit(cache=True, nogil=True)
+def query_forest(roots, nodes, d_ent, perm, meta, r_ent, qd, nq, req, out):
     """Walk the trees from their roots, accepting or rejecting whole subtrees by bounds.
 
     A node's exact overlap s is its parent's plus the hits of its delta; every row x
@@ -289,7 +291,7 @@ def query_forest(roots, nodes, d_ent, rows_t, r_ent, qd, nq, req, out):
             s -= qd[d_ent[k]]
         if s - nodes[v, A] >= req[min(nq, nodes[v, SMAX])]:
             for i in range(nodes[v, LO], nodes[v, HI]):
-                _set(out, rows_t[i, ROW])
+                _set(out, perm[i])
             continue
         if s + nodes[v, B] < req[min(nq, nodes[v, SMIN])]:
             continue
@@ -298,21 +300,22 @@ def query_forest(roots, nodes, d_ent, rows_t, r_ent, qd, nq, req, out):
             st_v[sp + 1], st_s[sp + 1] = nodes[v, LEFT], s
             sp += 2
             continue
+        a = nodes[v, RSTART]
         for i in range(nodes[v, LO], nodes[v, HI]):
-            need = req[min(nq, rows_t[i, SIZE])]
-            a, m, b = rows_t[i, RSTART], rows_t[i, RMID], rows_t[i, REND]
-            if rows_t[i, ABS]:
+            n_plus, n_minus = np.int64(meta[i, NPLUS]), np.int64(meta[i, NMINUS])
+            need = req[min(nq, np.int64(meta[i, SIZE]))]
+            m = a + n_plus
+            b = m + n_minus
+            if meta[i, ABS]:
                 sx = 0
-                for k in range(a, b):
+                for k in range(a, m):
                     sx += qd[r_ent[k]]
+            elif s - n_minus >= need:  # the row's own bounds first: free
+                sx = need
+            elif s + n_plus < need:
+                sx = -1
             else:
-                # The row's own bounds first (free), then its missing channels, then
-                # its extra ones, stopping as soon as the answer is known.
-                if s - (b - m) >= need:
-                    _set(out, rows_t[i, ROW])
-                    continue
-                if s + (m - a) < need:
-                    continue
+                # Then its dropped channels, then its added ones, until the answer is known.
                 sx = s
                 for k in range(m, b):
                     sx -= qd[r_ent[k]]
@@ -321,4 +324,5 @@ def query_forest(roots, nodes, d_ent, rows_t, r_ent, qd, nq, req, out):
                     sx += qd[r_ent[k]]
                     k += 1
             if sx >= need:
-                _set(out, rows_t[i, ROW])
+                _set(out, perm[i])
+            a = b

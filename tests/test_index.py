@@ -214,21 +214,26 @@ def _tree_inputs(seed, n=300, n_channels=500):
 def test_tree_bounds_hold(seed):
     """Every row below a node lacks at most A and adds at most B channels to its P."""
     packed, sizes, states, n_channels = _tree_inputs(seed)
-    nodes, d_ent, rows, r_ent = ix.build_tree(packed, sizes, n_channels, leaf_size=5)
+    nodes, d_ent, perm, meta, r_ent = ix.build_tree(packed, sizes, n_channels, leaf_size=5)
     reps = []
     for v, nd in enumerate(nodes):
         parent = next((reps[p] for p in range(v) if v in (nodes[p, ix.LEFT], nodes[p, ix.RIGHT])), set())
         rep = (parent | set(d_ent[nd[ix.DSTART] : nd[ix.DMID]])) - set(d_ent[nd[ix.DMID] : nd[ix.DEND]])
         reps.append(rep)
-        below = [set(states[r]) for r in rows[nd[ix.LO] : nd[ix.HI], ix.ROW]]
+        below = [set(states[r]) for r in perm[nd[ix.LO] : nd[ix.HI]]]
         assert max(len(rep - x) for x in below) == nd[ix.A]
         assert max(len(x - rep) for x in below) == nd[ix.B]
+        assert min(map(len, below)) == nd[ix.SMIN] and max(map(len, below)) == nd[ix.SMAX]
         if nd[ix.LEFT] < 0:
-            for rt in rows[nd[ix.LO] : nd[ix.HI]]:
-                plus, minus = set(r_ent[rt[ix.RSTART] : rt[ix.RMID]]), set(r_ent[rt[ix.RMID] : rt[ix.REND]])
-                base = set() if rt[ix.ABS] else rep
-                assert (base | plus) - minus == set(states[rt[ix.ROW]])
-    assert sorted(rows[:, ix.ROW]) == list(range(len(states)))
+            k = nd[ix.RSTART]
+            for i in range(nd[ix.LO], nd[ix.HI]):
+                n_plus, n_minus, size, absolute = meta[i]
+                plus, minus = set(r_ent[k : k + n_plus]), set(r_ent[k + n_plus : k + n_plus + n_minus])
+                k += n_plus + n_minus
+                base = set() if absolute else rep
+                assert (base | plus) - minus == set(states[perm[i]]) and minus <= base
+                assert size == len(states[perm[i]])
+    assert sorted(perm) == list(range(len(states)))
 
 
 @pytest.mark.parametrize("seed", range(3))
