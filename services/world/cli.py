@@ -7,6 +7,7 @@ a picture of a state's channels.
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import importlib.util
 
@@ -20,7 +21,8 @@ def add_arguments(parser) -> None:
     sub = parser.add_subparsers(dest="world_command", metavar="{render}")
     if importlib.util.find_spec(RENDER):
         render = importlib.import_module(RENDER)
-        p = sub.add_parser("render", help=render.__doc__.strip().splitlines()[0], description=render.__doc__)
+        p = sub.add_parser("render", help=render.__doc__.strip().splitlines()[0], description=render.__doc__,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
         render.add_arguments(p)
 
 
