@@ -14,6 +14,7 @@ the build time and the mean number of candidates (matching rows) per query.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import json
 import os
@@ -43,6 +44,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--step", type=float, default=ArmLikeConfig.step,
                         help="largest joint step of the synthetic world (rad); larger means fewer "
                              "candidates per query (default: %(default)s)")
+    parser.add_argument("--base-radius", type=float, default=ArmLikeConfig.base_radius,
+                        help="radius (px) of the always-visible base blob; 0 hides the base as the "
+                             "PyBullet arm world does (default: %(default)s)")
+    parser.add_argument("--link-radius", type=float, default=ArmLikeConfig.link_radius,
+                        help="half-width (px) of the moving links (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the stored and the query streams")
     parser.add_argument("--out", metavar="FILE", help="also write the results as JSON to FILE")
     parser.add_argument("--json", action="store_true", help="end the output with one line of JSON")
@@ -59,24 +65,23 @@ def _ms(times: list[float], q: float) -> float:
     return round(float(np.percentile(times, q)) * 1e3, 4)
 
 
-def _time_index(index, queries, threshold):
-    times, results = [], []
-    for q in queries:
+def _time(index, rows, counts, queries, threshold, brute_at):
+    """Latencies of the index on every query and of brute force on those in brute_at,
+    interleaved so that both see the same load; the numbers of matches; exactness."""
+    times, b_times, cands, exact = [], [], [], True
+    for i, q in enumerate(queries):
         t0 = time.perf_counter()
-        rows = index.query(q, threshold)
+        found = index.query(q, threshold)
         times.append(time.perf_counter() - t0)
-        results.append(rows)
-    return times, results
-
-
-def _time_brute(rows, counts, queries, threshold, n_channels):
-    times, results = [], []
-    for q in queries:
-        t0 = time.perf_counter()
-        found = np.flatnonzero(match_mask_packed(rows, counts, pack(q, n_channels), threshold))
-        times.append(time.perf_counter() - t0)
-        results.append(found)
-    return times, results
+        cands.append(len(found))
+        if i in brute_at:
+            t0 = time.perf_counter()
+            want = np.flatnonzero(match_mask_packed(rows, counts, pack(q, index.n_channels), threshold))
+            b_times.append(time.perf_counter() - t0)
+            exact &= bool(np.array_equal(found, want))
+            del want
+        del found  # dropped as a caller would, so that its memory is reused
+    return times, b_times, np.array(cands), exact
 
 
 def _add_cost_us(config: ArmLikeConfig, seed: int, n_channels: int, threshold: float) -> float:
@@ -90,8 +95,7 @@ def _add_cost_us(config: ArmLikeConfig, seed: int, n_channels: int, threshold: f
     return (time.perf_counter() - t0) / 10_000 * 1e6
 
 
-def run(sizes, n_queries, n_copies, n_brute, threshold, step, seed, log=print) -> dict:
-    config = ArmLikeConfig(step=step)
+def run(sizes, n_queries, n_copies, n_brute, threshold, config: ArmLikeConfig, seed, log=print) -> dict:
     stored = ArmLikeStates(seed, config)
     fresh = ArmLikeStates(seed + 1_000_003, config).states(n_queries)  # same distribution, other draws
     rng = np.random.default_rng(seed + 17)
@@ -109,28 +113,26 @@ def run(sizes, n_queries, n_copies, n_brute, threshold, step, seed, log=print) -
         copies = [kept[i] for i in rng.choice(len(kept), n_copies)] if n_copies else []
         queries = fresh + copies
         index.query(queries[0])  # the first call loads the compiled kernels
+        brute_at = set(np.linspace(0, len(queries) - 1, min(n_brute, len(queries))).astype(int).tolist())
+        rows = np.ascontiguousarray(index.packed_rows())  # brute force at its best: contiguous
+        counts = popcount_rows(rows)
         gc.disable()
         try:
-            times, found = _time_index(index, queries, threshold)
-            rows = np.ascontiguousarray(index.packed_rows())  # brute force at its best: contiguous
-            counts = popcount_rows(rows)
-            pick = np.unique(np.linspace(0, len(queries) - 1, min(n_brute, len(queries))).astype(int))
-            b_times, b_found = _time_brute(rows, counts, [queries[i] for i in pick], threshold, n_channels)
+            times, b_times, cands, exact = _time(index, rows, counts, queries, threshold, brute_at)
         finally:
             gc.enable()
-        exact = all(np.array_equal(found[i], b) for i, b in zip(pick, b_found))
         del rows
-        cands = np.array([len(f) for f in found])
         r = {
             "size": size,
             "index_p50_ms": _ms(times, 50), "index_p99_ms": _ms(times, 99),
             "brute_p50_ms": _ms(b_times, 50), "brute_p99_ms": _ms(b_times, 99),
             "speedup": round(float(np.median(b_times) / np.median(times)), 2),
             "build_s": round(build_s, 3), "build_us_per_row": round(build_s / size * 1e6, 2),
+            "active_mean": round(float(np.mean([len(q) for q in fresh])), 1) if fresh else None,
             "candidates_mean": round(float(cands.mean()), 1),
             "candidates_fraction": round(float(cands.mean()) / size, 4),
             "candidates_fresh_mean": round(float(cands[: len(fresh)].mean()), 1) if fresh else None,
-            "queries": len(queries), "brute_queries": len(pick), "exact": bool(exact),
+            "queries": len(queries), "brute_queries": len(b_times), "exact": exact,
             "index_mb": round(index.info()["bytes"] / 2**20, 1),
         }
         results.append(r)
@@ -139,7 +141,7 @@ def run(sizes, n_queries, n_copies, n_brute, threshold, step, seed, log=print) -
     return {
         "results": results,
         "config": {
-            "threshold": threshold, "step": step, "seed": seed, "n_channels": n_channels,
+            "threshold": threshold, "world": dataclasses.asdict(config), "seed": seed, "n_channels": n_channels,
             "backend": index.backend, "add_us_amortized": round(_add_cost_us(config, seed, n_channels, threshold), 1),
             "cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
         },
@@ -162,8 +164,9 @@ def _table(report: dict) -> str:
 
 def main(args) -> int:
     log = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else print
+    config = ArmLikeConfig(step=args.step, base_radius=args.base_radius, link_radius=args.link_radius)
     report = run(_sizes(args.sizes), args.queries, args.copies, args.brute_queries,
-                 args.threshold, args.step, args.seed, log=log)
+                 args.threshold, config, args.seed, log=log)
     print(_table(report))
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
