@@ -379,6 +379,10 @@ def test_dockerfile_builds_from_the_repository_and_runs_slearn():
     # The build context is the repository: only what the image needs, never a key.
     ignore = (DEPLOY / "Dockerfile.dockerignore").read_text().splitlines()
     assert "**" in ignore and "deploy/zenoh/**/*.pem" in ignore and not any(".venv" in l and l.startswith("!") for l in ignore)
+    for op, rest in ins:  # everything the image copies is let into the context
+        if op == "COPY" and not rest.startswith("--from"):
+            for src in rest.split()[:-1]:
+                assert f"!{src}" in ignore or f"!{src}/**" in ignore, f"{src} is excluded from the build context"
 
 
 # -- docker compose ----------------------------------------------------------------------
