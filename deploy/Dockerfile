@@ -27,7 +27,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 COPY --from=build /wheels /wheels
 RUN pip install --no-cache-dir --no-index --find-links /wheels slearn \
     && rm -rf /wheels \
-    && useradd --system --uid 10001 --user-group --home-dir /var/lib/slearn slearn \
+    && groupadd --system --gid 10001 slearn \
+    && useradd --system --uid 10001 --gid 10001 --home-dir /var/lib/slearn --shell /usr/sbin/nologin slearn \
     && mkdir -p /var/lib/slearn/engine /etc/slearn/tls /etc/slearn/auth \
     && chown -R slearn:slearn /var/lib/slearn
 COPY deploy/zenoh /etc/slearn/zenoh
