@@ -344,6 +344,23 @@ def test_two_routers_from_router_json5_form_one_network(tmp_path):
             token.undeclare()
 
 
+
+def test_a_client_with_client_json5_comes_back_when_its_router_restarts(tmp_path):
+    """A router can be restarted (upgraded, moved) without restarting the services on it."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    got = []
+    first = router(tmp_path, ZENOH / "router.json5", ep, "router-1")
+    try:
+        with zenoh.open(client_conf(ep, ZENOH / "client.json5")) as service:
+            service.declare_subscriber(keys.key("default", keys.WORLD_STATE), lambda s: got.append(s.payload.to_bytes()))
+            with zenoh.open(client_conf(ep)) as other:
+                until_received(lambda m: other.put(keys.key("default", keys.WORLD_STATE, "w0"), m), got, b"before")
+            first.stop()
+            with router(tmp_path, ZENOH / "router.json5", ep, "router-2"), zenoh.open(client_conf(ep)) as other:
+                until_received(lambda m: other.put(keys.key("default", keys.WORLD_STATE, "w0"), m), got, b"after", 30)
+    finally:
+        first.stop()
+
 # -- the image ---------------------------------------------------------------------------
 
 
