@@ -288,10 +288,10 @@ class SimilarityIndex(_RowStore):
         n_channels: int,
         threshold: float = DEFAULT_THRESHOLD,
         *,
-        leaf_size: int = 32,
+        leaf_size: int = 64,
         flush_rows: int = 2048,
         segment_rows: int = 131072,
-        split_iterations: int = 2,
+        split_iterations: int = 1,
         backend: str = "auto",
     ):
         super().__init__(n_channels, threshold, pad=8)  # rows as whole uint64 words
@@ -461,7 +461,7 @@ def _split(packed, rows, n_channels, n_iter):
     return rows[~side], rows[side]
 
 
-def build_tree(packed, sizes, n_channels, leaf_size=32, n_iter=2, ent_dtype=np.uint16):
+def build_tree(packed, sizes, n_channels, leaf_size=64, n_iter=1, ent_dtype=np.uint16):
     """The cluster tree over rows 0..S-1 of ``packed`` (S, stride) uint8, none of them empty.
 
     Returns ``(nodes, d_ent, perm, meta, r_ent)``. ``nodes`` has a row per node (columns
