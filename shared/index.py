@@ -6,7 +6,8 @@ returns exactly the rows that this brute-force comparison (:class:`BruteForceInd
 ``shared.similarity.match_mask_packed``) returns, without looking at every stored state.
 
 Structure: a forest of *cluster trees* over the packed rows. Each tree node holds a
-representative set P (the channels active in most of its rows), the largest numbers of
+representative set P (the channels active in most of its rows, by a vote of at most a few
+hundred of them: any P keeps the index exact, a close one keeps it fast), the largest numbers of
 channels by which a row below it lacks P (``A``) or adds to P (``B``), and the range of the
 rows' sizes. A query computes the exact overlap ``s = |q & P|`` of every node it visits
 from its parent's (a node stores only its difference from its parent, a few channels),
@@ -147,7 +148,10 @@ class _RowStore:
         return self._n_live
 
     def packed_rows(self) -> np.ndarray:
-        """All rows ever added as packed bits, ``(n_rows, n_bytes)`` uint8 (a view)."""
+        """All rows ever added as packed bits, ``(n_rows, n_bytes)`` uint8.
+
+        A view (no copy), valid until the next add; removed rows are still in it.
+        """
         return self._packed.view[:, : self.n_bytes]
 
     def add(self, state: np.ndarray) -> int:
@@ -300,7 +304,7 @@ class SimilarityIndex(_RowStore):
         self.leaf_size, self.flush_rows, self.segment_rows = int(leaf_size), int(flush_rows), int(segment_rows)
         self.split_iterations = int(split_iterations)
         self._nb = _numba_kernels(backend)
-        self._ent_dtype = np.uint16 if self.n_channels <= 1 << 16 else np.uint32
+        self._ent_dtype = np.uint16 if self.n_channels < 1 << 16 else np.uint32  # also holds sizes
         self._big, self._small = _Forest(self._ent_dtype), _Forest(self._ent_dtype)
         # Rows [0, small_start) are in big trees, [small_start, tail_start) in small ones,
         # [tail_start, n_rows) in the tail.
@@ -412,6 +416,7 @@ def _numba_kernels(backend: str):
 
 
 # -- the readable twins of shared.index_numba --------------------------------------------
+# They live here, beside the structure they explain, which is why this file is long.
 
 
 def _ranges(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
