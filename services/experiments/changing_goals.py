@@ -1,0 +1,100 @@
+"""Changing goals (section I.A, the dynamic TD problem): after the grasp, a goal the learners never had.
+
+Both learners train on the grasp from nothing (same World, seeds, curriculum, budget).
+Then the Agent switches the goal to another previously visited state, expressed in raw
+channels: one plan-view pixel of the table that the library's stored states show the arm
+over (the most often visited one at least ``min_distance`` pixels from every pixel the arm
+covers at the start poses, so the start does not already satisfy it). Both are measured
+at the same fixed progress (the lower of their final p) for ``phase_moves`` moves: moves to
+the first success, success rate, and the move at which they meet the curriculum's
+threshold (5 successes in 100 moves), beside random commands on the same goal. Then the
+goal switches back to the grasp for another ``phase_moves`` moves. S-Learning judges its
+stored trails against the new goal at once (``GoalView``): a trail that passed over the
+pixel is a plan to it. Q-learning's values are for the grasp; it must learn the new goal
+again.
+
+Budget: 100,000 training moves per learner on the arm world (two runs of about 8-11
+minutes), then 5 phases of 5,000 moves; about 25 minutes, capped at 38.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.experiments.common import eval_progress, phase, plot_panels, run_result, train
+from services.runner_serial import make_learner
+from shared.goals import ChannelGoal, GoalSet
+
+FULL = {"world": "arm", "moves": 100_000, "phase_moves": 5_000, "min_distance": 4}
+QUICK = {"world": "planar", "moves": 6_000, "phase_moves": 1_500, "min_distance": 1}
+NAMES = {"slearn": "S-Learning", "qlearn": "Q-learning", "random": "random"}
+
+
+def region_goal(library, world, p: float, min_distance: float, starts: int = 50) -> tuple[ChannelGoal, dict]:
+    """The new goal: the plan-view pixel that stored states show covered most often, among
+    those at least ``min_distance`` pixels from every pixel covered at ``starts`` start poses."""
+    layout = world.layout
+    vision = layout["vision"]
+    side = int(round(vision.size ** 0.5))
+    rows = np.concatenate([seq.rows for seq in library.sequences.values()])
+    bits = np.unpackbits(library.index.packed_rows()[rows], axis=1, count=layout.size)
+    freq = bits[:, vision.offset : vision.stop].mean(axis=0).reshape(side, side)
+    covered = np.zeros((side, side), bool)
+    for _ in range(starts):
+        obs, _ = world.reset(options={"progress": p})
+        covered |= obs[vision.offset : vision.stop].reshape(side, side).astype(bool)
+    ys, xs = np.nonzero(covered)
+    grid_y, grid_x = np.mgrid[0:side, 0:side]
+    dist = np.sqrt((grid_y[..., None] - ys) ** 2 + (grid_x[..., None] - xs) ** 2).min(axis=-1)
+    for d in (min_distance, 2, 1):
+        score = np.where((dist >= d) & ~covered, freq, 0.0)
+        if score.max() > 0:
+            break
+    y, x = np.unravel_index(int(np.argmax(score)), score.shape)
+    channel = vision.offset + int(y) * side + int(x)
+    info = {"pixel": [int(y), int(x)], "channel": channel, "stored_state_fraction": float(freq[y, x]),
+            "distance_from_start_pixels": float(dist[y, x]), "stored_states": int(len(rows))}
+    return ChannelGoal((channel,), name=f"arm over plan-view pixel ({y}, {x})"), info
+
+
+def run(ctx) -> dict:
+    P = ctx.params
+    runners, training = {}, {}
+    try:
+        for k, learner in enumerate(("slearn", "qlearn")):
+            runners[learner], summary = train(ctx, learner, share=0.4 if k == 0 else 0.6)
+            training[learner] = run_result(runners[learner], summary)
+        p = eval_progress(*training.values())
+        s_run, q_run = runners["slearn"], runners["qlearn"]
+        grasp = s_run.agent.goals
+        goal, goal_info = region_goal(s_run.library, s_run.world, p, P["min_distance"])
+        new = GoalSet([goal])
+        ctx.log(f"new goal: {goal.name} (in {goal_info['stored_state_fraction']:.1%} of stored states), p {p}")
+        learners = {"slearn": (s_run, s_run.learner), "qlearn": (q_run, q_run.learner),
+                    "random": (q_run, make_learner("random", q_run.world, q_run.agent, None, q_run.cfg, ctx.seed + 7))}
+        phases = {"new_goal": {}, "grasp_again": {}}
+        for name, (runner, learner) in learners.items():
+            runner.agent.set_goals(new)
+            phases["new_goal"][name] = phase(runner, learner, P["phase_moves"], p, stop=ctx.stop_at(0.3))
+            runner.agent.set_goals(grasp)
+        for name in ("slearn", "qlearn"):
+            runner, learner = learners[name]
+            phases["grasp_again"][name] = phase(runner, learner, P["phase_moves"], p, stop=ctx.stop_at(0.5))
+        q_lib = {"slearn_library_after": s_run.library.stats()["success_sequences"]}
+    finally:
+        for r in runners.values():
+            r.close()
+    ng, ga = phases["new_goal"], phases["grasp_again"]
+    order = list(ng)
+    plot_panels(ctx.out / "changing-goals.png", [
+        {"title": f"new goal ({goal.name}), p = {p}", "ylabel": "successes per 100 moves", "groups": order,
+         "bars": {"new goal": [100 * ng[n]["success_rate"] for n in order],
+                  "grasp again": [100 * ga[n]["success_rate"] if n in ga else None for n in order]}},
+        {"title": "moves to the first success on the new goal", "ylabel": "moves", "groups": order,
+         "bars": {"first success": [ng[n]["first_success"] or P["phase_moves"] for n in order],
+                  "5 in 100 moves": [ng[n]["threshold_at"] or P["phase_moves"] for n in order]}},
+    ], title=f"Changing goals on the {ctx.world} world (seed {ctx.seed}); a missing event is drawn at the phase length")
+    head = "; ".join(f"{NAMES[n]}: first success at move {ng[n]['first_success']}, "
+                     f"{100 * ng[n]['success_rate']:.1f} per 100 moves" for n in order)
+    return {"training": training, "eval_progress": p, "goal": goal.to_dict(), "goal_choice": goal_info,
+            "phases": phases, **q_lib, "headline": head}

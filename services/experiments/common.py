@@ -1,0 +1,259 @@
+"""What the experiments share: their context, seeded training runs, phases at a fixed p, plots.
+
+Training is :class:`services.runner_serial.SerialRunner` (the same Engine library, Planner,
+curriculum and World as `slearn learn`), one move budget per run and a wall-clock cap so a
+command always ends in time (a run cut by the cap says so in the result: ``stopped_early``).
+A *phase* measures a trained learner at a fixed progress p (Eq. 2 with alpha = 0, so the
+start distribution stays put) while it goes on learning, as it would in service: successes,
+the move of the first success and the move at which the curriculum's threshold (n_t = 5
+successes in the last 100 moves) is met.
+"""
+
+from __future__ import annotations
+
+import copy
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from services.runner_serial import LearnConfig, SerialRunner, make_learner, run_episode
+from shared.curriculum import Curriculum, CurriculumConfig
+from shared.library import SequenceLibrary
+from shared.metrics import ProgressPrinter
+from shared.planner import PlannerConfig
+
+MARKS = (25, 50, 75, 100)
+PAPER_MOVES_TO_100 = 280_000
+"""The paper: "The training time required to reach p = 100 for the first time was
+approximately 280,000 movements"."""
+
+
+@dataclass
+class Context:
+    """One experiment command: its name, seed, budget and run folder."""
+
+    name: str
+    seed: int
+    quick: bool
+    out: Path
+    params: dict
+    """The budget: FULL or QUICK of the experiment, with the command line's overrides."""
+    minutes: float
+    """Wall-clock cap of the whole command: runs stop early rather than overrun it."""
+    command: str
+    quiet: bool = True
+    args: Any = None
+    """The parsed command line (for an experiment's own flags)."""
+    t0: float = field(default_factory=time.monotonic)
+
+    @property
+    def world(self) -> str:
+        return self.params["world"]
+
+    @property
+    def moves(self) -> int:
+        return int(self.params["moves"])
+
+    @property
+    def deadline(self) -> float:
+        return self.t0 + 60.0 * self.minutes
+
+    def stop_at(self, share: float, reserve: float = 20.0) -> Callable[[], bool]:
+        """A stop test for the next run: it may use ``share`` of the time left (less a reserve)."""
+        end = time.monotonic() + max(share * (self.deadline - time.monotonic() - reserve), 1.0)
+        return lambda: time.monotonic() >= end
+
+    def log(self, msg: str) -> None:
+        if not self.quiet:
+            print(f"[{self.name} {time.monotonic() - self.t0:7.0f}s] {msg}", file=sys.stderr, flush=True)
+
+    def printer(self) -> ProgressPrinter:
+        return ProgressPrinter(stream=sys.stderr, interval=60.0, quiet=self.quiet)
+
+
+def train(ctx: Context, learner: str = "slearn", label: str | None = None, moves: int | None = None,
+          planner: PlannerConfig | None = None, share: float = 1.0, seed: int | None = None,
+          world: str | None = None) -> tuple[SerialRunner, dict[str, Any]]:
+    """A seeded learning run from scratch (empty library / table), its metrics in ``out/label``.
+
+    The runner is returned open (its World, learner and library can go on); close it after.
+    """
+    budget = ctx.moves if moves is None else int(moves)
+    cfg = LearnConfig(world=world or ctx.world, learner=learner, moves=budget, seed=ctx.seed if seed is None else seed,
+                      log_every=max(100, budget // 500), planner=planner or PlannerConfig())
+    label = label or learner
+    runner = SerialRunner(cfg, ctx.out / label, ctx.printer())
+    ctx.log(f"{label}: {learner} on {cfg.world}, {budget:,} moves, seed {cfg.seed}")
+    summary = runner.run(stop=ctx.stop_at(share))
+    summary["stopped_early"] = summary["moves"] < budget
+    summary["budget"] = budget
+    ctx.log(f"{label}: p {summary['p']:.2f} (max {summary['max_p']:.2f}) after {summary['moves']:,} moves, "
+            f"{summary['seconds']:.0f} s")
+    return runner, summary
+
+
+def run_result(runner: SerialRunner, summary: dict[str, Any]) -> dict[str, Any]:
+    """The figures of one learning run that go into a result: milestones, final p, curve."""
+    rows = runner.metrics.rows
+    out = {k: summary[k] for k in ("learner", "world", "seed", "moves", "seconds", "moves_per_s", "p", "max_p",
+                                   "success_rate", "episodes", "successes", "budget", "stopped_early")}
+    out["first_reach"] = {str(m): summary["first_reach"].get(str(m)) for m in MARKS}
+    out["library"] = summary.get("library_stats")
+    if "qtable" in rows[-1]:
+        out["qtable"] = rows[-1]["qtable"]
+    out["curve"] = curve(rows)
+    return out
+
+
+def curve(rows: list[dict], keys=("moves", "seconds", "p", "success_rate"), points: int = 400) -> dict[str, list]:
+    """Metric rows as columns, thinned to about ``points`` rows (the last row always kept)."""
+    step = max(1, len(rows) // points)
+    picked = rows[::step] + ([rows[-1]] if (len(rows) - 1) % step else [])
+    return {k: [round(float(r[k]), 4) for r in picked if k in r] for k in keys}
+
+
+def first_reach(rows: list[dict], marks=MARKS, x: str = "moves") -> dict[str, Any]:
+    """For each mark, ``x`` at the first row whose p reaches it (None if none does)."""
+    out = {}
+    for m in marks:
+        hit = next((r for r in rows if r["p"] >= m), None)
+        out[str(m)] = None if hit is None else hit[x]
+    return out
+
+
+def rows_of(result: dict[str, Any]) -> list[dict]:
+    """A result's curve back as metric rows (for plot_progress)."""
+    c = result["curve"]
+    return [dict(zip(c, vals)) for vals in zip(*c.values())]
+
+
+# -- trained learners: copies, and phases at a fixed progress ---------------------------------
+
+def clone_learner(runner: SerialRunner, seed: int):
+    """A fresh learner with the trained one's knowledge (library copy or Q-table copy)."""
+    cfg = runner.cfg
+    if cfg.learner == "slearn":
+        lib = runner.library
+        library = SequenceLibrary.from_snapshot(lib.snapshot(), lib.n_channels, lib.config)
+        return make_learner("slearn", runner.world, runner.agent, library, cfg, seed=seed)
+    learner = make_learner(cfg.learner, runner.world, runner.agent, None, cfg, seed=seed)
+    if hasattr(runner.learner, "q"):
+        learner.q = copy.deepcopy(runner.learner.q)
+    return learner
+
+
+def phase(runner: SerialRunner, learner, moves: int, p: float, until_threshold: bool = False,
+          stop: Callable[[], bool] | None = None, first: int | None = None) -> dict[str, Any]:
+    """Run ``learner`` on the runner's World at fixed progress ``p`` for ``moves`` moves.
+
+    The learner keeps learning (an S-Learning library ingests every episode). Returns the
+    successes, success rate, the move of the first success and the move at which the
+    threshold of Eq. 2 (n_t successes in the last ``window`` moves) was first met
+    (``threshold_at``); with ``until_threshold`` the phase ends there. With ``first`` it
+    also counts the successes of the first ``first`` moves (``early_rate``).
+    """
+    cc = runner.cfg.curriculum
+    cur = Curriculum(CurriculumConfig(alpha=0.0, n_t=cc.n_t, window=cc.window, p_start=p))
+    library = getattr(learner, "library", None)
+    tally = {"moves": 0, "successes": 0, "first_success": None, "threshold_at": None, "early": 0}
+
+    def on_move(reached: bool) -> None:
+        tally["moves"] += 1
+        if reached:
+            tally["successes"] += 1
+            tally["early"] += first is not None and tally["moves"] <= first
+            if tally["first_success"] is None:
+                tally["first_success"] = tally["moves"]
+        if tally["threshold_at"] is None and cur.n_s >= cc.n_t:
+            tally["threshold_at"] = tally["moves"]
+
+    while tally["moves"] < moves and not (until_threshold and tally["threshold_at"] is not None):
+        if stop is not None and stop():
+            break
+        episode, _, _ = run_episode(runner.world, learner, cur, on_move)
+        if episode is not None and library is not None:
+            library.ingest(episode)
+    tally["success_rate"] = tally["successes"] / max(tally["moves"], 1)
+    early = tally.pop("early")
+    if first is not None:
+        tally["early_rate"] = early / max(min(first, tally["moves"]), 1)
+    tally["p"] = p
+    return tally
+
+
+def eval_progress(*summaries: dict[str, Any], cap: float | None = None) -> float:
+    """A progress both learners have trained at: the lower of their final p (floored at 0)."""
+    p = max(0.0, min(float(s["p"]) for s in summaries))
+    return round(min(p, cap) if cap is not None else p, 2)
+
+
+# -- plots ----------------------------------------------------------------------------------
+
+def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
+    """Several small plots side by side in one PNG.
+
+    A panel is ``{"title", "xlabel", "ylabel", "lines": {label: (xs, ys)}}`` or, for grouped
+    bars, ``{"title", "ylabel", "groups": [names], "bars": {label: [value per group]}}``;
+    optional ``"ylim"``, ``"logy"`` and ``"hlines": {label: y}``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.8), dpi=90, squeeze=False)
+    for ax, panel in zip(axes[0], panels):
+        if "bars" in panel:
+            groups, bars = panel["groups"], panel["bars"]
+            width = 0.8 / max(len(bars), 1)
+            for k, (label, values) in enumerate(bars.items()):
+                xs = np.arange(len(groups)) + (k - (len(bars) - 1) / 2) * width
+                vals = [np.nan if v is None else v for v in values]
+                ax.bar(xs, vals, width, label=label)
+            ax.set_xticks(np.arange(len(groups)), groups, rotation=15, fontsize=8)
+        for label, (xs, ys) in panel.get("lines", {}).items():
+            ax.plot(xs, ys, label=label, lw=1.3)
+        for label, y in panel.get("hlines", {}).items():
+            ax.axhline(y, ls="--", lw=0.9, color="grey")
+            ax.text(ax.get_xlim()[0], y, f" {label}", va="bottom", fontsize=7, color="grey")
+        if panel.get("logy"):
+            ax.set_yscale("log")
+        if "ylim" in panel:
+            ax.set_ylim(*panel["ylim"])
+        ax.set_title(panel.get("title", ""), fontsize=9)
+        ax.set_xlabel(panel.get("xlabel", ""))
+        ax.set_ylabel(panel.get("ylabel", ""))
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def compare(ctx: Context, variants: dict[str, dict], plot: str, title: str) -> dict[str, Any]:
+    """Learning runs from scratch, one per variant (``{label: train keyword arguments, plus
+    "name" for the plot}``), same seed and budget, time shared equally; their results and one
+    progress plot of all of them."""
+    from shared.metrics import plot_progress
+
+    runs, rows = {}, {}
+    for k, (label, kw) in enumerate(variants.items()):
+        kw = dict(kw)
+        name = kw.pop("name", label)
+        runner, summary = train(ctx, label=label, share=1.0 / (len(variants) - k), **kw)
+        try:
+            runs[label] = run_result(runner, summary)
+            rows[name] = runner.metrics.rows
+        finally:
+            runner.close()
+    plot_progress(rows, ctx.out / plot, title=title)
+    return runs

@@ -1,0 +1,67 @@
+"""Daisy-chaining library sequences (section II.B, beyond the paper): moves to p = 50 and 100 with and without.
+
+With ``PlannerConfig.daisy_chain`` the Planner, when no single stored sequence leads from
+the current state to the goal, searches the library as a graph (``shared/chaining.py``):
+it follows sequences and jumps between them where a stored state matches another stored
+state by Eq. 1, and executes the fewest-moves chain it finds. Same World, seed, curriculum
+and budget with and without; the result counts the searches, the chains found and the
+time they took.
+
+Budget: 150,000 moves per variant (two runs of about 12-17 minutes each on the arm
+world), capped at 38 minutes in all; each run gets half of the time.
+"""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+
+from services.experiments.common import compare
+from shared.planner import PlannerConfig
+
+FULL = {"world": "arm", "moves": 150_000}
+QUICK = {"world": "planar", "moves": 12_000}
+
+
+@contextmanager
+def counted_chains():
+    """Count the Planner's chain searches, the chains found, their jumps and their cost."""
+    import shared.planner as planner_module
+
+    original = planner_module.chain_plan
+    stats = {"searches": 0, "found": 0, "jumps": 0, "moves": 0, "seconds": 0.0}
+
+    def counting(*args, **kwargs):
+        t0 = time.perf_counter()
+        plan = original(*args, **kwargs)
+        stats["seconds"] += time.perf_counter() - t0
+        stats["searches"] += 1
+        if plan is not None:
+            stats["found"] += 1
+            stats["jumps"] += plan.jumps
+            stats["moves"] += plan.expected
+        return plan
+
+    planner_module.chain_plan = counting
+    try:
+        yield stats
+    finally:
+        planner_module.chain_plan = original
+
+
+def run(ctx) -> dict:
+    with counted_chains() as stats:
+        runs = compare(ctx, {"single": {"planner": PlannerConfig(daisy_chain=False), "name": "single sequences"},
+                             "chained": {"planner": PlannerConfig(daisy_chain=True), "name": "daisy-chained"}},
+                       "daisy-chain.png", f"Daisy-chaining on the {ctx.world} world (seed {ctx.seed})")
+    stats["ms_per_search"] = 1000 * stats["seconds"] / max(stats["searches"], 1)
+    stats["mean_jumps"] = stats["jumps"] / max(stats["found"], 1)
+    stats["mean_moves"] = stats["moves"] / max(stats["found"], 1)
+    fr = {k: {m: r["first_reach"][m] for m in ("50", "100")} for k, r in runs.items()}
+    return {"runs": runs, "chains": stats, "first_reach": fr,
+            "final_p": {k: r["p"] for k, r in runs.items()},
+            "max_p": {k: r["max_p"] for k, r in runs.items()},
+            "headline": f"p 50 / 100 at {fr['single']['50']} / {fr['single']['100']} moves without chaining, "
+                        f"{fr['chained']['50']} / {fr['chained']['100']} with it; max p "
+                        f"{runs['single']['max_p']:.1f} / {runs['chained']['max_p']:.1f}; {stats['found']:,} chains "
+                        f"from {stats['searches']:,} searches ({stats['ms_per_search']:.2f} ms each)"}

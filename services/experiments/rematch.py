@@ -1,0 +1,33 @@
+"""Executing each plan to its end (the paper) against re-matching at every move (PlannerConfig.rematch).
+
+The paper's Planner, once it has a plan, "executes the sequence of commands contained in
+that sequence" and judges the expectation at its end. The alternative re-matches the
+newest state against the library at every move and switches when a better plan appears
+(a dropped plan gets no outcome). Same World, seed, curriculum and budget for both.
+
+Budget: 150,000 moves per variant (two runs of about 12-17 minutes each on the arm
+world), capped at 38 minutes in all; each run gets half of the time.
+"""
+
+from __future__ import annotations
+
+from services.experiments.common import compare
+from shared.planner import PlannerConfig
+
+FULL = {"world": "arm", "moves": 150_000}
+QUICK = {"world": "planar", "moves": 12_000}
+
+
+def run(ctx) -> dict:
+    runs = compare(ctx, {"execute": {"planner": PlannerConfig(rematch=False), "name": "execute plans (paper)"},
+                         "rematch": {"planner": PlannerConfig(rematch=True), "name": "re-match every move"}},
+                   "rematch.png", f"Plan execution against re-matching, {ctx.world} world (seed {ctx.seed})")
+    e, m = runs["execute"], runs["rematch"]
+    fr = {k: r["first_reach"] for k, r in runs.items()}
+    return {"runs": runs,
+            "final_p": {k: r["p"] for k, r in runs.items()},
+            "max_p": {k: r["max_p"] for k, r in runs.items()},
+            "first_reach": fr,
+            "moves_per_s": {k: r["moves_per_s"] for k, r in runs.items()},
+            "headline": f"final p: execute {e['p']:.1f} (max {e['max_p']:.1f}, p 50 at {fr['execute']['50']}), "
+                        f"rematch {m['p']:.1f} (max {m['max_p']:.1f}, p 50 at {fr['rematch']['50']})"}
