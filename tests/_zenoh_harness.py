@@ -12,7 +12,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -20,27 +19,19 @@ from pathlib import Path
 
 import zenoh
 
+from services.common.processes import free_port, wait_until  # noqa: F401 (free_port: for the tests)
+
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
 ZENOH = DEPLOY / "zenoh"
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def wait_for(predicate, timeout: float = 10.0, every: float = 0.02, what: str = "condition"):
     """Poll ``predicate`` until it returns something true; its value, or AssertionError."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(every)
+    try:
+        return wait_until(predicate, timeout, what, every)
+    except TimeoutError as e:
+        raise AssertionError(str(e)) from None
 
 
 def config_file(src: str | Path, out: Path, **overrides) -> Path:

@@ -8,8 +8,8 @@ and the library keeps its version.
 from __future__ import annotations
 
 import msgpack
-import numpy as np
 import pytest
+import zenoh
 
 from services.world import describe_world
 from shared import keys
@@ -43,6 +43,16 @@ def query(services, topic: str, payload: bytes, engine_id: str = "main"):
             return "ok", S.unpack(reply.ok.payload.to_bytes(), "changes")
         return "err", S.unpack(reply.err.payload.to_bytes(), "query")
     raise AssertionError(f"no reply on {topic}")
+
+
+class Blocking:
+    """Puts that wait for room instead of being dropped (zenoh drops puts under congestion)."""
+
+    def __init__(self, session):
+        self.session = session
+
+    def put(self, key, payload):
+        self.session.put(key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
 
 @pytest.fixture
@@ -96,7 +106,7 @@ def test_world_rejects_bad_commands_and_resets(services):
     world = services.world("w0")
     client = services.client()
     services.wait(lambda: client.world_info("w0"), 30, "the world")
-    session = client.session
+    session = Blocking(client.session)
     k = lambda topic: keys.key(services.ns, topic, "w0")  # noqa: E731
     session.put(k(keys.WORLD_RESET), S.pack({"t": "reset", "progress": 0.0}))
     services.wait(lambda: client.world_info("w0")["counts"]["resets"] == 1, 10, "a reset")
@@ -128,7 +138,7 @@ def test_planner_rejects_bad_goals_states_and_changes(services):
     planner = services.planner("p0", "w9")  # a world that never comes: the planner only listens
     st = services.wait(lambda: (s := client.planner_stats("p0"))["synced"] and s, 30, "the planner's replica")
     version, library = st["version"], st["library"]
-    session = client.session
+    session = Blocking(client.session)
     ns = services.ns
     valid_goals = {"t": "goals", "goals": [{"kind": "channels", "active": [LAYOUT.offset("goal")]}]}
     for payload in bad_payloads("goals", valid_goals, {"goals": [{"kind": "channels", "active": [10**6]}]}).values():

@@ -23,6 +23,7 @@ import uuid
 from dataclasses import dataclass, field
 
 import numpy as np
+import zenoh
 
 from services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from services.planner.replica import LibraryReplica
@@ -97,6 +98,7 @@ class PlannerService:
         self.progress_pub = session.declare_publisher(keys.key(ns, keys.PLANNER_PROGRESS, self.pid))
         self.token = session.liveliness().declare_token(keys.key(ns, keys.PLANNER_ALIVE, self.pid))
         self._pubs: dict[str, tuple] = {}
+        self._asking: dict[str, float] = {}  # world id -> when its info query went out
 
     # -- the loop ------------------------------------------------------------------------
 
@@ -138,8 +140,11 @@ class PlannerService:
 
     def _publisher(self, wid: str):
         if wid not in self._pubs:
-            self._pubs[wid] = (self.session.declare_publisher(self._topic(wid, keys.WORLD_COMMAND), express=True),
-                               self.session.declare_publisher(self._topic(wid, keys.WORLD_RESET)))
+            block = zenoh.CongestionControl.BLOCK  # a lost command or reset would stall the World
+            self._pubs[wid] = (
+                self.session.declare_publisher(self._topic(wid, keys.WORLD_COMMAND), express=True,
+                                               congestion_control=block),
+                self.session.declare_publisher(self._topic(wid, keys.WORLD_RESET), congestion_control=block))
         return self._pubs[wid]
 
     def _on_alive(self, item) -> None:
@@ -158,26 +163,31 @@ class PlannerService:
             return
         slot = self.slots.get(wid)
         if slot is None:
-            if not self._check_world(wid):
-                return
-            planner = Planner(self.replica.library, self.agent, self.n_actuators, self.n_magnitudes, self.planner_cfg,
-                              seed=int(self.rng.integers(2**31)), worker=wid, combine=self._combine)
-            slot = self.slots[wid] = Slot(wid, planner, Curriculum(self.curriculum_cfg))
-            print(f"planner {self.pid}: driving world {wid}", flush=True)
+            # Ask the World what it is without waiting: the answer comes back through the inbox,
+            # so a token whose World never answers cannot stall the move loop.
+            if wid not in self._asking:
+                self._asking[wid] = time.monotonic()
+                self.session.get(self._topic(wid, keys.WORLD_INFO), lambda r: self.inbox.put(("info", (wid, r))),
+                                 timeout=5.0)
+            return
         slot.alive = True
         self._reset(slot)
 
-    def _check_world(self, wid: str) -> bool:
-        for reply in self.session.get(self._topic(wid, keys.WORLD_INFO), timeout=5.0):
-            if reply.ok is None:
-                break
-            info = S.unpack(reply.ok.payload.to_bytes(), "goals")
-            if info.get("layout") != self.world["layout"] or info.get("n_actuators") != self.n_actuators:
-                log.error("world %s has another layout or command space than this planner's; ignored", wid)
-                return False
-            return True
-        log.warning("world %s did not answer its info query", wid)
-        return False
+    def _on_info(self, item) -> None:
+        wid, reply = item
+        if self._asking.pop(wid, None) is None or wid in self.slots:
+            return
+        if reply.ok is None:
+            raise S.ProtocolError("schema", f"world {wid} answered its info query with an error")
+        info = S.unpack(reply.ok.payload.to_bytes(), "goals")
+        if info.get("layout") != self.world["layout"] or info.get("n_actuators") != self.n_actuators:
+            log.error("world %s has another layout or command space than this planner's; ignored", wid)
+            return
+        planner = Planner(self.replica.library, self.agent, self.n_actuators, self.n_magnitudes, self.planner_cfg,
+                          seed=int(self.rng.integers(2**31)), worker=wid, combine=self._combine)
+        slot = self.slots[wid] = Slot(wid, planner, Curriculum(self.curriculum_cfg))
+        print(f"planner {self.pid}: driving world {wid}", flush=True)
+        self._reset(slot)
 
     def _combine(self, a, b):
         return combine_commands(a, b, self.world["magnitudes"])
@@ -187,6 +197,10 @@ class PlannerService:
         self._publisher(slot.wid)[1].put(S.pack({"t": "reset", "progress": slot.curriculum.p}))
 
     def _unstall(self, now: float) -> None:
+        for wid, since in list(self._asking.items()):
+            if now - since > 10.0:
+                log.warning("world %s did not answer its info query; waiting for it to come again", wid)
+                del self._asking[wid]
         for slot in self.slots.values():
             if slot.alive and now - slot.last_seen > STALL_S:
                 log.warning("world %s silent for %.0f s: resetting it", slot.wid, now - slot.last_seen)

@@ -15,6 +15,8 @@ import queue
 import signal
 import threading
 
+import zenoh
+
 from services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from shared import config as configfile
 from shared import keys
@@ -39,8 +41,9 @@ class WorldActor:
         self.counts = {"resets": 0, "moves": 0, "stale_commands": 0, "commands_after_end": 0}
         self.errors: dict[str, int] = {}
         k = lambda topic: keys.key(ns, topic, self.wid)  # noqa: E731
-        # express: the hot path sends each state at once instead of waiting to batch it.
-        self.pub = session.declare_publisher(k(keys.WORLD_STATE), express=True)
+        # express: the hot path sends each state at once instead of waiting to batch it; BLOCK:
+        # a state dropped under congestion would leave its Planner waiting for the reset timeout.
+        self.pub = session.declare_publisher(k(keys.WORLD_STATE), express=True, congestion_control=zenoh.CongestionControl.BLOCK)
         self._decls = [
             session.declare_subscriber(k(keys.WORLD_COMMAND), lambda s: self.inbox.put(("command", s.payload.to_bytes()))),
             session.declare_subscriber(k(keys.WORLD_RESET), lambda s: self.inbox.put(("reset", s.payload.to_bytes()))),
@@ -141,8 +144,6 @@ def add_arguments(p) -> None:
 
 
 def run(world, conf, ns: str, wid: str, stop: threading.Event) -> None:
-    import zenoh
-
     with zenoh.open(conf) as session:
         actor = WorldActor(world, session, ns, wid)
         print(f"world {wid} ({world.name}) up: {world.layout.size} channels", flush=True)
