@@ -5,12 +5,12 @@ import pytest
 
 from shared.agent import Agent
 from shared.channels import pack
-from shared.episode import Episode, PlanOutcome
+from shared.episode import PlanOutcome
 from shared.goals import AnyStateGoal, ChannelGoal, GoalSet, StateGoal, flag_goal, goal_from_dict
-from shared.library import LibraryConfig, SequenceLibrary
+from shared.library import SequenceLibrary
 from shared.planner import Planner, PlannerConfig
 from shared.plans import GoalView, select_plan
-from test_library import GOAL, N, cmd, episode, st
+from test_library import GOAL, N, episode, st
 
 
 def test_goal_kinds_one_state_and_packed_agree():

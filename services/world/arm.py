@@ -362,7 +362,7 @@ class ArmWorld(World):
 
     def _move(self, delta: np.ndarray) -> list[int]:
         """Execute one (noisy, limit-checked) position step; return the joints a limit clipped."""
-        cfg, c = self.config, self._client
+        cfg = self.config
         delta = delta * (1.0 + cfg.command_noise * self.np_random.standard_normal(N_CMD))
         q, _, _ = self.joint_states()
         # Step from the last target while the joint tracks it, from where it is when something
