@@ -25,19 +25,31 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, default_mode: str = "client"
                    help=f"endpoint to connect to, repeatable (default: {DEFAULT_ENDPOINT} in client mode)")
     g.add_argument("--listen", "-l", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on, repeatable")
+    g.add_argument("--user", help="zenoh user name for user/password authentication (docs/security.md)")
+    g.add_argument("--password-file", metavar="FILE",
+                   help="file holding that user's password (or set SLEARN_ZENOH_PASSWORD)")
     g.add_argument("--namespace", default=DEFAULT_NAMESPACE,
                    help=f"experiment namespace: keys are slearn/<namespace>/... (default: {DEFAULT_NAMESPACE})")
     p.set_defaults(_default_mode=default_mode)
 
 
-def zenoh_config(args=None, *, mode: str | None = None, connect=(), listen=(), file: str | None = None):
+def zenoh_config(args=None, *, mode: str | None = None, connect=(), listen=(), file: str | None = None,
+                 user: str | None = None, password: str | None = None):
     """A ``zenoh.Config`` from parsed flags (or keywords, for tests and `slearn up`)."""
+    import os
+
     import zenoh
 
     if args is not None:
         file = args.zenoh_config
         mode = args.mode or (None if file else args._default_mode)
         connect, listen = args.connect, args.listen
+        user = getattr(args, "user", None)
+        if user:
+            pw_file = getattr(args, "password_file", None)
+            password = open(pw_file).read().strip() if pw_file else os.environ.get("SLEARN_ZENOH_PASSWORD")
+            if not password:
+                raise SystemExit("--user needs --password-file FILE or SLEARN_ZENOH_PASSWORD")
     conf = zenoh.Config.from_file(file) if file else zenoh.Config()
     if not file:
         conf.insert_json5("scouting/multicast/enabled", "false")
@@ -52,6 +64,9 @@ def zenoh_config(args=None, *, mode: str | None = None, connect=(), listen=(), f
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     elif not file and effective_mode == "client":
         conf.insert_json5("listen/endpoints", "[]")
+    if user:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
     return conf
 
 

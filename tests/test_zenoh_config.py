@@ -1,0 +1,49 @@
+"""The Zenoh flags every service takes become the session config they say."""
+
+import argparse
+import json
+
+import pytest
+
+from services.common.zenoh_config import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
+
+
+def parse(*argv, mode="client"):
+    p = argparse.ArgumentParser()
+    add_zenoh_arguments(p, default_mode=mode)
+    return p.parse_args(list(argv))
+
+
+def get(conf, key):
+    return json.loads(conf.get_json(key))
+
+
+def test_defaults_connect_to_the_local_router_with_scouting_off():
+    conf = zenoh_config(parse())
+    assert get(conf, "mode") == "client"
+    assert get(conf, "connect/endpoints") == [DEFAULT_ENDPOINT]
+    assert get(conf, "scouting/multicast/enabled") is False
+
+
+def test_flags_set_mode_endpoints_and_credentials(tmp_path, monkeypatch):
+    pw = tmp_path / "pw"
+    pw.write_text("s3cret\n")
+    conf = zenoh_config(parse("--mode", "peer", "-e", "tcp/10.0.0.1:7447", "-l", "tcp/127.0.0.1:0",
+                              "--user", "world-w0", "--password-file", str(pw)))
+    assert get(conf, "mode") == "peer"
+    assert get(conf, "connect/endpoints") == ["tcp/10.0.0.1:7447"]
+    assert get(conf, "listen/endpoints") == ["tcp/127.0.0.1:0"]
+    assert get(conf, "transport/auth/usrpwd/user") == "world-w0"
+    assert get(conf, "transport/auth/usrpwd/password") == "s3cret"
+    monkeypatch.setenv("SLEARN_ZENOH_PASSWORD", "from-env")
+    assert get(zenoh_config(parse("--user", "u")), "transport/auth/usrpwd/password") == "from-env"
+    monkeypatch.delenv("SLEARN_ZENOH_PASSWORD")
+    with pytest.raises(SystemExit):
+        zenoh_config(parse("--user", "u"))
+
+
+def test_a_config_file_is_the_base(tmp_path):
+    f = tmp_path / "c.json5"
+    f.write_text('{ mode: "peer", connect: { endpoints: ["tcp/127.0.0.1:9"] } }')
+    conf = zenoh_config(parse("--config", str(f)))
+    assert get(conf, "mode") == "peer" and get(conf, "connect/endpoints") == ["tcp/127.0.0.1:9"]
