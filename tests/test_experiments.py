@@ -1,0 +1,118 @@
+"""`slearn experiment NAME --quick`: every experiment runs, writes its result and plot, and learns.
+
+The quick budgets are small (mostly the planar world), so the assertions are on the
+result's structure and on learning signals that a broken learner would fail (S-Learning
+above its start, above Q-learning, above random commands), never on a figure of a run.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from services import cli
+from services.experiments.cli import EXPERIMENTS
+
+
+def run_quick(name: str, tmp_path, *extra: str) -> dict:
+    out = tmp_path / name
+    assert cli.main(["experiment", name, "--quick", "--seed", "1", "--out", str(out), "--quiet", *extra]) == 0
+    doc = json.loads((out / "result.json").read_text())
+    assert doc["experiment"] == name and doc["seed"] == 1 and doc["quick"] is True
+    assert doc["command"].startswith(f"slearn experiment {name} --quick --seed 1")
+    assert doc["budget"]["moves"] > 0 and doc["results"]["headline"]
+    png = out / f"{name}.png"
+    assert 5_000 < png.stat().st_size < 200_000
+    return doc["results"]
+
+
+def check_run(run: dict, learner: str) -> None:
+    assert run["learner"] == learner and run["moves"] >= run["budget"] and not run["stopped_early"]
+    assert set(run["first_reach"]) == {"25", "50", "75", "100"}
+    c = run["curve"]
+    assert len(c["moves"]) == len(c["p"]) > 10 and c["p"][0] == 0.0 and c["moves"] == sorted(c["moves"])
+    assert run["max_p"] >= run["p"] and run["max_p"] == pytest.approx(max(c["p"]), abs=0.5)
+
+
+def test_help_lists_every_experiment(capsys):
+    with pytest.raises(SystemExit):
+        cli.main(["experiment", "--help"])
+    text = capsys.readouterr().out
+    for name in EXPERIMENTS:
+        assert name in text
+
+
+def test_fig4(tmp_path):
+    r = run_quick("fig4", tmp_path)
+    check_run(r, "slearn")
+    assert r["p"] > 20  # far above the start (p = 0); random commands never move p
+    reached = [m for m, v in r["first_reach"].items() if v is not None]
+    assert "25" in reached and all(r["first_reach"][a] < r["first_reach"][b] for a, b in zip(reached, reached[1:]))
+    assert r["library"]["success_sequences"] > 0 and r["paper_moves_to_100"] == 280_000
+
+
+def test_baseline(tmp_path):
+    r = run_quick("baseline", tmp_path)
+    check_run(r["runs"]["slearn"], "slearn")
+    check_run(r["runs"]["qlearn"], "qlearn")
+    assert r["runs"]["slearn"]["budget"] == r["runs"]["qlearn"]["budget"]
+    assert r["final_p"]["slearn"] > r["final_p"]["qlearn"] + 10
+    assert r["success_per_move"]["slearn"] > r["success_per_move"]["qlearn"]
+
+
+def test_rematch(tmp_path):
+    r = run_quick("rematch", tmp_path)
+    for variant in ("execute", "rematch"):
+        check_run(r["runs"][variant], "slearn")
+        assert r["max_p"][variant] > 10
+
+
+def test_daisy_chain(tmp_path):
+    r = run_quick("daisy-chain", tmp_path)
+    for variant in ("single", "chained"):
+        check_run(r["runs"][variant], "slearn")
+        assert r["max_p"][variant] > 10
+    chains = r["chains"]
+    assert 0 < chains["found"] <= chains["searches"] and chains["mean_jumps"] >= 1 and chains["mean_moves"] >= 2
+
+
+def test_changing_goals(tmp_path):
+    r = run_quick("changing-goals", tmp_path)
+    assert r["goal"]["kind"] == "channels" and len(r["goal"]["active"]) == 1
+    assert r["goal_choice"]["stored_state_fraction"] > 0
+    new, again = r["phases"]["new_goal"], r["phases"]["grasp_again"]
+    assert set(new) == {"slearn", "qlearn", "random"} and set(again) == {"slearn", "qlearn"}
+    for ph in (*new.values(), *again.values()):
+        assert ph["moves"] >= r["training"]["slearn"]["budget"] // 10 and ph["p"] == r["eval_progress"]
+    # The library serves the new goal at once: far better than Q-learning and random commands.
+    assert new["slearn"]["first_success"] is not None
+    assert new["slearn"]["success_rate"] > 1.5 * max(new["qlearn"]["success_rate"], new["random"]["success_rate"])
+    assert again["slearn"]["success_rate"] > again["qlearn"]["success_rate"]
+
+
+def test_robustness(tmp_path):
+    r = run_quick("robustness", tmp_path)
+    assert set(r["results"]) == {"frozen joint", "failed sensor", "misaligned camera", "obstruction"}
+    for per in r["results"].values():
+        for learner in ("slearn", "qlearn"):
+            case = per[learner]
+            assert 0 <= case["before"] <= 1 and 0 <= case["right_after"] <= 1
+            assert case["before_phase"]["moves"] >= 100 and case["after_phase"]["moves"] >= 1
+            assert case["recovered_at"] is None or case["recovered_at"] <= case["moves_after"]
+    # Trained S-Learning succeeds more often than trained Q-learning before the faults.
+    mean = lambda k: sum(per[k]["before"] for per in r["results"].values()) / len(r["results"])
+    assert mean("slearn") > mean("qlearn")
+    assert r["training"]["slearn"]["library"]["success_sequences"] > 0
+
+
+def test_pooling(tmp_path):
+    r = run_quick("pooling", tmp_path)
+    assert set(r["runs"]) == {"1", "2"}
+    for n, run in r["runs"].items():
+        assert run["moves"] >= 4_000 and set(run["exit_codes"].values()) == {0}
+        assert run["max_p"] > 5  # the pooled workers learnt, p moved well off 0
+        assert len(run["curve"]["moves"]) == len(run["curve"]["seconds"]) == len(run["curve"]["p"]) > 2
+    # One engine, one library, fed by both workers.
+    assert set(r["runs"]["2"]["library_workers"]) == {"w0", "w1"}
+    assert r["compare_at_p"] is None or str(r["compare_at_p"]) in r["runs"]["1"]["moves_to"]
