@@ -159,7 +159,7 @@ class _RowStore:
         q = self._check(state)
         row = self._packed.grow_zeroed(1)[0]
         np.bitwise_or.at(row, q >> 3, (0x80 >> (q & 7)).astype(np.uint8))
-        return self._added(np.array([len(q)]))[0]
+        return int(self._added(np.array([len(q)]))[0])
 
     def add_many(self, states) -> np.ndarray:
         """Append states; their new row ids. If any state is malformed, none is added."""

@@ -9,6 +9,8 @@ the synthetic arm states. No timing here: speed is `slearn bench match`.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -138,7 +140,10 @@ def test_arm_like_states_big_index():
 # -- the API the sequence library relies on ------------------------------------------------
 
 
-@pytest.mark.parametrize("cls", [SimilarityIndex, BruteForceIndex])
+NUMPY_INDEX = functools.partial(SimilarityIndex, backend="numpy")
+
+
+@pytest.mark.parametrize("cls", [SimilarityIndex, NUMPY_INDEX, BruteForceIndex])
 def test_api(cls):
     index = cls(20)
     assert index.threshold == 0.93 and index.n_rows == 0 and len(index) == 0
@@ -172,9 +177,14 @@ def test_api(cls):
         with pytest.raises(ValueError):
             index.query(np.array(bad))
     assert index.n_rows == 6
+    with pytest.raises(ValueError):  # one bad state: none of them is added
+        index.add_many([a, np.array([5, 19]), np.array([7, 3]), a])
+    assert index.n_rows == 6 and len(index.packed_rows()) == 6
+    assert index.add(np.array([2, 17])) == 6 and list(index.query(np.array([2, 17]))) == [6]
+    assert type(index.add(np.array([3]))) is int and index.add_many([]).size == 0
 
 
-@pytest.mark.parametrize("cls", [SimilarityIndex, BruteForceIndex])
+@pytest.mark.parametrize("cls", [SimilarityIndex, NUMPY_INDEX, BruteForceIndex])
 def test_packed_rows(cls):
     layout = arm_layout()
     states = ArmLikeStates(seed=1).states(50)
