@@ -250,11 +250,12 @@ class _RowStore:
         t = self.threshold if threshold is None else float(threshold)
         if not t >= self.threshold:  # also refuses NaN
             raise ValueError(f"threshold {t} is below the index's build threshold {self.threshold}")
-        if t not in self._req_cache:
+        req = self._req_cache.get(t)
+        if req is None:  # (a get, not a lookup after a test: queries may run in threads)
             if len(self._req_cache) > 16:
-                self._req_cache.clear()
-            self._req_cache[t] = required_overlap(np.arange(self.n_channels + 1, dtype=np.int64), t)
-        return self._req_cache[t]
+                self._req_cache = {}
+            req = self._req_cache[t] = required_overlap(np.arange(self.n_channels + 1, dtype=np.int64), t)
+        return req
 
     def _live_mask(self, lo: int = 0, hi: int | None = None) -> np.ndarray:
         """Whether each row lo..hi-1 is live, as bools."""

@@ -189,7 +189,7 @@ def _diff(a_words, b_words, out, k):
     return k
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def build_tree(words, sizes, n_channels, leaf_size, n_iter, ent_proto):
     """The cluster tree over rows 0..S-1 of words; same tables as shared.index.build_tree."""
     S, nw = words.shape
