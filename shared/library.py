@@ -72,6 +72,10 @@ class LibraryConfig:
     store_failures: bool = True
     """Append the events of failed plans, so the same failure can be predicted."""
 
+    def __post_init__(self):
+        if not 1 <= self.max_length < 1024:
+            raise ValueError("max_length must be in [1, 1024)")
+
 
 @dataclass
 class Sequence:
@@ -107,6 +111,11 @@ class LibraryCounters:
     """Plan outcomes for a sequence that had been removed meanwhile."""
 
 
+def position_key(seq_id, position):
+    """One int64 for (sequence id, position in it): positions are below 2**10."""
+    return np.asarray(seq_id, dtype=np.int64) * 1024 + position
+
+
 class SequenceLibrary:
     """The one shared, weighted sequence library (section II.A.4)."""
 
@@ -128,8 +137,10 @@ class SequenceLibrary:
         self.row_left = Growable(np.int16)
         self.row_kind = Growable(np.int8)
         self.row_nnz = Growable(np.int32)
-        # Per sequence id (ids are dense): weight, nan once removed.
+        # Per sequence id (ids are dense): weight (nan once removed); for failure records, the
+        # key (source id, source position) of the position their first state stands for.
         self.seq_weight = Growable(np.float64)
+        self.seq_failure_key = Growable(np.int64)
         self._failures_of: dict[int, set[int]] = {}
 
     # -- reading -------------------------------------------------------------------
@@ -300,6 +311,9 @@ class SequenceLibrary:
         self.row_nnz.extend([len(s) for s in states])
         self.seq_weight.extend(np.full(seq_id - self.next_id, np.nan))
         self.seq_weight.append(float(change["weight"]))
+        self.seq_failure_key.extend(np.full(seq_id - self.next_id, -1))
+        source = int(change.get("source", -1))
+        self.seq_failure_key.append(position_key(source, int(change.get("source_offset", 0))) if source >= 0 else -1)
         self.next_id = seq_id + 1
         seq = Sequence(
             id=seq_id,
@@ -319,25 +333,32 @@ class SequenceLibrary:
 
     # -- snapshots -------------------------------------------------------------------
 
-    def snapshot(self) -> dict[str, Any]:
-        """The whole library as changes that rebuild it (sequences in id order)."""
+    def snapshot(self, packed: bool = False) -> dict[str, Any]:
+        """The whole library as changes that rebuild it (sequences in id order).
+
+        With ``packed`` each add carries ``packed_states`` (the index's packed rows as bytes)
+        instead of sparse ``states``: no unpacking, for the Engine's snapshots of a large library.
+        """
+        rows = self.index.packed_rows()
         adds = []
         for seq in sorted(self.sequences.values(), key=lambda s: s.id):
-            adds.append(
-                {
-                    "op": "add",
-                    "id": seq.id,
-                    "kind": seq.kind,
-                    "states": self.states_of(seq),
-                    "commands": seq.commands,
-                    "weight": seq.weight,
-                    "successes": seq.successes,
-                    "failures": seq.failures,
-                    "source": seq.source,
-                    "source_offset": seq.source_offset,
-                    "worker": seq.worker,
-                }
-            )
+            add = {
+                "op": "add",
+                "id": seq.id,
+                "kind": seq.kind,
+                "commands": seq.commands,
+                "weight": seq.weight,
+                "successes": seq.successes,
+                "failures": seq.failures,
+                "source": seq.source,
+                "source_offset": seq.source_offset,
+                "worker": seq.worker,
+            }
+            if packed:
+                add["packed_states"] = [rows[int(r)].tobytes() for r in seq.rows]
+            else:
+                add["states"] = self.states_of(seq)
+            adds.append(add)
         return {"version": self.version, "next_id": self.next_id, "sequences": adds, "counters": vars(self.counters)}
 
     @classmethod

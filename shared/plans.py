@@ -27,7 +27,7 @@ import numpy as np
 
 from shared.goals import GoalSet
 from shared.growable import Growable
-from shared.library import KIND_CODE, FAILURE, SequenceLibrary
+from shared.library import FAILURE, KIND_CODE, SequenceLibrary, position_key
 from shared.similarity import required_overlap
 
 SELECT_RULES = ("length", "weight")
@@ -103,12 +103,10 @@ def select_plan(
     seq_of = library.row_seq.view[rows]
     pos = library.row_pos.view[rows].astype(np.int64)
 
-    # Failures predicted from here: (source sequence, source position) pairs.
+    # Failures predicted from here: the (source sequence, source position) each matching
+    # failure record stands for.
     fail = library.row_kind.view[rows] == KIND_CODE[FAILURE]
-    predicted: set[tuple[int, int]] = set()
-    for r, p in zip(rows[fail], pos[fail]):
-        f = library.sequences[int(library.row_seq.view[r])]
-        predicted.add((f.source, f.source_offset + int(p)))
+    predicted = library.seq_failure_key.view[seq_of[fail]] + pos[fail]
 
     tg = to_goal[rows].astype(np.int64)
     keep = tg >= 1
@@ -118,7 +116,7 @@ def select_plan(
         return None
     rows, seq_of, pos, tg = rows[keep], seq_of[keep], pos[keep], tg[keep]
     weight = library.seq_weight.view[seq_of]
-    demoted = np.fromiter(((int(s), int(p)) in predicted for s, p in zip(seq_of, pos)), bool, len(rows)) if predicted else np.zeros(len(rows), bool)
+    demoted = np.isin(position_key(seq_of, pos), predicted) if predicted.size else np.zeros(len(rows), bool)
     primary, secondary = (tg, -weight) if select == "length" else (-weight, tg)
     order = np.lexsort((secondary, primary, demoted))
     best = order[0]

@@ -17,7 +17,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from shared.channels import ChannelLayout
+from shared.channels import PACKED, ChannelLayout
 from shared.episode import Episode, PlanOutcome
 from shared.library import KINDS
 
@@ -183,8 +183,11 @@ def decode_episode(msg: dict, layout: ChannelLayout, n_actuators: int, n_magnitu
 def encode_change(change: dict[str, Any], layout: ChannelLayout) -> dict[str, Any]:
     if change["op"] != "add":
         return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in change.items()}
-    out = {k: v for k, v in change.items() if k not in ("states", "commands")}
-    out["states"] = [encode_state(layout, s) for s in change["states"]]
+    out = {k: v for k, v in change.items() if k not in ("states", "packed_states", "commands")}
+    if "packed_states" in change:  # already packed rows (a snapshot of the library)
+        out["states"] = [{"f": PACKED, "d": b} for b in change["packed_states"]]
+    else:
+        out["states"] = [encode_state(layout, s) for s in change["states"]]
     cmds = np.asarray(change["commands"])
     out["commands"] = encode_command(cmds.reshape(-1)) if cmds.size else b""
     out["weight"] = float(out["weight"])

@@ -142,3 +142,19 @@ def test_replica_replays_changes_and_snapshot_round_trips():
     }
     with pytest.raises(ValueError):
         back.apply({"op": "add", "id": 0, "kind": SUCCESS, "states": [st(1)], "commands": np.zeros((0, 2)), "weight": 1})
+
+
+def test_packed_snapshot_encodes_the_same_library():
+    from shared import schemas as S
+    from shared.channels import ChannelLayout
+
+    layout = ChannelLayout([("all", N)])
+    lib = SequenceLibrary(N)
+    lib.ingest(episode([1, 2, 3, 4], [5, 6, 7]))
+    lib.ingest(episode([5, 6, 4], [1, 2]))
+    sparse = [S.decode_change(S.encode_change(a, layout), layout, 2, 10) for a in lib.snapshot()["sequences"]]
+    packed = [S.decode_change(S.encode_change(a, layout), layout, 2, 10) for a in lib.snapshot(packed=True)["sequences"]]
+    for a, b in zip(sparse, packed):
+        assert [list(x) for x in a["states"]] == [list(x) for x in b["states"]]
+        assert {k: v for k, v in a.items() if k not in ("states", "commands")} == \
+            {k: v for k, v in b.items() if k not in ("states", "commands")}

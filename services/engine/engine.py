@@ -230,7 +230,7 @@ class Engine:
 
     def _frozen_copy(self) -> list[dict]:
         if self._frozen is None or self._frozen[0] != self.library.version:
-            snap = self.library.snapshot()
+            snap = self.library.snapshot(packed=True)
             adds = [S.encode_change(a, self.layout) for a in snap["sequences"]]
             self._frozen = (self.library.version, self.library.next_id, adds)
         return self._frozen[2]
