@@ -198,7 +198,8 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
 
     A panel is ``{"title", "xlabel", "ylabel", "lines": {label: (xs, ys)}}`` or, for grouped
     bars, ``{"title", "ylabel", "groups": [names], "bars": {label: [value per group]}}``;
-    optional ``"ylim"``, ``"logy"`` and ``"hlines": {label: y}``.
+    optional ``"ylim"``, ``"logy"``, ``"colors"`` (one per bar series) and ``"hlines": {label: y}``.
+    A bar whose value is None is marked "none".
     """
     import matplotlib
 
@@ -210,10 +211,14 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
         if "bars" in panel:
             groups, bars = panel["groups"], panel["bars"]
             width = 0.8 / max(len(bars), 1)
-            for k, (label, values) in enumerate(bars.items()):
+            colors = panel.get("colors") or [None] * len(bars)
+            for k, ((label, values), color) in enumerate(zip(bars.items(), colors)):
                 xs = np.arange(len(groups)) + (k - (len(bars) - 1) / 2) * width
                 vals = [np.nan if v is None else v for v in values]
-                ax.bar(xs, vals, width, label=label)
+                ax.bar(xs, vals, width, label=label, color=color)
+                for x, v in zip(xs, values):
+                    if v is None:  # no value (an event that did not happen): say so on the axis
+                        ax.text(x, 0, "none", ha="center", va="bottom", fontsize=6, rotation=90)
             ax.set_xticks(np.arange(len(groups)), groups, rotation=15, fontsize=8)
         for label, (xs, ys) in panel.get("lines", {}).items():
             ax.plot(xs, ys, label=label, lw=1.3)

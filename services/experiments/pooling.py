@@ -11,8 +11,9 @@ not; the plot therefore also shows p against moves per worker. On a 2-core machi
 (shared with the router, engine and planner processes) 4 workers cannot run faster than
 2; the result says what they did.
 
-Budget: 60,000 moves in all per configuration on the arm world (1 worker ~6-8 minutes;
-2 and 4 workers share the same two cores), capped at 38 minutes in all.
+Budget: 100,000 moves in all per configuration on the arm world (1 worker about 10
+minutes; 2 and 4 workers share the same two cores, about 7 minutes each), capped at 38
+minutes in all (each configuration gets its share of the time left).
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from types import SimpleNamespace
 from services.experiments.common import curve, first_reach, plot_panels
 from shared.metrics import read_jsonl
 
-FULL = {"world": "arm", "moves": 60_000, "workers": [1, 2, 4]}
+FULL = {"world": "arm", "moves": 100_000, "workers": [1, 2, 4]}
 QUICK = {"world": "planar", "moves": 4_000, "workers": [1, 2]}
 TARGETS = (1, 2, 5, 10, 25, 50, 75, 100)
 

@@ -5,8 +5,9 @@ that sequence" and judges the expectation at its end. The alternative re-matches
 newest state against the library at every move and switches when a better plan appears
 (a dropped plan gets no outcome). Same World, seed, curriculum and budget for both.
 
-Budget: 150,000 moves per variant (two runs of about 12-17 minutes each on the arm
-world), capped at 38 minutes in all; each run gets half of the time.
+Budget: 120,000 moves per variant on the arm world (about 11 minutes executing plans;
+re-matching queries the library at every move, so it is slower), capped at 38 minutes in
+all; each run gets half of the time left.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from __future__ import annotations
 from services.experiments.common import compare
 from shared.planner import PlannerConfig
 
-FULL = {"world": "arm", "moves": 150_000}
+FULL = {"world": "arm", "moves": 120_000}
 QUICK = {"world": "planar", "moves": 12_000}
 
 

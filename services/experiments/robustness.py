@@ -7,7 +7,8 @@ Q-table) is measured at a fixed progress (the lower of the two final p): success
 over ``before`` moves without the fault; the fault goes in (``world.set_faults``); success
 rate over the first ``before`` moves with it ("right after"), and the moves until the
 curriculum's threshold (5 successes in the last 100 moves) is met again, up to ``recover``
-moves. Both keep learning throughout, as they would in service.
+moves. Both keep learning throughout, as they would in service. When S-Learning got
+further than Q-learning (by 5 or more), it is measured at its own final p as well.
 
 The faults (``services/world/faults.py``): joint 2 (shoulder) frozen where each start puts
 it; the vision sensor group failed (all 2500 pixels read 0); the camera knocked 3 cm and
@@ -15,8 +16,8 @@ it; the vision sensor group failed (all 2500 pixels read 0); the camera knocked 
 the block, on the side the arm comes from.
 
 Budget: 100,000 training moves per learner on the arm world (two runs of about 8-11
-minutes), then per fault and learner at most 1,000 + 5,000 moves; about 25 minutes,
-capped at 38.
+minutes), then per fault and case at most 1,000 + 5,000 moves (3 cases: about 10 minutes
+at most); about 30 minutes, capped at 38.
 """
 
 from __future__ import annotations
@@ -33,53 +34,65 @@ FAULTS = {
     "obstruction": F.Obstruction(position=(0.5, -0.09, 0.1), half_extents=(0.03, 0.02, 0.1), visible=True),
 }
 NAMES = {"slearn": "S-Learning", "qlearn": "Q-learning"}
+COLORS = ["#9ecae1", "#08519c", "#fdae6b", "#a63603", "#a1d99b", "#006d2c"]
 
 
 def run(ctx) -> dict:
     P = ctx.params
     if ctx.world != "arm":
         raise SystemExit("the robustness experiment needs the arm world (the planar world has no faults)")
-    runners, training, results = {}, {}, {}
+    runners, training, results = {}, {}, {f: {} for f in FAULTS}
     try:
         for k, learner in enumerate(NAMES):
-            runners[learner], summary = train(ctx, learner, share=0.35 if k == 0 else 0.55)
+            runners[learner], summary = train(ctx, learner, share=0.3 if k == 0 else 0.45)
             training[learner] = run_result(runners[learner], summary)
         p = eval_progress(*training.values())
-        per_case = (P["before"] + P["recover"])
+        # Both learners at a progress both trained at; S-Learning also where it got to, if further.
+        cases = {"slearn": (runners["slearn"], p), "qlearn": (runners["qlearn"], p)}
+        p_own = eval_progress(training["slearn"])
+        if p_own >= p + 5:
+            cases["slearn_own"] = (runners["slearn"], p_own)
+        n_cases = len(FAULTS) * len(cases)
         for i, (fname, fault) in enumerate(FAULTS.items()):
-            results[fname] = {}
-            for j, (name, runner) in enumerate(runners.items()):
-                left = len(FAULTS) * len(runners) - (i * len(runners) + j)
-                stop = ctx.stop_at(1.0 / left)
-                learner = clone_learner(runner, seed=ctx.seed + 100 + i)
-                runner.world.set_faults([])
-                before = phase(runner, learner, P["before"], p, stop=stop)
-                runner.world.set_faults([fault])
-                after = phase(runner, learner, P["recover"], p, until_threshold=True, stop=stop, first=P["before"])
-                runner.world.set_faults([])
-                results[fname][name] = {
-                    "before": before["success_rate"], "right_after": after["early_rate"],
-                    "recovered_at": after["threshold_at"], "met_threshold_before": before["threshold_at"] is not None,
-                    "moves_after": after["moves"], "before_phase": before, "after_phase": after}
-                ctx.log(f"{fname}, {name}: {100 * before['success_rate']:.1f} -> {100 * after['early_rate']:.1f} "
-                        f"per 100 moves, threshold again at {after['threshold_at']}")
+            for j, (case, (runner, at)) in enumerate(cases.items()):
+                stop = ctx.stop_at(1.0 / (n_cases - i * len(cases) - j))
+                results[fname][case] = measure(runner, fault, at, P, seed=ctx.seed + 100 + i, stop=stop)
+                r = results[fname][case]
+                ctx.log(f"{fname}, {case} at p {at}: {100 * r['before']:.1f} -> {100 * r['right_after']:.1f} "
+                        f"per 100 moves, threshold again at {r['recovered_at']}")
     finally:
         for r in runners.values():
             r.close()
-    groups = list(FAULTS)
-    bars = {}
-    for name in NAMES:
-        bars[f"{NAMES[name]} before"] = [100 * results[f][name]["before"] for f in groups]
-        bars[f"{NAMES[name]} after"] = [100 * results[f][name]["right_after"] for f in groups]
+    label = {"slearn": "S-Learning", "qlearn": "Q-learning", "slearn_own": f"S-Learning at p = {p_own}"}
+    groups, bars = list(FAULTS), {}
+    for case in cases:
+        bars[f"{label[case]} before"] = [100 * results[f][case]["before"] for f in groups]
+        bars[f"{label[case]} after"] = [100 * results[f][case]["right_after"] for f in groups]
     plot_panels(ctx.out / "robustness.png", [
         {"title": f"successes per 100 moves at p = {p}, before and right after", "ylabel": "successes / 100 moves",
-         "groups": groups, "bars": bars, "hlines": {"threshold": 5}},
-        {"title": f"moves to 5 in 100 again (missing: not within {P['recover']:,})", "ylabel": "moves",
-         "groups": groups, "bars": {NAMES[n]: [results[f][n]["recovered_at"] for f in groups] for n in NAMES}},
+         "groups": groups, "bars": bars, "hlines": {"threshold": 5}, "colors": COLORS[: len(bars)]},
+        {"title": f"moves to 5 in 100 again (none: not within {P['recover']:,})", "ylabel": "moves",
+         "groups": groups, "bars": {label[c]: [results[f][c]["recovered_at"] for f in groups] for c in cases},
+         "colors": COLORS[1::2][: len(cases)]},
     ], title=f"Robustness to World faults, {ctx.world} world (seed {ctx.seed})")
-    head = "; ".join(f"{f}: S {100 * r['slearn']['before']:.0f}->{100 * r['slearn']['right_after']:.0f} "
-                     f"(back at {r['slearn']['recovered_at']}), Q {100 * r['qlearn']['before']:.0f}->"
-                     f"{100 * r['qlearn']['right_after']:.0f} (back at {r['qlearn']['recovered_at']})"
+    head = "; ".join(f"{f}: " + ", ".join(f"{c} {100 * r[c]['before']:.0f}->{100 * r[c]['right_after']:.0f} "
+                                          f"(back at {r[c]['recovered_at']})" for c in cases)
                      for f, r in results.items())
-    return {"training": training, "eval_progress": p, "faults": {f: F.to_dict(x) for f, x in FAULTS.items()},
-            "results": results, "per_case_moves": per_case, "headline": head + " (successes per 100 moves)"}
+    return {"training": training, "eval_progress": p, "cases": {c: at for c, (_, at) in cases.items()},
+            "faults": {f: F.to_dict(x) for f, x in FAULTS.items()}, "results": results,
+            "headline": head + " (successes per 100 moves; back at: moves to 5 in 100)"}
+
+
+def measure(runner, fault, p: float, P: dict, seed: int, stop) -> dict:
+    """One fault on a copy of a trained learner: before, right after, moves to the threshold."""
+    learner = clone_learner(runner, seed=seed)
+    runner.world.set_faults([])
+    before = phase(runner, learner, P["before"], p, stop=stop)
+    runner.world.set_faults([fault])
+    try:
+        after = phase(runner, learner, P["recover"], p, until_threshold=True, stop=stop, first=P["before"])
+    finally:
+        runner.world.set_faults([])
+    return {"before": before["success_rate"], "right_after": after["early_rate"], "recovered_at": after["threshold_at"],
+            "met_threshold_before": before["threshold_at"] is not None, "moves_after": after["moves"],
+            "before_phase": before, "after_phase": after}
