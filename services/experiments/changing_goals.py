@@ -4,14 +4,17 @@ Both learners train on the grasp from nothing (same World, seeds, curriculum, bu
 Then the Agent switches the goal to another previously visited state, expressed in raw
 channels: one plan-view pixel of the table that the library's stored states show the arm
 over (the most often visited one at least ``min_distance`` pixels from every pixel the arm
-covers at the start poses, so the start does not already satisfy it). Both are measured
-at the same fixed progress (the lower of their final p) for ``phase_moves`` moves: moves to
-the first success, success rate, and the move at which they meet the curriculum's
-threshold (5 successes in 100 moves), beside random commands on the same goal. Then the
-goal switches back to the grasp for another ``phase_moves`` moves. S-Learning judges its
-stored trails against the new goal at once (``GoalView``): a trail that passed over the
-pixel is a plan to it. Q-learning's values are for the grasp; it must learn the new goal
-again.
+covers at 50 start poses, so a start does not already satisfy it). Both are measured at
+the same fixed progress for ``phase_moves`` moves: moves to the first success, success
+rate, and the move at which they meet the curriculum's threshold (5 successes in 100
+moves), beside random commands on the same goal (the measure of how hard the new goal
+is). Then the goal switches back to the grasp for another ``phase_moves`` moves.
+
+S-Learning judges its stored trails against the new goal at once (``GoalView``): a trail
+that passed over the pixel is a plan to it. Q-learning's values are for the grasp; it must
+learn the new goal again. Both are measured at S-Learning's final p, the start poses its
+stored trails come from: at a lower p, from poses near the grasp, the trails lead to the
+block and away from any other place, so there would be nothing to reuse.
 
 Budget: 100,000 training moves per learner on the arm world (two runs of about 8-11
 minutes), then 5 phases of 5,000 moves; about 25 minutes, capped at 38.
@@ -25,7 +28,7 @@ from services.experiments.common import eval_progress, phase, plot_panels, run_r
 from services.runner_serial import make_learner
 from shared.goals import ChannelGoal, GoalSet
 
-FULL = {"world": "arm", "moves": 100_000, "phase_moves": 5_000, "min_distance": 4}
+FULL = {"world": "arm", "moves": 100_000, "phase_moves": 5_000, "min_distance": 3}
 QUICK = {"world": "planar", "moves": 6_000, "phase_moves": 1_500, "min_distance": 1}
 NAMES = {"slearn": "S-Learning", "qlearn": "Q-learning", "random": "random"}
 
@@ -64,7 +67,9 @@ def run(ctx) -> dict:
         for k, learner in enumerate(("slearn", "qlearn")):
             runners[learner], summary = train(ctx, learner, share=0.4 if k == 0 else 0.6)
             training[learner] = run_result(runners[learner], summary)
-        p = eval_progress(*training.values())
+        # Where S-Learning's library has trails from (its final p); Q-learning is measured there
+        # too: it must learn the new goal again in either case.
+        p = eval_progress(training["slearn"])
         s_run, q_run = runners["slearn"], runners["qlearn"]
         grasp = s_run.agent.goals
         goal, goal_info = region_goal(s_run.library, s_run.world, p, P["min_distance"])
