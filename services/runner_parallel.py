@@ -141,11 +141,11 @@ class Monitor:
             except (S.ProtocolError, KeyError):
                 continue
 
-    def engine_library(self) -> int | None:
+    def engine_stats(self) -> dict | None:
         for reply in self.session.get(keys.key(self.ns, keys.ENGINE_STATS, keys.DEFAULT_ENGINE),
                                       payload=S.pack({"t": "stats"}), timeout=2.0):
             if reply.ok is not None:
-                return int(S.unpack(reply.ok.payload.to_bytes(), "changes")["library"]["sequences"])
+                return S.unpack(reply.ok.payload.to_bytes(), "changes")
         return None
 
     def row(self, t0: float, world_ids: list[str]) -> dict:
@@ -181,6 +181,7 @@ def run(args, stop: threading.Event) -> dict:
     print(f"slearn up: router {cluster.endpoint}, engine, {cluster.n_planners} planner(s), {args.workers} "
           f"{args.world} world(s); run folder {out}", flush=True)
     row: dict = {}
+    engine_errors = None
     try:
         cluster.start_all()
         with zenoh.open(zenoh_config(mode="client", connect=[cluster.endpoint])) as session:
@@ -207,9 +208,10 @@ def run(args, stop: threading.Event) -> dict:
             monitor.poll()
             if t0 is not None:
                 row = monitor.row(t0, cluster.world_ids)
-                lib = monitor.engine_library()
-                if lib is not None:
-                    row["library"] = lib
+                engine = monitor.engine_stats()
+                if engine is not None:
+                    row["library"] = engine["library"]["sequences"]
+                    engine_errors = engine["errors"]
                 metrics.write(row)
                 printer(row, force=True)
             monitor.close()
@@ -217,7 +219,9 @@ def run(args, stop: threading.Event) -> dict:
         codes = cluster.stop()
         metrics.close()
     summary = {**row, "workers": args.workers, "planners": cluster.n_planners, "world": args.world,
-               "exit_codes": codes, "run_folder": str(out)}
+               "engine_errors": engine_errors, "exit_codes": codes, "run_folder": str(out)}
+    if engine_errors:
+        print(f"the engine rejected requests: {engine_errors} (see {out / 'logs' / 'engine.log'})", flush=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if metrics.rows:
         runs = {"overall": metrics.rows}

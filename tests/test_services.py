@@ -42,6 +42,7 @@ def test_slearn_up_two_arm_worlds_pool_into_one_library(tmp_path):
     assert proc.returncode == 0, proc.stdout + proc.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["moves"] >= 2500 and set(summary["exit_codes"].values()) == {0}
+    assert summary["engine_errors"] == {}, "every episode the planner sent was valid"
     rows = read_jsonl(out / "metrics.jsonl")
     assert rows[0]["p"] < rows[-1]["p"] or max(r["p"] for r in rows) > 0  # p moved from 0
     assert (out / "progress.png").stat().st_size > 1000

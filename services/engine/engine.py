@@ -68,7 +68,9 @@ class Engine:
         self.layout = ChannelLayout.from_list(world["layout"])
         self.n_actuators = int(world["n_actuators"])
         self.n_magnitudes = int(world["n_magnitudes"])
-        self.max_moves = int(world.get("max_moves", 10))
+        # A World counts executed moves; commands can be up to twice as many, because a careless
+        # World holds a command and executes it with the next one (services/world/arm.py).
+        self.max_commands = 2 * int(world.get("max_moves", 10))
         self.library = SequenceLibrary(self.layout.size, cfg.library)
         self.history: deque[tuple[int, dict]] = deque(maxlen=cfg.history)
         self.seen: OrderedDict[str, None] = OrderedDict()
@@ -172,7 +174,7 @@ class Engine:
                     if not isinstance(item, dict):
                         raise S.ProtocolError("schema", "an episode must be a map")
                     ep_id, episode = S.decode_episode(item, self.layout, self.n_actuators, self.n_magnitudes,
-                                                      self.max_moves)
+                                                      self.max_commands)
                 except S.ProtocolError as e:
                     if not batch:
                         replies.append(self._error("ingest", e))
