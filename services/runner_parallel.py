@@ -136,7 +136,7 @@ class Monitor:
             if sample is None:
                 break
             try:
-                msg = S.unpack(sample.payload.to_bytes(), "goals")
+                msg = S.unpack(sample.payload.to_bytes(), "progress")
                 self.latest[str(msg["planner"])] = msg
             except (S.ProtocolError, KeyError):
                 continue

@@ -30,6 +30,8 @@ LIMITS = {
     "command": 4 * KB,
     "reset": 16 * KB,
     "goals": 256 * KB,
+    "info": 64 * KB,
+    "progress": 256 * KB,
     "episode": 4 * MB,
     "match": 256 * KB,
     "query": 16 * KB,

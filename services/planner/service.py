@@ -179,7 +179,7 @@ class PlannerService:
             return
         if reply.ok is None:
             raise S.ProtocolError("schema", f"world {wid} answered its info query with an error")
-        info = S.unpack(reply.ok.payload.to_bytes(), "goals")
+        info = S.unpack(reply.ok.payload.to_bytes(), "info")
         if info.get("layout") != self.world["layout"] or info.get("n_actuators") != self.n_actuators:
             log.error("world %s has another layout or command space than this planner's; ignored", wid)
             return
