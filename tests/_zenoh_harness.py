@@ -142,3 +142,20 @@ def until_received(send, received: list, marker, timeout: float = 10.0) -> None:
         return False
 
     wait_for(arrived, timeout, 0.05, f"{marker!r} to arrive")
+
+
+def random_episode(world, seed: int, moves: int = 3):
+    """A short episode of random commands in ``world`` (a valid Episode, ending in the goal)."""
+    import numpy as np
+
+    from shared.episode import Episode
+
+    obs, _ = world.reset(seed=seed)
+    states, cmds = [world.layout.from_dense(obs)], []
+    rng = np.random.default_rng(seed)
+    for _ in range(moves):
+        c = rng.integers(0, world.n_magnitudes, world.n_actuators)
+        obs, *_ = world.step(c)
+        states.append(world.layout.from_dense(obs))
+        cmds.append(c)
+    return Episode(states, np.array(cmds), True, [], "w0", 0.0)

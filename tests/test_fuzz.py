@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from _zenoh_harness import ZENOH, Service, client_conf, free_port, router, until_received, wait_for
+from _zenoh_harness import ZENOH, Service, client_conf, free_port, random_episode, router, until_received, wait_for
 from shared import keys
 from shared import schemas as S
 
@@ -155,21 +155,8 @@ def planar():
 
 
 def episodes(world, n: int) -> list[dict]:
-    from shared.episode import Episode
-
-    out = []
-    for seed in range(n):
-        obs, _ = world.reset(seed=seed)
-        states, cmds = [world.layout.from_dense(obs)], []
-        rng = np.random.default_rng(seed)
-        for _ in range(3):
-            c = rng.integers(0, world.n_magnitudes, world.n_actuators)
-            obs, *_ = world.step(c)
-            states.append(world.layout.from_dense(obs))
-            cmds.append(c)
-        out.append({"v": S.VERSION, **S.encode_episode(Episode(states, np.array(cmds), True, [], "w0", 0.0),
-                                                       world.layout, f"fuzz:pre:{seed}")})
-    return out
+    return [{"v": S.VERSION, **S.encode_episode(random_episode(world, seed), world.layout, f"fuzz:pre:{seed}")}
+            for seed in range(n)]
 
 
 def would_ingest(payload: bytes, world, info: dict) -> bool:

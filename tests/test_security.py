@@ -20,12 +20,11 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 import zenoh
 
 from _zenoh_harness import (REPO, ZENOH, Service, client_conf, config_file, free_port, make_certs, router, tls_paths,
-                            until_received, wait_for)
+                            random_episode, until_received, wait_for)
 from shared import keys
 from shared import schemas as S
 
@@ -67,19 +66,9 @@ def k(topic: str, id: str = "*", ns: str = NS) -> str:
 def planar_episode(episode_id: str, seed: int = 1) -> bytes:
     """A valid, goal-reaching episode of the planar test world: it adds one sequence."""
     from services.world import make_world
-    from shared.episode import Episode
-
     world = make_world("planar", seed=seed)
     try:
-        obs, _ = world.reset(seed=seed)
-        states, cmds = [world.layout.from_dense(obs)], []
-        rng = np.random.default_rng(seed)
-        for _ in range(3):
-            c = rng.integers(0, world.n_magnitudes, world.n_actuators)
-            obs, *_ = world.step(c)
-            states.append(world.layout.from_dense(obs))
-            cmds.append(c)
-        return S.pack(S.encode_episode(Episode(states, np.array(cmds), True, [], "w0", 0.0), world.layout, episode_id))
+        return S.pack(S.encode_episode(random_episode(world, seed), world.layout, episode_id))
     finally:
         world.close()
 
