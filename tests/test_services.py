@@ -35,13 +35,13 @@ def planner_stats(services, pid):
 def test_slearn_up_two_arm_worlds_pool_into_one_library(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(
-        [sys.executable, "-m", "services.cli", "up", "--world", "arm", "--workers", "2", "--moves", "2500",
+        [sys.executable, "-m", "services.cli", "up", "--world", "arm", "--workers", "2", "--moves", "4000",
          "--port", str(free_port()), "--out", str(out), "--quiet"],
         capture_output=True, text=True, timeout=300,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["moves"] >= 2500 and set(summary["exit_codes"].values()) == {0}
+    assert summary["moves"] >= 4000 and set(summary["exit_codes"].values()) == {0}
     assert summary["engine_errors"] == {}, "every episode the planner sent was valid"
     rows = read_jsonl(out / "metrics.jsonl")
     assert rows[0]["p"] < rows[-1]["p"] or max(r["p"] for r in rows) > 0  # p moved from 0
