@@ -75,9 +75,11 @@ class Cluster:
 
     def start_planner(self, k: int) -> None:
         extra = ["--rematch"] if self.rematch else []
-        self._start(f"p{k}", ["planner", "--id", f"p{k}", "--world", self.world, "--worlds",
-                              ",".join(self.planner_worlds(k)), "--seed", str(self.seed + 1000 + k), *extra,
-                              *self._flags()])
+        # One planner drives every World it finds, so a worker started by hand joins the run;
+        # several planners share the Worlds out between them.
+        worlds = "all" if self.n_planners == 1 else ",".join(self.planner_worlds(k))
+        self._start(f"p{k}", ["planner", "--id", f"p{k}", "--world", self.world, "--worlds", worlds,
+                              "--seed", str(self.seed + 1000 + k), *extra, *self._flags()])
 
     def start_world(self, wid: str) -> None:
         i = self.world_ids.index(wid)
@@ -149,16 +151,18 @@ class Monitor:
         return None
 
     def row(self, t0: float, world_ids: list[str]) -> dict:
+        """The run's figures now; worlds are the ones started plus any that joined by hand."""
         worlds = {}
         for msg in self.latest.values():
             worlds.update(msg.get("worlds", {}))
-        ps = [worlds[w]["p"] if w in worlds else 0.0 for w in world_ids]
-        rates = [worlds[w]["success_rate"] for w in world_ids if w in worlds]
+        ids = [*world_ids, *sorted(set(worlds) - set(world_ids))]
+        ps = [worlds[w]["p"] if w in worlds else 0.0 for w in ids]
+        rates = [worlds[w]["success_rate"] for w in ids if w in worlds]
         moves = sum(int(m.get("moves", 0)) for m in self.latest.values())
         elapsed = time.monotonic() - t0
         library = max([int(m.get("library", 0)) for m in self.latest.values()] or [0])
         return {"moves": moves, "seconds": round(elapsed, 2), "moves_per_s": moves / max(elapsed, 1e-9),
-                "p": sum(ps) / len(ps) if ps else 0.0, "p_workers": ps,
+                "p": sum(ps) / len(ps) if ps else 0.0, "p_workers": ps, "p_by_world": dict(zip(ids, ps)),
                 "success_rate": sum(rates) / len(rates) if rates else 0.0, "library": library,
                 "pending_episodes": sum(int(m.get("pending_episodes", 0)) for m in self.latest.values())}
 
@@ -180,6 +184,9 @@ def run(args, stop: threading.Event) -> dict:
     metrics = MetricsLog(out / "metrics.jsonl")
     print(f"slearn up: router {cluster.endpoint}, engine, {cluster.n_planners} planner(s), {args.workers} "
           f"{args.world} world(s); run folder {out}", flush=True)
+    if cluster.n_planners == 1:
+        print(f"add a worker: slearn world --world {args.world} --id w{args.workers} --connect {cluster.endpoint}"
+              f"{'' if args.namespace == keys.DEFAULT_NAMESPACE else ' --namespace ' + args.namespace}", flush=True)
     row: dict = {}
     engine_errors = None
     try:
@@ -225,8 +232,8 @@ def run(args, stop: threading.Event) -> dict:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if metrics.rows:
         runs = {"overall": metrics.rows}
-        for i, wid in enumerate(cluster.world_ids):
-            runs[wid] = [{"moves": r["moves"], "p": r["p_workers"][i]} for r in metrics.rows]
+        for wid in dict.fromkeys(w for r in metrics.rows for w in r["p_by_world"]):
+            runs[wid] = [{"moves": r["moves"], "p": r["p_by_world"][wid]} for r in metrics.rows if wid in r["p_by_world"]]
         plot_progress(runs, out / "progress.png", title=f"Progress p against moves: {args.workers} {args.world} worlds")
     print(f"stopped; run folder: {out} (metrics.jsonl, progress.png, summary.json, logs/, engine/)", flush=True)
     return summary

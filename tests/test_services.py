@@ -146,3 +146,32 @@ def test_clean_shutdown_leaves_nothing_behind(services):
     logs = {p.name: p.log_text() for p in procs}
     assert "library saved at version" in logs["engine"]
     assert "stopped after" in logs["p0"] and "stopped after" in logs["w0"]
+
+
+def test_a_worker_started_by_hand_joins_a_running_slearn_up(tmp_path):
+    import time
+
+    from services.common.processes import ServiceProcess, wait_until
+
+    port = free_port()
+    out = tmp_path / "run"
+    up = ServiceProcess("up", ["up", "--world", "planar", "--workers", "1", "--minutes", "2", "--port", str(port),
+                               "--out", str(out), "--quiet"], tmp_path / "up.log")
+    extra = None
+    try:
+        wait_until(lambda: "add a worker" in up.log_text(), 60, "slearn up to start")
+        extra = ServiceProcess("w1", ["world", "--world", "planar", "--id", "w1", "--connect",
+                                      f"tcp/127.0.0.1:{port}"], tmp_path / "w1.log")
+
+        def joined():
+            rows = read_jsonl(out / "metrics.jsonl") if (out / "metrics.jsonl").exists() else []
+            return rows and rows[-1]["p_by_world"].keys() >= {"w0", "w1"} and rows[-1]
+
+        wait_until(joined, 60, "w1 in the run's figures")
+        assert "driving world w1" in (out / "logs" / "p0.log").read_text()
+        time.sleep(0.5)
+    finally:
+        assert up.stop(grace=30) == 0
+        if extra is not None:
+            extra.stop()
+    assert (out / "progress.png").exists()
