@@ -7,8 +7,10 @@ state by Eq. 1, and executes the fewest-moves chain it finds. Same World, seed, 
 and budget with and without; the result counts the searches, the chains found and the
 time they took.
 
-Budget: 150,000 moves per variant (two runs of about 12-17 minutes each on the arm
-world), capped at 38 minutes in all; each run gets half of the time.
+Budget: 200,000 moves per variant on the arm world (about 18 minutes each at the ~190
+moves/s measured for `slearn experiment fig4`, which reached p = 50 after 179,000 moves
+with seed 0), capped at 38 minutes in all; each run gets half of the time left, so a
+slower variant stops early and says so.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from contextlib import contextmanager
 from services.experiments.common import compare
 from shared.planner import PlannerConfig
 
-FULL = {"world": "arm", "moves": 150_000}
+FULL = {"world": "arm", "moves": 200_000}
 QUICK = {"world": "planar", "moves": 12_000}
 
 
@@ -57,11 +59,12 @@ def run(ctx) -> dict:
     stats["ms_per_search"] = 1000 * stats["seconds"] / max(stats["searches"], 1)
     stats["mean_jumps"] = stats["jumps"] / max(stats["found"], 1)
     stats["mean_moves"] = stats["moves"] / max(stats["found"], 1)
-    fr = {k: {m: r["first_reach"][m] for m in ("50", "100")} for k, r in runs.items()}
+    fr = {k: {m: r["first_reach"][m] for m in ("25", "50", "75", "100")} for k, r in runs.items()}
     return {"runs": runs, "chains": stats, "first_reach": fr,
             "final_p": {k: r["p"] for k, r in runs.items()},
             "max_p": {k: r["max_p"] for k, r in runs.items()},
-            "headline": f"p 50 / 100 at {fr['single']['50']} / {fr['single']['100']} moves without chaining, "
-                        f"{fr['chained']['50']} / {fr['chained']['100']} with it; max p "
+            "headline": f"p 25 / 50 / 100 at {fr['single']['25']} / {fr['single']['50']} / {fr['single']['100']} "
+                        f"moves without chaining, {fr['chained']['25']} / {fr['chained']['50']} / "
+                        f"{fr['chained']['100']} with it; max p "
                         f"{runs['single']['max_p']:.1f} / {runs['chained']['max_p']:.1f}; {stats['found']:,} chains "
                         f"from {stats['searches']:,} searches ({stats['ms_per_search']:.2f} ms each)"}
