@@ -90,6 +90,13 @@ def plot_progress(runs: dict[str, Iterable[dict[str, Any]]], path: str | Path, t
     ax.set_title(title or "Progress of the robot performance over time (Fig. 4)")
     if len(runs) > 1:
         ax.legend()
+    return save_figure(fig, path)
+
+
+def save_figure(fig, path: str | Path) -> Path:
+    """Lay out, write (making the folder) and close a matplotlib figure."""
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

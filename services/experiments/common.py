@@ -23,7 +23,7 @@ import numpy as np
 from services.runner_serial import LearnConfig, SerialRunner, make_learner, run_episode
 from shared.curriculum import Curriculum, CurriculumConfig
 from shared.library import SequenceLibrary
-from shared.metrics import ProgressPrinter
+from shared.metrics import ProgressPrinter, save_figure
 from shared.planner import PlannerConfig
 
 MARKS = (25, 50, 75, 100)
@@ -236,12 +236,7 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
         ax.legend(fontsize=7)
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def compare(ctx: Context, variants: dict[str, dict], plot: str, title: str) -> dict[str, Any]:
