@@ -130,7 +130,9 @@ class LibraryReplica:
     def catch_up(self) -> bool:
         while True:
             reply = self._get(self.since_key, {"t": "since", "version": self.library.version})
-            if reply is None or reply.get("snapshot_needed"):
+            if reply is None:
+                return False  # no engine right now: keep what we have, ask again later
+            if reply.get("snapshot_needed"):
                 return self._resync("the engine no longer holds the missing changes")
             if reply.get("library") != self.library_id or reply.get("from") != self.library.version:
                 return self._resync("catch-up answered from another version")

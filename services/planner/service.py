@@ -40,6 +40,7 @@ from shared.world import combine_commands
 
 log = logging.getLogger("slearn.planner")
 STALL_S = 5.0
+CATCH_UP_S = 10.0
 
 
 @dataclass
@@ -107,11 +108,17 @@ class PlannerService:
         next_sync = next_report = next_check = 0.0
         while not stop.is_set():
             now = time.monotonic()
-            if not self.replica.synced and now >= next_sync:
-                next_sync = now + 2.0
-                if self.replica.sync():
-                    print(f"planner {self.pid}: library replica at version {self.replica.library.version} "
-                          f"({len(self.replica.library)} sequences)", flush=True)
+            if now >= next_sync:
+                if not self.replica.synced:
+                    next_sync = now + 2.0
+                    if self.replica.sync():
+                        print(f"planner {self.pid}: library replica at version {self.replica.library.version} "
+                              f"({len(self.replica.library)} sequences)", flush=True)
+                else:
+                    # Change batches may be dropped under congestion; a gap shows at the next
+                    # batch, but after the last one only asking tells.
+                    next_sync = now + CATCH_UP_S
+                    self.replica.catch_up()
             if now >= next_report:
                 next_report = now + 1.0
                 self.progress_pub.put(S.pack(self.progress()))
