@@ -125,12 +125,6 @@ def first_reach(rows: list[dict], marks=MARKS, x: str = "moves") -> dict[str, An
     return out
 
 
-def rows_of(result: dict[str, Any]) -> list[dict]:
-    """A result's curve back as metric rows (for plot_progress)."""
-    c = result["curve"]
-    return [dict(zip(c, vals)) for vals in zip(*c.values())]
-
-
 # -- trained learners: copies, and phases at a fixed progress ---------------------------------
 
 def clone_learner(runner: SerialRunner, seed: int):
