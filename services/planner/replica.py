@@ -128,18 +128,44 @@ class LibraryReplica:
         self.counts["batches"] += 1
 
     def catch_up(self) -> bool:
+        """Ask for the changes after our version until none are left (blocking)."""
         while True:
-            reply = self._get(self.since_key, {"t": "since", "version": self.library.version})
+            reply = self._get(self.since_key, self.since_request())
             if reply is None:
                 return False  # no engine right now: keep what we have, ask again later
-            if reply.get("snapshot_needed"):
-                return self._resync("the engine no longer holds the missing changes")
-            if reply.get("library") != self.library_id or reply.get("from") != self.library.version:
-                return self._resync("catch-up answered from another version")
-            for enc in reply["changes"]:
-                self.library.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
-            if not reply.get("more"):
-                return True
+            step = self.apply_since(reply)
+            if step != "more":
+                return step == "done"
+
+    def since_request(self) -> dict:
+        return {"t": "since", "version": self.library.version}
+
+    def apply_since_async(self, reply: dict) -> bool:
+        """Apply a catch-up reply that may be older than our version; False when it resynced."""
+        if reply.get("snapshot_needed"):
+            self._resync("the engine no longer holds the missing changes")
+            return False
+        try:
+            S.integer(reply, "from", 0, 2**62)
+            S.integer(reply, "to", 0, 2**62)
+            S.field(reply, "changes", list)
+        except S.ProtocolError:
+            self.counts["bad"] += 1
+            return False
+        generation = self.generation
+        self._apply_batch(reply)
+        return self.generation == generation
+
+    def apply_since(self, reply: dict) -> str:
+        """Apply one catch-up reply: "done", "more" (ask again) or "resynced"/"failed"."""
+        if reply.get("snapshot_needed"):
+            return "resynced" if self._resync("the engine no longer holds the missing changes") else "failed"
+        if reply.get("library") != self.library_id or reply.get("from") != self.library.version:
+            return "resynced" if self._resync("catch-up answered from another version") else "failed"
+        for enc in reply["changes"]:
+            self.library.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
+            self.counts["changes"] += 1
+        return "more" if reply.get("more") else "done"
 
     def _resync(self, why: str) -> bool:
         log.warning("replica resync: %s", why)

@@ -116,9 +116,10 @@ class PlannerService:
                               f"({len(self.replica.library)} sequences)", flush=True)
                 else:
                     # Change batches may be dropped under congestion; a gap shows at the next
-                    # batch, but after the last one only asking tells.
+                    # batch, but after the last one only asking tells. The answer comes back
+                    # through the inbox: the move loop never waits for the engine.
                     next_sync = now + CATCH_UP_S
-                    self.replica.catch_up()
+                    self._ask_since()
             if now >= next_report:
                 next_report = now + 1.0
                 self.progress_pub.put(S.pack(self.progress()))
@@ -263,6 +264,18 @@ class PlannerService:
 
     def _on_changes(self, payload: bytes) -> None:
         self.replica.on_changes(payload)
+
+    def _ask_since(self) -> None:
+        self.session.get(self.replica.since_key, lambda r: self.inbox.put(("since", r)),
+                         payload=S.pack(self.replica.since_request()), timeout=5.0)
+
+    def _on_since(self, reply) -> None:
+        if reply.ok is None or not self.replica.synced:
+            return
+        msg = S.unpack(reply.ok.payload.to_bytes(), "changes")
+        # Batches may have arrived since the question: the answer is applied like one of them.
+        if self.replica.apply_since_async(msg) and msg.get("more"):
+            self._ask_since()
 
     def _on_goals(self, payload: bytes) -> None:
         msg = S.unpack(payload, "goals")
