@@ -82,7 +82,7 @@ def test_changing_goals(tmp_path):
     assert r["goal"]["kind"] == "channels" and len(r["goal"]["active"]) == 1
     assert r["goal_choice"]["stored_state_fraction"] > 0
     new, again = r["phases"]["new_goal"], r["phases"]["grasp_again"]
-    assert set(new) == {"slearn", "qlearn", "random"} and set(again) == {"slearn", "qlearn"}
+    assert set(new) == {"slearn", "slearn_chain", "qlearn", "random"} and set(again) == {"slearn", "qlearn"}
     for ph in (*new.values(), *again.values()):
         assert ph["moves"] >= r["training"]["slearn"]["budget"] // 10 and ph["p"] == r["eval_progress"]
     # The library serves the new goal at once: far better than Q-learning and random commands.

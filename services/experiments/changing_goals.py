@@ -12,25 +12,28 @@ is). Then the goal switches back to the grasp for another ``phase_moves`` moves.
 
 S-Learning judges its stored trails against the new goal at once (``GoalView``): a trail
 that passed over the pixel is a plan to it. Q-learning's values are for the grasp; it must
-learn the new goal again. Both are measured at S-Learning's final p, the start poses its
-stored trails come from: at a lower p, from poses near the grasp, the trails lead to the
-block and away from any other place, so there would be nothing to reuse.
+learn the new goal again. A copy of the trained library with daisy-chaining
+(``PlannerConfig.daisy_chain``, section II.B) is measured on the new goal too. All are
+measured at S-Learning's final p, the start poses its stored trails come from: at a lower
+p, from poses near the grasp, the trails lead to the block and away from any other place,
+so there would be nothing to reuse.
 
 Budget: 100,000 training moves per learner on the arm world (two runs of about 8-11
-minutes), then 5 phases of 5,000 moves; about 25 minutes, capped at 38.
+minutes), then 6 phases of 5,000 moves; about 25 minutes, capped at 38.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from services.experiments.common import eval_progress, phase, plot_panels, run_result, train
+from services.experiments.common import clone_learner, eval_progress, phase, plot_panels, run_result, train
 from services.runner_serial import make_learner
 from shared.goals import ChannelGoal, GoalSet
+from shared.planner import PlannerConfig
 
 FULL = {"world": "arm", "moves": 100_000, "phase_moves": 5_000, "min_distance": 3}
 QUICK = {"world": "planar", "moves": 6_000, "phase_moves": 1_500, "min_distance": 1}
-NAMES = {"slearn": "S-Learning", "qlearn": "Q-learning", "random": "random"}
+NAMES = {"slearn": "S-Learning", "slearn_chain": "S-Learning + chains", "qlearn": "Q-learning", "random": "random"}
 
 
 def region_goal(library, world, p: float, min_distance: float, starts: int = 50) -> tuple[ChannelGoal, dict]:
@@ -75,7 +78,8 @@ def run(ctx) -> dict:
         goal, goal_info = region_goal(s_run.library, s_run.world, p, P["min_distance"])
         new = GoalSet([goal])
         ctx.log(f"new goal: {goal.name} (in {goal_info['stored_state_fraction']:.1%} of stored states), p {p}")
-        learners = {"slearn": (s_run, s_run.learner), "qlearn": (q_run, q_run.learner),
+        chained = clone_learner(s_run, ctx.seed + 8, PlannerConfig(daisy_chain=True))  # before the library learns on
+        learners = {"slearn": (s_run, s_run.learner), "slearn_chain": (s_run, chained), "qlearn": (q_run, q_run.learner),
                     "random": (q_run, make_learner("random", q_run.world, q_run.agent, None, q_run.cfg, ctx.seed + 7))}
         phases = {"new_goal": {}, "grasp_again": {}}
         for name, (runner, learner) in learners.items():
@@ -92,10 +96,10 @@ def run(ctx) -> dict:
     ng, ga = phases["new_goal"], phases["grasp_again"]
     order = list(ng)
     plot_panels(ctx.out / "changing-goals.png", [
-        {"title": f"new goal ({goal.name}), p = {p}", "ylabel": "successes per 100 moves", "groups": order,
+        {"title": f"new goal ({goal.name}), p = {p}", "ylabel": "successes per 100 moves", "groups": [NAMES[n] for n in order],
          "bars": {"new goal": [100 * ng[n]["success_rate"] for n in order],
                   "grasp again": [100 * ga[n]["success_rate"] if n in ga else None for n in order]}},
-        {"title": "moves to the first success on the new goal", "ylabel": "moves", "groups": order,
+        {"title": "moves to the first success on the new goal", "ylabel": "moves", "groups": [NAMES[n] for n in order],
          "bars": {"first success": [ng[n]["first_success"] or P["phase_moves"] for n in order],
                   "5 in 100 moves": [ng[n]["threshold_at"] or P["phase_moves"] for n in order]}},
     ], title=f"Changing goals on the {ctx.world} world (seed {ctx.seed}); a missing event is drawn at the phase length")

@@ -12,6 +12,7 @@ successes in the last 100 moves) is met.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import sys
 import time
 from dataclasses import dataclass, field
@@ -127,9 +128,10 @@ def first_reach(rows: list[dict], marks=MARKS, x: str = "moves") -> dict[str, An
 
 # -- trained learners: copies, and phases at a fixed progress ---------------------------------
 
-def clone_learner(runner: SerialRunner, seed: int):
-    """A fresh learner with the trained one's knowledge (library copy or Q-table copy)."""
-    cfg = runner.cfg
+def clone_learner(runner: SerialRunner, seed: int, planner: PlannerConfig | None = None):
+    """A fresh learner with the trained one's knowledge (library copy or Q-table copy),
+    optionally with another Planner configuration."""
+    cfg = runner.cfg if planner is None else dataclasses.replace(runner.cfg, planner=planner)
     if cfg.learner == "slearn":
         lib = runner.library
         library = SequenceLibrary.from_snapshot(lib.snapshot(), lib.n_channels, lib.config)
