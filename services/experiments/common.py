@@ -150,7 +150,9 @@ def phase(runner: SerialRunner, learner, moves: int, p: float, until_threshold: 
     successes, success rate, the move of the first success and the move at which the
     threshold of Eq. 2 (n_t successes in the last ``window`` moves) was first met
     (``threshold_at``); with ``until_threshold`` the phase ends there. With ``first`` it
-    also counts the successes of the first ``first`` moves (``early_rate``).
+    also counts the successes of the first ``first`` moves (``early_rate``), and runs at
+    least that many moves even when the threshold comes sooner, so that the rate is
+    always over ``first`` moves (or all of ``moves``, if fewer).
     """
     cc = runner.cfg.curriculum
     cur = Curriculum(CurriculumConfig(alpha=0.0, n_t=cc.n_t, window=cc.window, p_start=p))
@@ -167,7 +169,11 @@ def phase(runner: SerialRunner, learner, moves: int, p: float, until_threshold: 
         if tally["threshold_at"] is None and cur.n_s >= cc.n_t:
             tally["threshold_at"] = tally["moves"]
 
-    while tally["moves"] < moves and not (until_threshold and tally["threshold_at"] is not None):
+    def done() -> bool:
+        return (until_threshold and tally["threshold_at"] is not None
+                and tally["moves"] >= (first or 0))
+
+    while tally["moves"] < moves and not done():
         if stop is not None and stop():
             break
         episode, _, _ = run_episode(runner.world, learner, cur, on_move)
