@@ -116,7 +116,7 @@ def main(args) -> int:
     minutes = args.minutes if args.minutes is not None else (QUICK_MINUTES if args.quick else FULL_MINUTES)
     ctx = Context(name=args.experiment, seed=args.seed, quick=args.quick, out=out, params=params,
                   minutes=minutes, command=command_line(args), quiet=args.quiet, args=args)
-    started = time.strftime("%Y-%m-%dT%H:%M:%S")
+    started, commit = time.strftime("%Y-%m-%dT%H:%M:%S"), _commit()  # the code that runs, read before it runs
     ctx.log(f"{ctx.command}: budget {params}")
     results = mod.run(ctx)
     doc = {
@@ -128,7 +128,7 @@ def main(args) -> int:
         "minutes_cap": minutes,
         "started": started,
         "seconds": round(time.monotonic() - ctx.t0, 1),
-        "commit": _commit(),
+        "commit": commit,
         "python": sys.version.split()[0],
         "results": results,
     }
