@@ -63,24 +63,41 @@ def run(ctx) -> dict:
     finally:
         for r in runners.values():
             r.close()
-    label = {"slearn": "S-Learning", "qlearn": "Q-learning", "slearn_own": f"S-Learning at p = {p_own}"}
-    groups, bars = list(FAULTS), {}
-    for case in cases:
-        bars[f"{label[case]} before"] = [100 * results[f][case]["before"] for f in groups]
-        bars[f"{label[case]} after"] = [100 * results[f][case]["right_after"] for f in groups]
-    plot_panels(ctx.out / "robustness.png", [
-        {"title": f"successes per 100 moves at p = {p}, before and right after", "ylabel": "successes / 100 moves",
-         "groups": groups, "bars": bars, "hlines": {"threshold": 5}, "colors": COLORS[: len(bars)]},
-        {"title": f"moves to 5 in 100 again (none: not within {P['recover']:,})", "ylabel": "moves",
-         "groups": groups, "bars": {label[c]: [results[f][c]["recovered_at"] for f in groups] for c in cases},
-         "colors": COLORS[1::2][: len(cases)]},
-    ], title=f"Robustness to World faults, {ctx.world} world (seed {ctx.seed})")
+    progress = {c: a for c, (_, a) in cases.items()}
+    plot(ctx.out / "robustness.png", results, progress, P["recover"], f"{ctx.world} world (seed {ctx.seed})")
     head = "; ".join(f"{f}: " + ", ".join(f"{c} {100 * r[c]['before']:.0f}->{100 * r[c]['right_after']:.0f} "
                                           f"(back at {r[c]['recovered_at']})" for c in cases)
                      for f, r in results.items())
-    return {"training": training, "eval_progress": p, "cases": {c: at for c, (_, at) in cases.items()},
+    return {"training": training, "eval_progress": p, "cases": progress,
             "faults": {f: F.to_dict(x) for f, x in FAULTS.items()}, "results": results,
             "headline": head + " (successes per 100 moves; back at: moves to 5 in 100)"}
+
+
+def plot(path, results: dict, cases: dict, recover: int, where: str):
+    """Before and right after per fault, at the shared p and (if measured) at S-Learning's
+    own p, in panels of their own (their rates differ tenfold), and the moves to recover.
+    ``results`` and ``cases`` are the result's ``results`` and ``cases``."""
+    groups = list(results)
+    label = {c: f"{NAMES.get(c, 'S-Learning')} at p = {p}" for c, p in cases.items()}
+
+    def rates(case_names, colors):  # headroom above the bars for the legend
+        bars = {}
+        for c in case_names:
+            bars[f"{label[c]}, before"] = [100 * results[f][c]["before"] for f in groups]
+            bars[f"{label[c]}, right after"] = [100 * results[f][c]["right_after"] for f in groups]
+        top = max([5.0] + [v for vs in bars.values() for v in vs])
+        return {"ylabel": "successes / 100 moves", "groups": groups, "bars": bars, "ylim": (0, 1.45 * top),
+                "hlines": {"threshold": 5}, "colors": colors[: len(bars)]}
+
+    shared = [c for c in ("slearn", "qlearn") if c in cases]
+    panels = [{"title": "before and over the first moves with the fault", **rates(shared, COLORS)}]
+    if "slearn_own" in cases:
+        panels.append({"title": f"S-Learning at its own p = {cases['slearn_own']}", **rates(["slearn_own"], COLORS[4:])})
+    panels.append({"title": f"moves to 5 in 100 again (none: not within {recover:,})", "ylabel": "moves",
+                   "ylim": (0, 1.35 * recover),
+                   "groups": groups, "bars": {label[c]: [results[f][c]["recovered_at"] for f in groups] for c in cases},
+                   "colors": COLORS[1::2][: len(cases)]})
+    plot_panels(path, panels, title=f"Robustness to World faults, {where}")
 
 
 def measure(runner, fault, p: float, P: dict, seed: int, stop) -> dict:
