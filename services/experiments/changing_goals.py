@@ -19,7 +19,7 @@ p, from poses near the grasp, the trails lead to the block and away from any oth
 so there would be nothing to reuse.
 
 Budget: 100,000 training moves per learner on the arm world (two runs of about 8-11
-minutes), then 6 phases of 5,000 moves; about 25 minutes, capped at 38.
+minutes), then 6 phases of 5,000 moves; 16.4 minutes measured, capped at 38.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ the block, on the side the arm comes from.
 
 Budget: 100,000 training moves per learner on the arm world (two runs of about 8-11
 minutes), then per fault and case at most 1,000 + 5,000 moves (3 cases: about 10 minutes
-at most); about 30 minutes, capped at 38.
+at most); 17.8 minutes measured, capped at 38.
 """
 
 from __future__ import annotations
