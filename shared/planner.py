@@ -43,6 +43,10 @@ class PlannerConfig:
     """"Carelessness" (section II.C): the chance that two subsequent commands of a plan are
     executed as one (the World's ``combine``), which drives sequences toward their optimal
     length: a shorter trail that still reaches the goal is new, so it is stored and preferred."""
+    avoid_predicted_failures: bool = False
+    """When every plan that matches is one a stored failure record predicts to fail from
+    here, explore (a random command) instead of replaying it. Not the paper's; it is meant
+    for the early plateau (docs/results.md, sections 1 and 3)."""
     daisy_chain: bool = False
     """When no single sequence leads from the current state to the goals, chain several
     through matching stored states (section II.B's daisy-chaining; ``shared/chaining.py``)."""
@@ -106,7 +110,8 @@ class Planner:
     def act(self, state: np.ndarray) -> np.ndarray:
         """The command for this move."""
         if self.plan is None or self.config.rematch:
-            found = select_plan(self.library, self.view, self.states[-self.config.history :], self.config.select, self.config.history)
+            found = select_plan(self.library, self.view, self.states[-self.config.history :], self.config.select,
+                                self.config.history, avoid_predicted=self.config.avoid_predicted_failures)
             if found is None and self.config.daisy_chain:
                 found = chain_plan(self.library, self.view, self.states[-1])
             if found is not None and not self._continues(found):

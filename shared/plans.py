@@ -91,8 +91,13 @@ def select_plan(
     select: str = "length",
     history: int = 1,
     threshold: float | None = None,
+    avoid_predicted: bool = False,
 ) -> Plan | None:
-    """The best plan for the most recent state(s), or None when no candidate matches."""
+    """The best plan for the most recent state(s), or None when no candidate matches.
+
+    A candidate that a matching failure record predicts to fail is taken only when every
+    candidate is so predicted; with ``avoid_predicted`` it is not taken at all (None).
+    """
     if select not in SELECT_RULES:
         raise ValueError(f"select must be one of {SELECT_RULES}")
     state = recent[-1]
@@ -120,6 +125,8 @@ def select_plan(
     primary, secondary = (tg, -weight) if select == "length" else (-weight, tg)
     order = np.lexsort((secondary, primary, demoted))
     best = order[0]
+    if avoid_predicted and demoted[best]:
+        return None
     ties = order[(demoted[order] == demoted[best]) & (primary[order] == primary[best]) & (secondary[order] == secondary[best])]
     shared = library.index.overlaps(state, rows[ties])
     sims = shared / np.maximum(np.minimum(library.row_nnz.view[rows[ties]], len(state)), 1)

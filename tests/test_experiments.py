@@ -68,6 +68,14 @@ def test_rematch(tmp_path):
         assert r["max_p"][variant] > 10
 
 
+def test_avoid_failures(tmp_path):
+    r = run_quick("avoid-failures", tmp_path)
+    for variant in ("replay", "avoid"):
+        check_run(r["runs"][variant], "slearn")
+        assert r["max_p"][variant] > 10
+        assert r["library"][variant]["success_sequences"] > 0
+
+
 def test_daisy_chain(tmp_path):
     r = run_quick("daisy-chain", tmp_path)
     for variant in ("single", "chained"):

@@ -75,6 +75,9 @@ def test_predicted_failure_is_demoted():
     assert select_plan(lib, view, [st(1)]).seq_id in (0, 1)
     # From state 2 the only candidate is the first trail: predicted to fail, still returned.
     assert select_plan(lib, view, [st(2)]).seq_id == 0
+    # ... unless predicted failures are avoided: then nothing (the Planner explores).
+    assert select_plan(lib, view, [st(2)], avoid_predicted=True) is None
+    assert select_plan(lib, view, [st(1)], avoid_predicted=True) is not None
     # From state 1 both trails match; the first is shorter... make them equal length to see demotion.
     lib2 = lib_with(episode([1, 2, 4], [5, 6]), episode([1, 8, 4], [2, 3]))
     v2 = GoalView(lib2, flag_goal(GOAL))

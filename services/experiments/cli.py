@@ -36,6 +36,7 @@ EXPERIMENTS = {
     "changing-goals": "services.experiments.changing_goals",
     "robustness": "services.experiments.robustness",
     "daisy-chain": "services.experiments.daisy_chain",
+    "avoid-failures": "services.experiments.avoid_failures",
 }
 FULL_MINUTES = 38.0
 """Wall-clock cap of a full command (the issue's limit is 40 minutes; 2 left for set-up and plots)."""

@@ -1,0 +1,39 @@
+"""Replaying a plan that a stored failure predicts (the default) against exploring instead.
+
+Plan selection demotes a candidate that a matching failure record predicts to fail from
+the current state, but takes it when no other candidate is left (``shared/plans.py``).
+On the arm world that is what holds p at 1-3 early on (docs/results.md, sections 1 and 3):
+from a start a few centimetres above the grasp-ready pose the stored "close the gripper"
+plans all match and all fail, and they are replayed again and again, so the random
+exploration that would find the trails that lower the hand never happens.
+``PlannerConfig.avoid_predicted_failures`` explores instead (not the paper's). Same World,
+seed, curriculum and budget for both.
+
+Budget: 70,000 moves per variant on the arm world (Fig. 4's run of seed 0 left the
+plateau after 42,000 moves); about 12 minutes, capped at 38.
+"""
+
+from __future__ import annotations
+
+from services.experiments.common import compare
+from shared.planner import PlannerConfig
+
+FULL = {"world": "arm", "moves": 70_000}
+QUICK = {"world": "planar", "moves": 8_000}
+VARIANTS = {
+    "replay": {"planner": PlannerConfig(), "name": "replay predicted failures (default)"},
+    "avoid": {"planner": PlannerConfig(avoid_predicted_failures=True), "name": "explore instead"},
+}
+
+
+def run(ctx) -> dict:
+    runs = compare(ctx, VARIANTS, "avoid-failures.png",
+                   f"Predicted failures replayed or avoided, {ctx.world} world (seed {ctx.seed})")
+    fr = {k: r["first_reach"] for k, r in runs.items()}
+    head = ", ".join(f"{k}: p {r['p']:.1f} (max {r['max_p']:.1f}), p 25 at {fr[k]['25']}" for k, r in runs.items())
+    return {"runs": runs,
+            "final_p": {k: r["p"] for k, r in runs.items()},
+            "max_p": {k: r["max_p"] for k, r in runs.items()},
+            "first_reach": fr,
+            "library": {k: r["library"] for k, r in runs.items()},
+            "headline": head}
