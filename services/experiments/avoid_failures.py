@@ -10,7 +10,7 @@ exploration that would find the trails that lower the hand never happens.
 seed, curriculum and budget for both.
 
 Budget: 70,000 moves per variant on the arm world (Fig. 4's run of seed 0 left the
-plateau after 42,000 moves); about 12 minutes, capped at 38.
+plateau after 42,000 moves); 10-11 minutes measured, capped at 38.
 """
 
 from __future__ import annotations
