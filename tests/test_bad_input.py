@@ -157,3 +157,19 @@ def test_planner_rejects_bad_goals_states_and_changes(services):
     assert st["version"] == version and st["library"] == library  # the replica did not move
     assert [g["active"] for g in st["goals"]] == [[LAYOUT.offset("goal")]]  # the default goal is still in force
     assert planner.alive() and "rejected goals" in planner.log_text()
+
+
+@pytest.mark.parametrize("reply", [
+    {"t": "changes", "to": 3, "changes": [], "library": "x"},  # no "from"
+    {"t": "changes", "from": 0, "to": "3", "changes": [], "library": "x"},
+    {"t": "changes", "from": 0, "to": 1, "changes": 7, "library": "x"},
+])
+def test_replica_counts_a_malformed_catch_up_reply_and_keeps_its_library(reply):
+    from services.planner.replica import LibraryReplica
+
+    replica = LibraryReplica(describe_world("planar"), session=None, ns="t")
+    replica.library_id = "x"
+    version = replica.library.version
+    assert replica.apply_since(reply) == "failed"  # the blocking catch-up
+    assert replica.apply_since_async(reply) is False  # the periodic one, through the inbox
+    assert replica.counts["bad"] == 2 and replica.library.version == version and len(replica.library) == 0

@@ -92,15 +92,26 @@ class LibraryReplica:
 
     # -- published changes -------------------------------------------------------------
 
-    def on_changes(self, payload: bytes) -> None:
+    def _valid_batch(self, msg: dict) -> bool:
+        """Whether a change batch or catch-up reply has its versions and changes (else counted)."""
         try:
-            msg = S.unpack(payload, "changes")
             S.integer(msg, "from", 0, 2**62)
             S.integer(msg, "to", 0, 2**62)
             S.field(msg, "changes", list)
+            return True
         except S.ProtocolError as e:
             self.counts["bad"] += 1
             log.warning("bad library change batch: %s", e)
+            return False
+
+    def on_changes(self, payload: bytes) -> None:
+        try:
+            msg = S.unpack(payload, "changes")
+        except S.ProtocolError as e:
+            self.counts["bad"] += 1
+            log.warning("bad library change batch: %s", e)
+            return
+        if not self._valid_batch(msg):
             return
         if not self.synced:
             self.buffer = (self.buffer + [msg])[-MAX_BUFFER:]
@@ -145,12 +156,7 @@ class LibraryReplica:
         if reply.get("snapshot_needed"):
             self._resync("the engine no longer holds the missing changes")
             return False
-        try:
-            S.integer(reply, "from", 0, 2**62)
-            S.integer(reply, "to", 0, 2**62)
-            S.field(reply, "changes", list)
-        except S.ProtocolError:
-            self.counts["bad"] += 1
+        if not self._valid_batch(reply):
             return False
         generation = self.generation
         self._apply_batch(reply)
@@ -160,6 +166,8 @@ class LibraryReplica:
         """Apply one catch-up reply: "done", "more" (ask again) or "resynced"/"failed"."""
         if reply.get("snapshot_needed"):
             return "resynced" if self._resync("the engine no longer holds the missing changes") else "failed"
+        if not self._valid_batch(reply):
+            return "failed"
         if reply.get("library") != self.library_id or reply.get("from") != self.library.version:
             return "resynced" if self._resync("catch-up answered from another version") else "failed"
         for enc in reply["changes"]:
