@@ -15,7 +15,7 @@ plateau after 42,000 moves); 10-11 minutes measured, capped at 38.
 
 from __future__ import annotations
 
-from services.experiments.common import compare
+from services.experiments.common import compare, per_variant
 from shared.planner import PlannerConfig
 
 FULL = {"world": "arm", "moves": 70_000}
@@ -31,9 +31,5 @@ def run(ctx) -> dict:
                    f"Predicted failures replayed or avoided, {ctx.world} world (seed {ctx.seed})")
     fr = {k: r["first_reach"] for k, r in runs.items()}
     head = ", ".join(f"{k}: p {r['p']:.1f} (max {r['max_p']:.1f}), p 25 at {fr[k]['25']}" for k, r in runs.items())
-    return {"runs": runs,
-            "final_p": {k: r["p"] for k, r in runs.items()},
-            "max_p": {k: r["max_p"] for k, r in runs.items()},
-            "first_reach": fr,
-            "library": {k: r["library"] for k, r in runs.items()},
+    return {"runs": runs, **per_variant(runs, final_p="p", max_p="max_p", first_reach="first_reach", library="library"),
             "headline": head}

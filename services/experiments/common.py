@@ -241,6 +241,11 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
     return save_figure(fig, path)
 
 
+def per_variant(runs: dict[str, dict], **fields: str) -> dict[str, dict]:
+    """``{name: {variant: run[field]}}`` for each ``name=field``: a comparison's summary."""
+    return {name: {k: r[field] for k, r in runs.items()} for name, field in fields.items()}
+
+
 def compare(ctx: Context, variants: dict[str, dict], plot: str, title: str) -> dict[str, Any]:
     """Learning runs from scratch, one per variant (``{label: train keyword arguments, plus
     "name" for the plot}``), same seed and budget, time shared equally; their results and one

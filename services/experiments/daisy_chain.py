@@ -18,7 +18,7 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 
-from services.experiments.common import compare
+from services.experiments.common import compare, per_variant
 from shared.planner import PlannerConfig
 
 FULL = {"world": "arm", "moves": 200_000}
@@ -61,8 +61,7 @@ def run(ctx) -> dict:
     stats["mean_moves"] = stats["moves"] / max(stats["found"], 1)
     fr = {k: {m: r["first_reach"][m] for m in ("25", "50", "75", "100")} for k, r in runs.items()}
     return {"runs": runs, "chains": stats, "first_reach": fr,
-            "final_p": {k: r["p"] for k, r in runs.items()},
-            "max_p": {k: r["max_p"] for k, r in runs.items()},
+            **per_variant(runs, final_p="p", max_p="max_p"),
             "headline": f"p 25 / 50 / 100 at {fr['single']['25']} / {fr['single']['50']} / {fr['single']['100']} "
                         f"moves without chaining, {fr['chained']['25']} / {fr['chained']['50']} / "
                         f"{fr['chained']['100']} with it; max p "

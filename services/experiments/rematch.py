@@ -12,7 +12,7 @@ all; each run gets half of the time left.
 
 from __future__ import annotations
 
-from services.experiments.common import compare
+from services.experiments.common import compare, per_variant
 from shared.planner import PlannerConfig
 
 FULL = {"world": "arm", "moves": 120_000}
@@ -25,10 +25,7 @@ def run(ctx) -> dict:
                    "rematch.png", f"Plan execution against re-matching, {ctx.world} world (seed {ctx.seed})")
     e, m = runs["execute"], runs["rematch"]
     fr = {k: r["first_reach"] for k, r in runs.items()}
-    return {"runs": runs,
-            "final_p": {k: r["p"] for k, r in runs.items()},
-            "max_p": {k: r["max_p"] for k, r in runs.items()},
-            "first_reach": fr,
-            "moves_per_s": {k: r["moves_per_s"] for k, r in runs.items()},
+    return {"runs": runs, **per_variant(runs, final_p="p", max_p="max_p", first_reach="first_reach",
+                                        moves_per_s="moves_per_s"),
             "headline": f"final p: execute {e['p']:.1f} (max {e['max_p']:.1f}, p 50 at {fr['execute']['50']}), "
                         f"rematch {m['p']:.1f} (max {m['max_p']:.1f}, p 50 at {fr['rematch']['50']})"}
