@@ -16,21 +16,21 @@ import sys
 
 # name -> module, or name -> {sub-name: module} for command groups.
 COMMANDS: dict[str, object] = {
-    "learn": "services.runner_serial",
-    "up": "services.runner_parallel",
-    "router": "services.router.router",
-    "engine": "services.engine.service",
-    "planner": "services.planner.service",
-    "world": "services.world.cli",
-    "status": "services.client.status",
-    "query": "services.client.query",
+    "learn": "slearn.services.runner_serial",
+    "up": "slearn.services.runner_parallel",
+    "router": "slearn.services.router.router",
+    "engine": "slearn.services.engine.service",
+    "planner": "slearn.services.planner.service",
+    "world": "slearn.services.world.cli",
+    "status": "slearn.services.client.status",
+    "query": "slearn.services.client.query",
     "bench": {
-        "match": "services.bench.match",
-        "world": "services.bench.world",
-        "pipeline": "services.bench.pipeline",
+        "match": "slearn.services.bench.match",
+        "world": "slearn.services.bench.world",
+        "pipeline": "slearn.services.bench.pipeline",
     },
-    "experiment": "services.experiments.cli",
-    "settings": "services.settings",
+    "experiment": "slearn.services.experiments.cli",
+    "settings": "slearn.services.settings",
 }
 
 # Short help per command, so `slearn --help` needs no imports.

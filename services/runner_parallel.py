@@ -23,10 +23,10 @@ import threading
 import time
 from pathlib import Path
 
-from services.common.processes import ServiceProcess, free_port, port_open, wait_until, zenoh_flags
-from shared import keys
-from shared import schemas as S
-from shared.metrics import MetricsLog, ProgressPrinter, plot_progress
+from slearn.services.common.processes import ServiceProcess, free_port, port_open, wait_until, zenoh_flags
+from slearn.shared import keys
+from slearn.shared import schemas as S
+from slearn.shared.metrics import MetricsLog, ProgressPrinter, plot_progress
 
 log = logging.getLogger("slearn.up")
 
@@ -173,7 +173,7 @@ class Monitor:
 def run(args, stop: threading.Event) -> dict:
     import zenoh
 
-    from services.common.zenoh_config import zenoh_config
+    from slearn.services.common.zenoh_config import zenoh_config
 
     out = Path(args.out or f"runs/up-{args.world}-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)

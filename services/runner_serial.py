@@ -23,14 +23,14 @@ from typing import Any, Callable
 
 import numpy as np
 
-from shared import config as configfile
-from shared.agent import Agent
-from shared.curriculum import Curriculum, CurriculumConfig
-from shared.goals import flag_goal
-from shared.library import LibraryConfig, SequenceLibrary
-from shared.metrics import MetricsLog, ProgressPrinter, plot_progress
-from shared.planner import Planner, PlannerConfig
-from shared.qlearning import QConfig, QLearner, RandomLearner
+from slearn.shared import config as configfile
+from slearn.shared.agent import Agent
+from slearn.shared.curriculum import Curriculum, CurriculumConfig
+from slearn.shared.goals import flag_goal
+from slearn.shared.library import LibraryConfig, SequenceLibrary
+from slearn.shared.metrics import MetricsLog, ProgressPrinter, plot_progress
+from slearn.shared.planner import Planner, PlannerConfig
+from slearn.shared.qlearning import QConfig, QLearner, RandomLearner
 
 log = logging.getLogger("slearn.learn")
 LEARNERS = ("slearn", "qlearn", "random")
@@ -89,7 +89,7 @@ class SerialRunner:
     """Runs one learner on one World for a move budget, logging the run's figures."""
 
     def __init__(self, cfg: LearnConfig, out: str | Path | None = None, printer: ProgressPrinter | None = None):
-        from services.world import make_world
+        from slearn.services.world import make_world
 
         self.cfg = cfg
         self.world = make_world(cfg.world, seed=cfg.seed, **cfg.world_config)

@@ -15,19 +15,19 @@ HEADER = """\
 
 
 def sections() -> dict:
-    from services.engine.engine import EngineConfig
-    from services.world.arm import ArmConfig
-    from shared.curriculum import CurriculumConfig
-    from shared.library import LibraryConfig
-    from shared.planner import PlannerConfig
-    from shared.qlearning import QConfig
+    from slearn.services.engine.engine import EngineConfig
+    from slearn.services.world.arm import ArmConfig
+    from slearn.shared.curriculum import CurriculumConfig
+    from slearn.shared.library import LibraryConfig
+    from slearn.shared.planner import PlannerConfig
+    from slearn.shared.qlearning import QConfig
 
     return {"library": LibraryConfig, "planner": PlannerConfig, "curriculum": CurriculumConfig,
             "qlearn": QConfig, "engine": EngineConfig, "world": ArmConfig}
 
 
 def render() -> str:
-    from shared.config import defaults_toml
+    from slearn.shared.config import defaults_toml
 
     return defaults_toml(sections(), HEADER)
 

@@ -1,13 +1,13 @@
 """The Agent of BECCA (section II.A.1): it sets the goals the Planner pursues.
 
-Goals are raw-channel conditions (:mod:`shared.goals`). Several may be in force at once,
+Goals are raw-channel conditions (:mod:`slearn.shared.goals`). Several may be in force at once,
 and they may change between any two moves; every change bumps ``version`` so the Planner
 and the reports can tell which goals a move was judged against.
 """
 
 from __future__ import annotations
 
-from shared.goals import Goal, GoalSet
+from slearn.shared.goals import Goal, GoalSet
 
 
 class Agent:

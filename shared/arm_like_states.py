@@ -4,7 +4,7 @@ Real states come from the PyBullet World (section II.C); this generator only has
 like them to the similarity index, so that the index's speed measured on it is the speed it
 will have in a run. What matters, after DESIGN.md's prototype notes:
 
-- 4141 channels in the layout of :func:`shared.channels.arm_layout`: a 50x50 plan view of
+- 4141 channels in the layout of :func:`slearn.shared.channels.arm_layout`: a 50x50 plan view of
   the table, seven joint groups with exactly one active channel each, a goal flag;
 - a few hundred active pixels, most of them the arm's base and shoulder, which never move;
   the links are thinner blobs whose positions follow the joint values, plus the block;
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from shared.channels import arm_layout
+from slearn.shared.channels import arm_layout
 
 GRID = 50  # the plan view is GRID x GRID pixels, channel = y * GRID + x
 JOINTS = (600, 300, 200, 200, 200, 100, 40)

@@ -34,8 +34,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.library import SequenceLibrary
-from shared.plans import GoalView, Plan
+from slearn.shared.library import SequenceLibrary
+from slearn.shared.plans import GoalView, Plan
 
 FOLLOW, JUMP = 1, 2
 

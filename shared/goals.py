@@ -23,7 +23,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from shared.similarity import DEFAULT_THRESHOLD, matches, required_overlap
+from slearn.shared.similarity import DEFAULT_THRESHOLD, matches, required_overlap
 
 
 def _bit_columns(channels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

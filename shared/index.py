@@ -3,7 +3,7 @@
 The paper's S-Learning Engine compares each new state with every stored one,
 ``sigma = N_s / min(N_A, N_B) >= 0.93`` (Eq. 1, section II.B). :class:`SimilarityIndex`
 returns exactly the rows that this brute-force comparison (:class:`BruteForceIndex`,
-``shared.similarity.match_mask_packed``) returns, without looking at every stored state.
+``slearn.shared.similarity.match_mask_packed``) returns, without looking at every stored state.
 
 Structure: a forest of *cluster trees* over the packed rows. Each tree node holds a
 representative set P (the channels active in most of its rows, by a vote of at most a few
@@ -25,7 +25,7 @@ tail that is scanned brute force; every ``flush_rows`` rows the tail becomes a s
 and once the small trees hold ``segment_rows`` rows they are rebuilt as one large tree.
 Removal is a tombstone (a cleared bit in the live mask); rebuilds leave removed rows out.
 
-The hot loops run in :mod:`shared.index_numba` when numba is importable; the functions
+The hot loops run in :mod:`slearn.shared.index_numba` when numba is importable; the functions
 here are their readable numpy twins, used without numba and by the tests.
 """
 
@@ -35,7 +35,7 @@ import math
 
 import numpy as np
 
-from shared.similarity import DEFAULT_THRESHOLD, match_mask_packed, required_overlap
+from slearn.shared.similarity import DEFAULT_THRESHOLD, match_mask_packed, required_overlap
 
 # Columns of the node table and of the per-row table that build_tree returns.
 LO, HI, LEFT, RIGHT, A, B, SMIN, SMAX, DSTART, DMID, DEND, RSTART = range(12)
@@ -408,7 +408,7 @@ def _numba_kernels(backend: str):
     if backend == "numpy":
         return None
     try:
-        from shared import index_numba
+        from slearn.shared import index_numba
     except ImportError:
         if backend == "numba":
             raise

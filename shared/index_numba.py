@@ -1,6 +1,6 @@
 """Hot kernels of the similarity index for Eq. 1, compiled with numba.
 
-The readable versions, and the reasoning, are in :mod:`shared.index`; each kernel here
+The readable versions, and the reasoning, are in :mod:`slearn.shared.index`; each kernel here
 computes exactly what its twin there computes, with loops, and ``tests/test_index.py``
 checks them against each other and against the brute-force scan (BECCA's ``model.py`` /
 ``model_numba.py`` split). Packed rows are viewed as ``uint64`` words, so an overlap costs
@@ -15,7 +15,7 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
-from shared.index import (
+from slearn.shared.index import (
     ABS, DEND, DMID, DSTART, HI, LEFT, LO, MAJORITY_SAMPLE, NMINUS, NPLUS, RIGHT, RSTART, SIZE, SMAX, SMIN, A, B,
 )
 

@@ -39,9 +39,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from shared.episode import Episode
-from shared.growable import Growable
-from shared.similarity import DEFAULT_THRESHOLD, required_overlap
+from slearn.shared.episode import Episode
+from slearn.shared.growable import Growable
+from slearn.shared.similarity import DEFAULT_THRESHOLD, required_overlap
 
 SUCCESS = "success"
 FAILURE = "failure"
@@ -121,7 +121,7 @@ class SequenceLibrary:
 
     def __init__(self, n_channels: int, config: LibraryConfig | None = None, index_factory: Callable | None = None):
         if index_factory is None:
-            from shared.index import SimilarityIndex as index_factory
+            from slearn.shared.index import SimilarityIndex as index_factory
 
         self.n_channels = n_channels
         self.config = config or LibraryConfig()

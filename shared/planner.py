@@ -20,11 +20,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.agent import Agent
-from shared.chaining import chain_plan
-from shared.episode import Episode, PlanOutcome
-from shared.library import SequenceLibrary
-from shared.plans import SELECT_RULES, GoalView, Plan, select_plan
+from slearn.shared.agent import Agent
+from slearn.shared.chaining import chain_plan
+from slearn.shared.episode import Episode, PlanOutcome
+from slearn.shared.library import SequenceLibrary
+from slearn.shared.plans import SELECT_RULES, GoalView, Plan, select_plan
 
 
 @dataclass

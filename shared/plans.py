@@ -25,10 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.goals import GoalSet
-from shared.growable import Growable
-from shared.library import FAILURE, KIND_CODE, SequenceLibrary, position_key
-from shared.similarity import required_overlap
+from slearn.shared.goals import GoalSet
+from slearn.shared.growable import Growable
+from slearn.shared.library import FAILURE, KIND_CODE, SequenceLibrary, position_key
+from slearn.shared.similarity import required_overlap
 
 SELECT_RULES = ("length", "weight")
 

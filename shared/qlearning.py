@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.agent import Agent
+from slearn.shared.agent import Agent
 
 
 @dataclass

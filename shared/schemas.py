@@ -1,7 +1,7 @@
 """Message schemas: msgpack maps with a schema version, validated on the way in.
 
 Every payload is a msgpack map with ``"v": 1``. States travel as ``{"f": form, "d": bytes}``
-(form ``"packed"`` or ``"sparse"``, see :mod:`shared.channels`), commands as bytes of
+(form ``"packed"`` or ``"sparse"``, see :mod:`slearn.shared.channels`), commands as bytes of
 one uint8 magnitude index per actuator. :func:`unpack` refuses oversized payloads before
 parsing, and every ``decode_*`` raises :class:`ProtocolError` with a short code
 (``size``, ``msgpack``, ``version``, ``schema``) and a message naming the bad field: the
@@ -17,9 +17,9 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from shared.channels import PACKED, ChannelLayout
-from shared.episode import Episode, PlanOutcome
-from shared.library import KINDS
+from slearn.shared.channels import PACKED, ChannelLayout
+from slearn.shared.episode import Episode, PlanOutcome
+from slearn.shared.library import KINDS
 
 VERSION = 1
 KB = 1024

@@ -23,7 +23,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from shared.channels import ChannelLayout
+from slearn.shared.channels import ChannelLayout
 
 DEFAULT_MAX_MOVES = 10
 

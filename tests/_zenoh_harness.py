@@ -1,7 +1,7 @@
 """What the deploy, security and fuzz tests share: free ports, config files made from the
 committed ones, certificates, service processes and polling.
 
-Every router and service runs in its own process (``python -m services.cli ...``), started
+Every router and service runs in its own process (``python -m slearn.services.cli ...``), started
 and stopped here; sessions in the test process are opened only after those processes are
 started (nothing forks a process holding a session) and are always closed.
 """
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import zenoh
 
-from services.common.processes import free_port, wait_until  # noqa: F401 (free_port: for the tests)
+from slearn.services.common.processes import free_port, wait_until  # noqa: F401 (free_port: for the tests)
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
@@ -87,7 +87,7 @@ class Service:
         self.args = args
         env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
         with open(log, "wb") as out:
-            self.proc = subprocess.Popen([sys.executable, "-m", "services.cli", *args], cwd=REPO, env=env,
+            self.proc = subprocess.Popen([sys.executable, "-m", "slearn.services.cli", *args], cwd=REPO, env=env,
                                          stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
         try:
             self.wait_output(ready, timeout)
@@ -148,7 +148,7 @@ def random_episode(world, seed: int, moves: int = 3):
     """A short episode of random commands in ``world`` (a valid Episode, ending in the goal)."""
     import numpy as np
 
-    from shared.episode import Episode
+    from slearn.shared.episode import Episode
 
     obs, _ = world.reset(seed=seed)
     states, cmds = [world.layout.from_dense(obs)], []

@@ -10,9 +10,9 @@ import pytest
 
 @pytest.fixture(scope="session", autouse=True)
 def warm_numba_cache():
-    from services.world import make_world
-    from shared.channels import arm_layout
-    from shared.index import SimilarityIndex
+    from slearn.services.world import make_world
+    from slearn.shared.channels import arm_layout
+    from slearn.shared.index import SimilarityIndex
 
     layout = arm_layout()
     index = SimilarityIndex(layout.size)

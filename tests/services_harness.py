@@ -1,6 +1,6 @@
 """Starting real services for the tests: a router on a free port, services as processes.
 
-Every service is `python -m services.cli ...` in its own process (services.common.processes);
+Every service is `python -m slearn.services.cli ...` in its own process (services.common.processes);
 the test process opens its own Zenoh session only after they are started, with multicast
 scouting off and an explicit tcp/127.0.0.1 endpoint, and closes it.
 """
@@ -11,9 +11,9 @@ import contextlib
 
 import zenoh
 
-from services.client.client import ProtocolClient
-from services.common.processes import ServiceProcess, free_port, port_open, wait_until
-from services.common.zenoh_config import zenoh_config
+from slearn.services.client.client import ProtocolClient
+from slearn.services.common.processes import ServiceProcess, free_port, port_open, wait_until
+from slearn.services.common.zenoh_config import zenoh_config
 
 
 class Services:

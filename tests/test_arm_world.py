@@ -13,10 +13,10 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from services.world import faults as F  # noqa: E402
-from services.world.arm import ArmConfig, ArmWorld  # noqa: E402
-from services.world.vision import ARM, BLOCK, OBSTRUCTION  # noqa: E402
-from shared.channels import arm_layout  # noqa: E402
+from slearn.services.world import faults as F  # noqa: E402
+from slearn.services.world.arm import ArmConfig, ArmWorld  # noqa: E402
+from slearn.services.world.vision import ARM, BLOCK, OBSTRUCTION  # noqa: E402
+from slearn.shared.channels import arm_layout  # noqa: E402
 
 QUIET = dict(careless_rate=0.0, command_noise=0.0)
 CLOSE = 0  # the largest closing step of the gripper
@@ -412,7 +412,7 @@ def test_obstruction_blocks_and_occludes(world):
 
 
 def test_render_writes_frames_and_channel_pictures(tmp_path):
-    from services.world import render
+    from slearn.services.world import render
 
     args = types.SimpleNamespace(out=str(tmp_path), progress=0.0, moves=2, seed=0, policy="scripted",
                                  faults=None, width=160, height=120)
@@ -422,7 +422,7 @@ def test_render_writes_frames_and_channel_pictures(tmp_path):
 
 
 def test_bench_prints_json_last(capsys):
-    from services.bench import world as bench
+    from slearn.services.bench import world as bench
 
     args = types.SimpleNamespace(moves=30, progress=0.0, seed=0, no_compare=True, json=True)
     assert bench.main(args) == 0

@@ -11,10 +11,10 @@ import msgpack
 import pytest
 import zenoh
 
-from services.world import describe_world
-from shared import keys
-from shared import schemas as S
-from shared.channels import ChannelLayout
+from slearn.services.world import describe_world
+from slearn.shared import keys
+from slearn.shared import schemas as S
+from slearn.shared.channels import ChannelLayout
 from services_harness import Services
 
 WORLD = describe_world("planar")
@@ -165,7 +165,7 @@ def test_planner_rejects_bad_goals_states_and_changes(services):
     {"t": "changes", "from": 0, "to": 1, "changes": 7, "library": "x"},
 ])
 def test_replica_counts_a_malformed_catch_up_reply_and_keeps_its_library(reply):
-    from services.planner.replica import LibraryReplica
+    from slearn.services.planner.replica import LibraryReplica
 
     replica = LibraryReplica(describe_world("planar"), session=None, ns="t")
     replica.library_id = "x"

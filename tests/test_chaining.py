@@ -2,12 +2,12 @@
 
 import numpy as np
 
-from shared.agent import Agent
-from shared.chaining import ChainConfig, ChainedPlan, chain_plan
-from shared.goals import GoalSet, StateGoal
-from shared.library import SequenceLibrary
-from shared.planner import Planner, PlannerConfig
-from shared.plans import GoalView, select_plan
+from slearn.shared.agent import Agent
+from slearn.shared.chaining import ChainConfig, ChainedPlan, chain_plan
+from slearn.shared.goals import GoalSet, StateGoal
+from slearn.shared.library import SequenceLibrary
+from slearn.shared.planner import Planner, PlannerConfig
+from slearn.shared.plans import GoalView, select_plan
 from test_library import N, episode, st
 
 NEW_GOAL = GoalSet([StateGoal(tuple(st(6)))])

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from shared.channels import PACKED, SPARSE, ChannelLayout, arm_layout
+from slearn.shared.channels import PACKED, SPARSE, ChannelLayout, arm_layout
 
 
 def test_arm_layout_is_table_one():

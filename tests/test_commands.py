@@ -6,12 +6,12 @@ import sys
 
 import pytest
 
-from services.cli import COMMANDS
+from slearn.services.cli import COMMANDS
 from services_harness import Services
 
 
 def slearn(*args, timeout=300):
-    proc = subprocess.run([sys.executable, "-m", "services.cli", *args], capture_output=True, text=True,
+    proc = subprocess.run([sys.executable, "-m", "slearn.services.cli", *args], capture_output=True, text=True,
                           timeout=timeout)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return proc.stdout

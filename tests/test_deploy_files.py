@@ -17,8 +17,8 @@ import pytest
 import zenoh
 
 from _zenoh_harness import DEPLOY, REPO, ZENOH, client_conf, free_port, router, until_received, wait_for
-from services import cli
-from shared import keys
+from slearn.services import cli
+from slearn.shared import keys
 
 IMAGE_ZENOH = "/etc/slearn/zenoh/"
 ROUTER_PORT = 7447
@@ -501,7 +501,7 @@ def test_kubernetes_manifests_match_the_cli_and_the_router_port():
 
 def test_every_router_enforces_the_message_size_limits_of_shared_schemas():
     """The routers drop what the services would refuse anyway: the same numbers, one source."""
-    from shared.schemas import LIMITS
+    from slearn.shared.schemas import LIMITS
 
     any_key = lambda topic: f"{keys.ROOT}/*/{topic.format(id='*')}"  # noqa: E731  (any namespace)
     expected = {

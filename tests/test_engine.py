@@ -2,10 +2,10 @@
 
 import numpy as np
 
-from services.engine.engine import Engine, EngineConfig
-from services.world import describe_world
-from shared import schemas as S
-from shared.channels import ChannelLayout
+from slearn.services.engine.engine import Engine, EngineConfig
+from slearn.services.world import describe_world
+from slearn.shared import schemas as S
+from slearn.shared.channels import ChannelLayout
 
 WORLD = describe_world("planar")
 LAYOUT = ChannelLayout.from_list(WORLD["layout"])
@@ -55,7 +55,7 @@ def test_restart_recovers_every_acknowledged_episode(tmp_path):
 
 
 def test_since_and_snapshot_pages_rebuild_the_library():
-    from shared.library import SequenceLibrary
+    from slearn.shared.library import SequenceLibrary
 
     engine = Engine(WORLD, EngineConfig(data_dir=None, snapshot_page=2))
     for i in range(5):

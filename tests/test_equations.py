@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from shared.channels import pack
-from shared.curriculum import Curriculum, CurriculumConfig, step
-from shared.similarity import match_mask_packed, matches, required_overlap, similarity
+from slearn.shared.channels import pack
+from slearn.shared.curriculum import Curriculum, CurriculumConfig, step
+from slearn.shared.similarity import match_mask_packed, matches, required_overlap, similarity
 
 
 def s(*xs):

@@ -11,8 +11,8 @@ import json
 
 import pytest
 
-from services import cli
-from services.experiments.cli import EXPERIMENTS
+from slearn.services import cli
+from slearn.services.experiments.cli import EXPERIMENTS
 
 
 def run_quick(name: str, tmp_path, *extra: str) -> dict:

@@ -22,8 +22,8 @@ import pytest
 import zenoh
 
 from _zenoh_harness import ZENOH, Service, client_conf, free_port, random_episode, router, until_received, wait_for
-from shared import keys
-from shared import schemas as S
+from slearn.shared import keys
+from slearn.shared import schemas as S
 
 NS = "fuzz"
 BLOCK = zenoh.CongestionControl.BLOCK  # a put waits rather than being dropped when queues fill
@@ -147,7 +147,7 @@ class Fuzzer:
 
 @pytest.fixture(scope="module")
 def planar():
-    from services.world import describe_world, make_world
+    from slearn.services.world import describe_world, make_world
 
     world = make_world("planar", seed=1)
     yield world, describe_world("planar")

@@ -14,13 +14,13 @@ import functools
 import numpy as np
 import pytest
 
-from shared import index as ix
-from shared.arm_like_states import ArmLikeStates
-from shared.channels import arm_layout, pack
-from shared.index import BruteForceIndex, SimilarityIndex
-from shared.similarity import matches, shared_count
+from slearn.shared import index as ix
+from slearn.shared.arm_like_states import ArmLikeStates
+from slearn.shared.channels import arm_layout, pack
+from slearn.shared.index import BruteForceIndex, SimilarityIndex
+from slearn.shared.similarity import matches, shared_count
 
-nb = pytest.importorskip("shared.index_numba")
+nb = pytest.importorskip("slearn.shared.index_numba")
 
 SMALL = dict(leaf_size=4, flush_rows=16, segment_rows=64)  # every part of the index in use
 

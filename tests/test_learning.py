@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from services.runner_serial import LearnConfig, SerialRunner, main
-from shared.metrics import read_jsonl
+from slearn.services.runner_serial import LearnConfig, SerialRunner, main
+from slearn.shared.metrics import read_jsonl
 
 MOVES = 6000
 
@@ -40,7 +40,7 @@ def test_qlearning_baseline_runs_behind_the_same_interface():
 
 def test_rematch_alternative_learns_too():
     s, _ = run("slearn", seed=5)
-    from shared.planner import PlannerConfig
+    from slearn.shared.planner import PlannerConfig
 
     m, _ = run("slearn", seed=5, planner=PlannerConfig(rematch=True))
     assert m["p"] > 5 and s["p"] > 5
@@ -49,7 +49,7 @@ def test_rematch_alternative_learns_too():
 def test_learn_command_writes_its_run_folder(tmp_path, capsys):
     import argparse
 
-    from services.runner_serial import add_arguments
+    from slearn.services.runner_serial import add_arguments
 
     p = argparse.ArgumentParser()
     add_arguments(p)
@@ -66,7 +66,7 @@ def test_learn_command_writes_its_run_folder(tmp_path, capsys):
 def test_config_file_sets_defaults_and_rejects_typos(tmp_path):
     import argparse
 
-    from services.runner_serial import add_arguments, config_from_args
+    from slearn.services.runner_serial import add_arguments, config_from_args
 
     p = argparse.ArgumentParser()
     add_arguments(p)
@@ -82,7 +82,7 @@ def test_config_file_sets_defaults_and_rejects_typos(tmp_path):
 def test_planar_world_passes_gymnasium_env_checker():
     from gymnasium.utils.env_checker import check_env
 
-    from services.world import make_world
+    from slearn.services.world import make_world
 
     world = make_world("planar", seed=0)
     check_env(world, skip_render_check=True)

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from shared.episode import Episode, PlanOutcome
-from shared.library import FAILURE, SUCCESS, LibraryConfig, SequenceLibrary
+from slearn.shared.episode import Episode, PlanOutcome
+from slearn.shared.library import FAILURE, SUCCESS, LibraryConfig, SequenceLibrary
 
 N = 1000
 GOAL = N - 1
@@ -145,8 +145,8 @@ def test_replica_replays_changes_and_snapshot_round_trips():
 
 
 def test_packed_snapshot_encodes_the_same_library():
-    from shared import schemas as S
-    from shared.channels import ChannelLayout
+    from slearn.shared import schemas as S
+    from slearn.shared.channels import ChannelLayout
 
     layout = ChannelLayout([("all", N)])
     lib = SequenceLibrary(N)

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from shared.agent import Agent
-from shared.channels import pack
-from shared.episode import PlanOutcome
-from shared.goals import AnyStateGoal, ChannelGoal, GoalSet, StateGoal, flag_goal, goal_from_dict
-from shared.library import SequenceLibrary
-from shared.planner import Planner, PlannerConfig
-from shared.plans import GoalView, select_plan
+from slearn.shared.agent import Agent
+from slearn.shared.channels import pack
+from slearn.shared.episode import PlanOutcome
+from slearn.shared.goals import AnyStateGoal, ChannelGoal, GoalSet, StateGoal, flag_goal, goal_from_dict
+from slearn.shared.library import SequenceLibrary
+from slearn.shared.planner import Planner, PlannerConfig
+from slearn.shared.plans import GoalView, select_plan
 from test_library import GOAL, N, episode, st
 
 
@@ -145,7 +145,7 @@ def test_carelessness_merges_two_plan_commands():
 
 
 def test_combine_commands_adds_step_values_on_any_ladder():
-    from shared.world import combine_commands
+    from slearn.shared.world import combine_commands
 
     ladder = np.array([[-0.4, -0.1, -0.025, 0.0, 0.025, 0.1, 0.4], [-3, -2, -1, 0, 1, 2, 3]], dtype=float)
     # 0.1 + 0.1 = 0.2: nearest is 0.1 (index 5) on the geometric ladder; -1 + 3 = 2 on the linear one.

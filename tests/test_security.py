@@ -25,8 +25,8 @@ import zenoh
 
 from _zenoh_harness import (REPO, ZENOH, Service, client_conf, config_file, free_port, make_certs, router, tls_paths,
                             random_episode, until_received, wait_for)
-from shared import keys
-from shared import schemas as S
+from slearn.shared import keys
+from slearn.shared import schemas as S
 
 NS = keys.DEFAULT_NAMESPACE
 DENIED_WAIT = 1.0  # a denied query gets no answer: how long to wait for one that will not come
@@ -65,7 +65,7 @@ def k(topic: str, id: str = "*", ns: str = NS) -> str:
 
 def planar_episode(episode_id: str, seed: int = 1) -> bytes:
     """A valid, goal-reaching episode of the planar test world: it adds one sequence."""
-    from services.world import make_world
+    from slearn.services.world import make_world
     world = make_world("planar", seed=seed)
     try:
         return S.pack(S.encode_episode(random_episode(world, seed), world.layout, episode_id))
@@ -93,7 +93,7 @@ def test_tls_router_takes_tls_clients_and_refuses_plain_tcp(tmp_path, pki):
         # The client config itself refuses TCP too, whatever endpoint it is given.
         assert refused(client_conf(f"tcp/127.0.0.1:{port}", tls_client, **tls_paths(certs)))
     # And the router cannot be made to listen on plain TCP: `protocols: ["tls"]`.
-    out = subprocess.run([sys.executable, "-m", "services.cli", "router", "--config", str(conf),
+    out = subprocess.run([sys.executable, "-m", "slearn.services.cli", "router", "--config", str(conf),
                           "--listen", f"tcp/127.0.0.1:{free_port()}"], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.returncode != 0 and "Unsupported protocol: tcp" in out.stdout + out.stderr
 
@@ -281,7 +281,7 @@ def test_the_engine_planner_world_and_status_run_under_the_acl(acl):
             assert st["worlds"]["w0"]["moves"] > 0 and st["errors_total"] == 0
             info = [S.unpack(r.ok.payload.to_bytes(), "goals") for r in query(client, k(keys.WORLD_INFO, "w0")) if r.ok]
             assert info and info[0]["id"] == "w0"
-        status = subprocess.run([sys.executable, "-m", "services.cli", "status", "--json", "--timeout", "10", "--config",
+        status = subprocess.run([sys.executable, "-m", "slearn.services.cli", "status", "--json", "--timeout", "10", "--config",
                                  str(acl.service_config("client"))], cwd=REPO, capture_output=True, text=True, timeout=60)
         assert status.returncode == 0, status.stderr
         seen = json.loads(status.stdout)

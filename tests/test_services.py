@@ -12,8 +12,8 @@ import sys
 
 import pytest
 
-from services.common.processes import free_port
-from shared.metrics import read_jsonl
+from slearn.services.common.processes import free_port
+from slearn.shared.metrics import read_jsonl
 from services_harness import Services
 
 
@@ -35,7 +35,7 @@ def planner_stats(services, pid):
 def test_slearn_up_two_arm_worlds_pool_into_one_library(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(
-        [sys.executable, "-m", "services.cli", "up", "--world", "arm", "--workers", "2", "--moves", "4000",
+        [sys.executable, "-m", "slearn.services.cli", "up", "--world", "arm", "--workers", "2", "--moves", "4000",
          "--port", str(free_port()), "--out", str(out), "--quiet"],
         capture_output=True, text=True, timeout=300,
     )
@@ -47,7 +47,7 @@ def test_slearn_up_two_arm_worlds_pool_into_one_library(tmp_path):
     assert rows[0]["p"] < rows[-1]["p"] or max(r["p"] for r in rows) > 0  # p moved from 0
     assert (out / "progress.png").stat().st_size > 1000
     # The library the engine saved holds episodes of both workers.
-    from services.engine.journal import Journal
+    from slearn.services.engine.journal import Journal
 
     snap, records = Journal(out / "engine").load()
     assert snap is not None and snap["sequences"], "the engine saved a non-empty library"
@@ -91,7 +91,7 @@ def test_killed_world_is_seen_gone_while_the_other_goes_on(services):
                        "the planner to see w0 gone")
     before = st["worlds"]["w1"]["moves"]
     services.wait(lambda: planner_stats(services, "p0")["worlds"]["w1"]["moves"] > before + 200, 30, "w1 going on")
-    from services.client.status import collect, render
+    from slearn.services.client.status import collect, render
 
     text = render(collect(client))
     assert "world w0" in text and "GONE" in text and "worlds   (1): w1" in text
@@ -151,7 +151,7 @@ def test_clean_shutdown_leaves_nothing_behind(services):
 def test_a_worker_started_by_hand_joins_a_running_slearn_up(tmp_path):
     import time
 
-    from services.common.processes import ServiceProcess, wait_until
+    from slearn.services.common.processes import ServiceProcess, wait_until
 
     port = free_port()
     out = tmp_path / "run"

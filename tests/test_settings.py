@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from services import settings
+from slearn.services import settings
 
 FILE = Path(__file__).resolve().parents[1] / "deploy" / "slearn.toml"
 
@@ -23,22 +23,22 @@ def test_defaults_are_the_papers_numbers():
     assert d["world"]["block_jitter"] == 0.2
 
 
-@pytest.mark.parametrize("module", ["services.runner_serial", "services.engine.service", "services.planner.service"])
+@pytest.mark.parametrize("module", ["slearn.services.runner_serial", "slearn.services.engine.service", "slearn.services.planner.service"])
 def test_every_service_accepts_the_file(module, tmp_path):
     import importlib
 
     mod = importlib.import_module(module)
     p = argparse.ArgumentParser()
     mod.add_arguments(p)
-    if module == "services.runner_serial":
+    if module == "slearn.services.runner_serial":
         cfg = mod.config_from_args(p.parse_args(["--settings", str(FILE), "--world", "arm"]))
         assert cfg.library.max_length == 7
-    elif module == "services.engine.service":
+    elif module == "slearn.services.engine.service":
         cfg = mod.config_from_args(p.parse_args(["--settings", str(FILE)]))
         assert cfg.library.threshold == 0.93 and cfg.data_dir == "runs/engine"
     else:
-        from services.world.arm import ArmConfig
-        from shared import config
+        from slearn.services.world.arm import ArmConfig
+        from slearn.shared import config
 
         data = config.load(FILE)
         assert config.build(ArmConfig, data["world"], "world") == ArmConfig()

@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from services.common.zenoh_config import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
+from slearn.services.common.zenoh_config import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
 
 
 def parse(*argv, mode="client"):

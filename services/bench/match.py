@@ -24,10 +24,10 @@ import time
 
 import numpy as np
 
-from shared.arm_like_states import ArmLikeConfig, ArmLikeStates
-from shared.channels import pack
-from shared.index import SimilarityIndex
-from shared.similarity import DEFAULT_THRESHOLD, match_mask_packed, popcount_rows
+from slearn.shared.arm_like_states import ArmLikeConfig, ArmLikeStates
+from slearn.shared.channels import pack
+from slearn.shared.index import SimilarityIndex
+from slearn.shared.similarity import DEFAULT_THRESHOLD, match_mask_packed, popcount_rows
 
 CHUNK = 100_000  # states generated and added at a time (bounds the generator's memory)
 

@@ -52,7 +52,7 @@ def cpu_seconds(pids) -> float:
 
 
 def inproc_moves_per_s(moves: int, seed: int) -> float:
-    from services.runner_serial import LearnConfig, SerialRunner
+    from slearn.services.runner_serial import LearnConfig, SerialRunner
 
     runner = SerialRunner(LearnConfig(world="arm", moves=moves, seed=seed, log_every=10**9))
     try:
@@ -67,8 +67,8 @@ def cluster_moves_per_s(workers: int, moves: int, seed: int) -> tuple[float, flo
     """Aggregate moves/s over ``moves`` moves after warm-up, and the cores the processes used."""
     import zenoh
 
-    from services.common.zenoh_config import zenoh_config
-    from services.runner_parallel import Cluster, Monitor
+    from slearn.services.common.zenoh_config import zenoh_config
+    from slearn.services.runner_parallel import Cluster, Monitor
 
     with tempfile.TemporaryDirectory() as tmp:
         cluster = Cluster(Path(tmp), "arm", workers, seed=seed)
@@ -99,9 +99,9 @@ def cluster_moves_per_s(workers: int, moves: int, seed: int) -> tuple[float, flo
 
 
 def synthetic_episodes(n: int, seed: int) -> list[dict]:
-    from shared import schemas as S
-    from shared.arm_like_states import ArmLikeStates
-    from shared.channels import arm_layout
+    from slearn.shared import schemas as S
+    from slearn.shared.arm_like_states import ArmLikeStates
+    from slearn.shared.channels import arm_layout
 
     layout = arm_layout()
     states = ArmLikeStates(seed).states(n * 11)
@@ -121,13 +121,13 @@ def synthetic_episodes(n: int, seed: int) -> list[dict]:
 def engine_capacity(seconds: float, seed: int) -> dict:
     import zenoh
 
-    from services.client.client import ProtocolClient
-    from services.common.processes import ServiceProcess, free_port, port_open, wait_until
-    from services.common.zenoh_config import zenoh_config
-    from shared import keys
-    from shared import schemas as S
-    from shared.arm_like_states import ArmLikeStates
-    from shared.channels import arm_layout
+    from slearn.services.client.client import ProtocolClient
+    from slearn.services.common.processes import ServiceProcess, free_port, port_open, wait_until
+    from slearn.services.common.zenoh_config import zenoh_config
+    from slearn.shared import keys
+    from slearn.shared import schemas as S
+    from slearn.shared.arm_like_states import ArmLikeStates
+    from slearn.shared.channels import arm_layout
 
     layout = arm_layout()
     episodes = synthetic_episodes(4000, seed)

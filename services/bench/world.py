@@ -29,7 +29,7 @@ def add_arguments(parser) -> None:
 
 def run(moves: int, progress: float = 0.0, seed: int = 0) -> dict:
     """Time ``moves`` random moves of one world; return the figures."""
-    from services.world.arm import ArmWorld
+    from slearn.services.world.arm import ArmWorld
 
     rng = np.random.default_rng(seed)
     world = ArmWorld(seed=seed)
@@ -80,8 +80,8 @@ def compare_vision(samples: int = 20, seed: int = 0) -> dict:
     """Median ms of this world's plan view against TinyRenderer and rayTestBatch, same states."""
     import pybullet as pb
 
-    from services.world.arm import ArmWorld
-    from services.world.vision import ARM, BLOCK
+    from slearn.services.world.arm import ArmWorld
+    from slearn.services.world.vision import ARM, BLOCK
 
     rng = np.random.default_rng(seed)
     world = ArmWorld(seed=seed)

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from shared import keys
-from shared import schemas as S
+from slearn.shared import keys
+from slearn.shared import schemas as S
 
 
 class ProtocolClient:

@@ -12,9 +12,9 @@ import json
 
 import numpy as np
 
-from services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
-from shared import keys
-from shared import schemas as S
+from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
+from slearn.shared import keys
+from slearn.shared import schemas as S
 
 
 def add_arguments(p) -> None:
@@ -54,8 +54,8 @@ def _state_from_world(session, ns: str, wid: str, layout, timeout: float):
 def main(args) -> int:
     import zenoh
 
-    from services.client.client import ProtocolClient
-    from shared.channels import ChannelLayout
+    from slearn.services.client.client import ProtocolClient
+    from slearn.shared.channels import ChannelLayout
 
     ns = namespace(args)
     with zenoh.open(zenoh_config(args)) as session:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 
-from services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
+from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 
 
 def add_arguments(p) -> None:
@@ -60,7 +60,7 @@ def render(st: dict) -> str:
 def main(args) -> int:
     import zenoh
 
-    from services.client.client import ProtocolClient
+    from slearn.services.client.client import ProtocolClient
 
     with zenoh.open(zenoh_config(args)) as session:
         st = collect(ProtocolClient(session, namespace(args), args.engine, args.timeout))

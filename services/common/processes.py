@@ -1,6 +1,6 @@
 """Service processes: start `slearn <service>` as its own interpreter, watch it, stop it.
 
-What `slearn up` and the tests use. Each service runs as ``python -m services.cli ...``
+What `slearn up` and the tests use. Each service runs as ``python -m slearn.services.cli ...``
 (a fresh interpreter, like multiprocessing's spawn, so no Zenoh session is ever forked),
 its output goes to a log file, and stopping sends SIGINT (the services' clean shutdown:
 the Engine writes its snapshot, Planners drain their episode queue), then SIGKILL after a
@@ -53,7 +53,7 @@ class ServiceProcess:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", *self.args],
+            [sys.executable, "-m", "slearn.services.cli", *self.args],
             stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             env={**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})},
             start_new_session=True,  # Ctrl-C reaches `slearn up`, which stops them in order

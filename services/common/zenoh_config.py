@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from shared.keys import DEFAULT_NAMESPACE, check_id
+from slearn.shared.keys import DEFAULT_NAMESPACE, check_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 

@@ -25,12 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from services.engine.journal import Journal
-from shared import schemas as S
-from shared.channels import ChannelLayout
-from shared.goals import GoalSet, flag_goal
-from shared.library import LibraryConfig, SequenceLibrary
-from shared.plans import SELECT_RULES, GoalView, select_plan
+from slearn.services.engine.journal import Journal
+from slearn.shared import schemas as S
+from slearn.shared.channels import ChannelLayout
+from slearn.shared.goals import GoalSet, flag_goal
+from slearn.shared.library import LibraryConfig, SequenceLibrary
+from slearn.shared.plans import SELECT_RULES, GoalView, select_plan
 
 log = logging.getLogger("slearn.engine")
 MAX_BATCH = 256

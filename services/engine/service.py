@@ -17,12 +17,12 @@ import signal
 import threading
 import time
 
-from services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
-from services.engine.engine import Engine, EngineConfig
-from shared import config as configfile
-from shared import keys
-from shared import schemas as S
-from shared.library import LibraryConfig
+from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
+from slearn.services.engine.engine import Engine, EngineConfig
+from slearn.shared import config as configfile
+from slearn.shared import keys
+from slearn.shared import schemas as S
+from slearn.shared.library import LibraryConfig
 
 log = logging.getLogger("slearn.engine")
 KINDS = ("ingest", "match", "stats", "snapshot", "since")
@@ -184,7 +184,7 @@ def run(engine: Engine, conf, ns: str, stop: threading.Event) -> None:
 
 
 def main(args) -> int:
-    from services.world import describe_world
+    from slearn.services.world import describe_world
 
     cfg = config_from_args(args)
     engine = Engine(describe_world(args.world), cfg)

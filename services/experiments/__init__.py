@@ -2,8 +2,8 @@
 
 Each experiment is one module with a docstring (its first line is the help), ``FULL`` and
 ``QUICK`` budgets, ``add_arguments(parser)`` (optional) and ``run(ctx) -> dict``; the
-dispatcher (:mod:`services.experiments.cli`) gives every one of them ``--quick``, ``--seed``,
+dispatcher (:mod:`slearn.services.experiments.cli`) gives every one of them ``--quick``, ``--seed``,
 ``--moves``, ``--minutes`` and ``--out``, and writes ``result.json`` and the plot into the
 run folder. Shared pieces (seeded training, measured phases at a fixed p, plots) are in
-:mod:`services.experiments.common`.
+:mod:`slearn.services.experiments.common`.
 """

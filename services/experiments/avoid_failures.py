@@ -15,8 +15,8 @@ plateau after 42,000 moves); 10-11 minutes measured, capped at 38.
 
 from __future__ import annotations
 
-from services.experiments.common import compare, per_variant
-from shared.planner import PlannerConfig
+from slearn.services.experiments.common import compare, per_variant
+from slearn.shared.planner import PlannerConfig
 
 FULL = {"world": "arm", "moves": 70_000}
 QUICK = {"world": "planar", "moves": 8_000}

@@ -12,7 +12,7 @@ capped at 38 minutes in all; each run gets half of the time.
 
 from __future__ import annotations
 
-from services.experiments.common import compare
+from slearn.services.experiments.common import compare
 
 FULL = {"world": "arm", "moves": 150_000}
 QUICK = {"world": "planar", "moves": 12_000}

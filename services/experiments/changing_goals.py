@@ -26,10 +26,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.experiments.common import clone_learner, eval_progress, phase, plot_panels, run_result, train
-from services.runner_serial import make_learner
-from shared.goals import ChannelGoal, GoalSet
-from shared.planner import PlannerConfig
+from slearn.services.experiments.common import clone_learner, eval_progress, phase, plot_panels, run_result, train
+from slearn.services.runner_serial import make_learner
+from slearn.shared.goals import ChannelGoal, GoalSet
+from slearn.shared.planner import PlannerConfig
 
 FULL = {"world": "arm", "moves": 100_000, "phase_moves": 5_000, "min_distance": 3}
 QUICK = {"world": "planar", "moves": 6_000, "phase_moves": 1_500, "min_distance": 1}

@@ -26,17 +26,17 @@ from pathlib import Path
 
 import numpy as np
 
-from services.experiments.common import Context
+from slearn.services.experiments.common import Context
 
 EXPERIMENTS = {
-    "fig4": "services.experiments.fig4",
-    "baseline": "services.experiments.baseline",
-    "rematch": "services.experiments.rematch",
-    "pooling": "services.experiments.pooling",
-    "changing-goals": "services.experiments.changing_goals",
-    "robustness": "services.experiments.robustness",
-    "daisy-chain": "services.experiments.daisy_chain",
-    "avoid-failures": "services.experiments.avoid_failures",
+    "fig4": "slearn.services.experiments.fig4",
+    "baseline": "slearn.services.experiments.baseline",
+    "rematch": "slearn.services.experiments.rematch",
+    "pooling": "slearn.services.experiments.pooling",
+    "changing-goals": "slearn.services.experiments.changing_goals",
+    "robustness": "slearn.services.experiments.robustness",
+    "daisy-chain": "slearn.services.experiments.daisy_chain",
+    "avoid-failures": "slearn.services.experiments.avoid_failures",
 }
 FULL_MINUTES = 38.0
 """Wall-clock cap of a full command (the issue's limit is 40 minutes; 2 left for set-up and plots)."""

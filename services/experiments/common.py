@@ -1,6 +1,6 @@
 """What the experiments share: their context, seeded training runs, phases at a fixed p, plots.
 
-Training is :class:`services.runner_serial.SerialRunner` (the same Engine library, Planner,
+Training is :class:`slearn.services.runner_serial.SerialRunner` (the same Engine library, Planner,
 curriculum and World as `slearn learn`), one move budget per run and a wall-clock cap so a
 command always ends in time (a run cut by the cap says so in the result: ``stopped_early``).
 A *phase* measures a trained learner at a fixed progress p (Eq. 2 with alpha = 0, so the
@@ -21,11 +21,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from services.runner_serial import LearnConfig, SerialRunner, make_learner, run_episode
-from shared.curriculum import Curriculum, CurriculumConfig
-from shared.library import SequenceLibrary
-from shared.metrics import ProgressPrinter, save_figure
-from shared.planner import PlannerConfig
+from slearn.services.runner_serial import LearnConfig, SerialRunner, make_learner, run_episode
+from slearn.shared.curriculum import Curriculum, CurriculumConfig
+from slearn.shared.library import SequenceLibrary
+from slearn.shared.metrics import ProgressPrinter, save_figure
+from slearn.shared.planner import PlannerConfig
 
 MARKS = (25, 50, 75, 100)
 PAPER_MOVES_TO_100 = 280_000
@@ -250,7 +250,7 @@ def compare(ctx: Context, variants: dict[str, dict], plot: str, title: str) -> d
     """Learning runs from scratch, one per variant (``{label: train keyword arguments, plus
     "name" for the plot}``), same seed and budget, time shared equally; their results and one
     progress plot of all of them."""
-    from shared.metrics import plot_progress
+    from slearn.shared.metrics import plot_progress
 
     runs, rows = {}, {}
     for k, (label, kw) in enumerate(variants.items()):

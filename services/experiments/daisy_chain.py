@@ -18,8 +18,8 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 
-from services.experiments.common import compare, per_variant
-from shared.planner import PlannerConfig
+from slearn.services.experiments.common import compare, per_variant
+from slearn.shared.planner import PlannerConfig
 
 FULL = {"world": "arm", "moves": 200_000}
 QUICK = {"world": "planar", "moves": 12_000}
@@ -28,7 +28,7 @@ QUICK = {"world": "planar", "moves": 12_000}
 @contextmanager
 def counted_chains():
     """Count the Planner's chain searches, the chains found, their jumps and their cost."""
-    import shared.planner as planner_module
+    import slearn.shared.planner as planner_module
 
     original = planner_module.chain_plan
     stats = {"searches": 0, "found": 0, "jumps": 0, "moves": 0, "seconds": 0.0}

@@ -12,8 +12,8 @@ about 25-35 minutes), capped at 38 minutes of wall time.
 
 from __future__ import annotations
 
-from services.experiments.common import PAPER_MOVES_TO_100, run_result, train
-from shared.metrics import plot_progress
+from slearn.services.experiments.common import PAPER_MOVES_TO_100, run_result, train
+from slearn.shared.metrics import plot_progress
 
 FULL = {"world": "arm", "moves": 300_000}
 QUICK = {"world": "planar", "moves": 20_000}

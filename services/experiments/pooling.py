@@ -1,6 +1,6 @@
 """Pooling: 1, 2 and 4 workers sharing one engine, p against total moves and against wall time.
 
-Real services as `slearn up` starts them (:class:`services.runner_parallel.Cluster`): a
+Real services as `slearn up` starts them (:class:`slearn.services.runner_parallel.Cluster`): a
 router, the Engine with the one library, one Planner and N World processes on loopback,
 each World with its own curriculum (p is their mean, as `slearn up` reports it). Pooling
 works if the total moves to a given p stay close to the single worker's while the wall
@@ -21,8 +21,8 @@ from __future__ import annotations
 import threading
 from types import SimpleNamespace
 
-from services.experiments.common import curve, first_reach, plot_panels
-from shared.metrics import read_jsonl
+from slearn.services.experiments.common import curve, first_reach, plot_panels
+from slearn.shared.metrics import read_jsonl
 
 FULL = {"world": "arm", "moves": 100_000, "workers": [1, 2, 4]}
 QUICK = {"world": "planar", "moves": 4_000, "workers": [1, 2]}
@@ -39,7 +39,7 @@ EXTRA_FLAGS = ("workers",)
 
 def run_cluster(ctx, workers: int, minutes: float) -> dict:
     """One `slearn up` run with ``workers`` Worlds; its metrics and summary."""
-    from services import runner_parallel
+    from slearn.services import runner_parallel
 
     out = ctx.out / f"workers-{workers}"
     args = SimpleNamespace(world=ctx.world, workers=workers, planners=1, moves=ctx.moves, minutes=minutes, port=0,
@@ -64,7 +64,7 @@ def run_cluster(ctx, workers: int, minutes: float) -> dict:
 
 def library_workers(data) -> dict[str, int]:
     """Sequences per contributing worker in the library the Engine saved."""
-    from services.engine.journal import Journal
+    from slearn.services.engine.journal import Journal
 
     snap, _ = Journal(data).load()
     counts: dict[str, int] = {}

@@ -12,8 +12,8 @@ all; each run gets half of the time left.
 
 from __future__ import annotations
 
-from services.experiments.common import compare, per_variant
-from shared.planner import PlannerConfig
+from slearn.services.experiments.common import compare, per_variant
+from slearn.shared.planner import PlannerConfig
 
 FULL = {"world": "arm", "moves": 120_000}
 QUICK = {"world": "planar", "moves": 12_000}

@@ -22,8 +22,8 @@ at most); 17.8 minutes measured, capped at 38.
 
 from __future__ import annotations
 
-from services.experiments.common import clone_learner, eval_progress, phase, plot_panels, run_result, train
-from services.world import faults as F
+from slearn.services.experiments.common import clone_learner, eval_progress, phase, plot_panels, run_result, train
+from slearn.services.world import faults as F
 
 FULL = {"world": "arm", "moves": 100_000, "before": 1_000, "recover": 5_000}
 QUICK = {"world": "arm", "moves": 1_000, "before": 100, "recover": 300}

@@ -17,9 +17,9 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from shared import keys
-from shared import schemas as S
-from shared.library import LibraryConfig, SequenceLibrary
+from slearn.shared import keys
+from slearn.shared import schemas as S
+from slearn.shared.library import LibraryConfig, SequenceLibrary
 
 log = logging.getLogger("slearn.planner.replica")
 MAX_BUFFER = 10_000
@@ -30,7 +30,7 @@ class LibraryReplica:
 
     def __init__(self, world: dict[str, Any], session, ns: str, engine_id: str = keys.DEFAULT_ENGINE,
                  config: LibraryConfig | None = None, timeout: float = 5.0):
-        from shared.channels import ChannelLayout
+        from slearn.shared.channels import ChannelLayout
 
         self.world = world
         self.layout = ChannelLayout.from_list(world["layout"])

@@ -13,7 +13,7 @@ import collections
 import logging
 import threading
 
-from shared import schemas as S
+from slearn.shared import schemas as S
 
 log = logging.getLogger("slearn.planner.sender")
 MAX_PENDING = 20_000

@@ -25,18 +25,18 @@ from dataclasses import dataclass, field
 import numpy as np
 import zenoh
 
-from services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
-from services.planner.replica import LibraryReplica
-from services.planner.sender import EpisodeSender
-from shared import config as configfile
-from shared import keys
-from shared import schemas as S
-from shared.agent import Agent
-from shared.curriculum import Curriculum, CurriculumConfig
-from shared.goals import GoalSet, flag_goal
-from shared.library import LibraryConfig
-from shared.planner import Planner, PlannerConfig
-from shared.world import combine_commands
+from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
+from slearn.services.planner.replica import LibraryReplica
+from slearn.services.planner.sender import EpisodeSender
+from slearn.shared import config as configfile
+from slearn.shared import keys
+from slearn.shared import schemas as S
+from slearn.shared.agent import Agent
+from slearn.shared.curriculum import Curriculum, CurriculumConfig
+from slearn.shared.goals import GoalSet, flag_goal
+from slearn.shared.library import LibraryConfig
+from slearn.shared.planner import Planner, PlannerConfig
+from slearn.shared.world import combine_commands
 
 log = logging.getLogger("slearn.planner")
 STALL_S = 5.0
@@ -246,7 +246,7 @@ class PlannerService:
     def _bind(self, slot: Slot) -> None:
         """After a replica resync, point the slot's Planner at the new library object."""
         if slot.generation != self.replica.generation:
-            from shared.plans import GoalView
+            from slearn.shared.plans import GoalView
 
             slot.planner.library = self.replica.library
             slot.planner.view = GoalView(self.replica.library, self.agent.goals)
@@ -339,7 +339,7 @@ def add_arguments(p) -> None:
 def main(args) -> int:
     import zenoh
 
-    from services.world import describe_world
+    from slearn.services.world import describe_world
 
     data = configfile.load(args.settings)
     pcfg = configfile.build(PlannerConfig, data.get("planner"), "planner")

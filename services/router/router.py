@@ -13,7 +13,7 @@ import logging
 import signal
 import threading
 
-from services.common.zenoh_config import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
+from slearn.services.common.zenoh_config import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
 
 log = logging.getLogger("slearn.router")
 

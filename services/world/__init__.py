@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 WORLDS = {
-    "arm": ("services.world.arm", "ArmWorld", "ArmConfig"),
-    "planar": ("services.world.planar", "PlanarArmWorld", "PlanarConfig"),
+    "arm": ("slearn.services.world.arm", "ArmWorld", "ArmConfig"),
+    "planar": ("slearn.services.world.planar", "PlanarArmWorld", "PlanarConfig"),
 }
 
 

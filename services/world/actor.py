@@ -17,10 +17,10 @@ import threading
 
 import zenoh
 
-from services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
-from shared import config as configfile
-from shared import keys
-from shared import schemas as S
+from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
+from slearn.shared import config as configfile
+from slearn.shared import keys
+from slearn.shared import schemas as S
 
 log = logging.getLogger("slearn.world")
 
@@ -156,7 +156,7 @@ def run(world, conf, ns: str, wid: str, stop: threading.Event) -> None:
 
 
 def main(args) -> int:
-    from services.world import make_world
+    from slearn.services.world import make_world
 
     data = configfile.load(args.settings)
     world = make_world(args.world, seed=args.seed, **data.get("world", {}))

@@ -14,10 +14,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from services.world import faults as F
-from services.world import vision as V
-from shared.channels import arm_layout
-from shared.world import World
+from slearn.services.world import faults as F
+from slearn.services.world import vision as V
+from slearn.shared.channels import arm_layout
+from slearn.shared.world import World
 
 ARM_JOINTS = (0, 1, 3, 4, 5, 6)  # Panda joints 1, 2, 4, 5, 6, 7: the six commanded rotary joints
 LOCKED_JOINT = 2  # Panda joint 3, the redundant upper-arm roll, locked at 0

@@ -11,8 +11,8 @@ import argparse
 import importlib
 import importlib.util
 
-ACTOR = "services.world.actor"
-RENDER = "services.world.render"
+ACTOR = "slearn.services.world.actor"
+RENDER = "slearn.services.world.render"
 
 
 def add_arguments(parser) -> None:

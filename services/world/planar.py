@@ -20,8 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.channels import ChannelLayout
-from shared.world import DEFAULT_MAX_MOVES, World
+from slearn.shared.channels import ChannelLayout
+from slearn.shared.world import DEFAULT_MAX_MOVES, World
 
 
 @dataclass

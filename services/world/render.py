@@ -108,7 +108,7 @@ def main(args) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from services.world.arm import ArmWorld
+    from slearn.services.world.arm import ArmWorld
 
     os.makedirs(args.out, exist_ok=True)
     rng = np.random.default_rng(args.seed)

@@ -33,7 +33,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parents[2]))
 
-from shared import keys as K  # noqa: E402
+from slearn.shared import keys as K  # noqa: E402
 
 DEFAULT_WORLDS = tuple(f"w{i}" for i in range(8))
 DEFAULT_PLANNERS = ("p0",)
