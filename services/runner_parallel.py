@@ -23,7 +23,7 @@ import threading
 import time
 from pathlib import Path
 
-from slearn.services.common.processes import ServiceProcess, free_port, port_open, wait_until, zenoh_flags
+from slearn.services.common.cluster import Cluster, answered
 from slearn.shared import keys
 from slearn.shared import schemas as S
 from slearn.shared.metrics import MetricsLog, ProgressPrinter, plot_progress
@@ -46,77 +46,39 @@ def add_arguments(p) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress line")
 
 
-class Cluster:
-    """The processes of one local deployment, started in dependency order."""
+class UpCluster(Cluster):
+    """The processes of one `slearn up`: a router, the Engine, the Planners and the Worlds.
+
+    Seeds: World ``w<i>`` gets ``seed + i``, Planner ``p<k>`` gets ``seed + 1000 + k``.
+    """
 
     def __init__(self, out: Path, world: str, workers: int, planners: int = 1, port: int = 0,
                  namespace: str = keys.DEFAULT_NAMESPACE, seed: int = 0, settings: str | None = None,
                  rematch: bool = False):
+        super().__init__(out, namespace=namespace, world=world, port=port,
+                         flags=["--settings", settings] if settings else [])
         self.out = out
-        self.world, self.workers, self.n_planners = world, workers, max(1, min(planners, workers))
-        self.port = port or free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.namespace, self.seed, self.settings, self.rematch = namespace, seed, settings, rematch
-        self.procs: dict[str, ServiceProcess] = {}
+        self.workers, self.n_planners = workers, max(1, min(planners, workers))
+        self.seed, self.rematch = seed, rematch
         self.world_ids = [f"w{i}" for i in range(workers)]
-
-    def _flags(self) -> list[str]:
-        return zenoh_flags(self.endpoint, self.namespace) + (["--settings", self.settings] if self.settings else [])
-
-    def start_router(self) -> None:
-        self._start("router", ["router", "--listen", self.endpoint])
-        wait_until(lambda: port_open(self.port) or self._died("router"), 20, "the router to listen")
-
-    def start_engine(self) -> None:
-        self._start("engine", ["engine", "--world", self.world, "--data", str(self.out / "engine"), *self._flags()])
 
     def planner_worlds(self, k: int) -> list[str]:
         return self.world_ids[k :: self.n_planners]
 
-    def start_planner(self, k: int) -> None:
-        extra = ["--rematch"] if self.rematch else []
-        # One planner drives every World it finds, so a worker started by hand joins the run;
-        # several planners share the Worlds out between them.
-        worlds = "all" if self.n_planners == 1 else ",".join(self.planner_worlds(k))
-        self._start(f"p{k}", ["planner", "--id", f"p{k}", "--world", self.world, "--worlds", worlds,
-                              "--seed", str(self.seed + 1000 + k), *extra, *self._flags()])
-
-    def start_world(self, wid: str) -> None:
-        i = self.world_ids.index(wid)
-        self._start(wid, ["world", "--id", wid, "--world", self.world, "--seed", str(self.seed + i), *self._flags()])
-
     def start_all(self) -> None:
-        self.start_router()
-        self.start_engine()
+        """Router, Engine, Planners, Worlds: each tier started together and ready before the next."""
+        self.router()
+        self.engine()
         for k in range(self.n_planners):
-            self.start_planner(k)
-        for wid in self.world_ids:
-            self.start_world(wid)
-
-    def _start(self, name: str, args: list[str]) -> ServiceProcess:
-        proc = ServiceProcess(name, args, self.out / "logs" / f"{name}.log")
-        self.procs[name] = proc
-        log.info("started %s (pid %d): slearn %s", name, proc.pid, " ".join(args))
-        return proc
-
-    def _died(self, name: str) -> bool:
-        proc = self.procs[name]
-        if not proc.alive():
-            raise RuntimeError(f"{name} exited with {proc.proc.returncode}:\n{proc.log_text()[-2000:]}")
-        return False
-
-    def check(self) -> None:
-        for name in list(self.procs):
-            self._died(name)
-
-    def stop(self) -> dict[str, int]:
-        """Stop in reverse dependency order: worlds, planners (drain), engine (snapshot), router."""
-        codes = {}
-        order = [*self.world_ids, *[f"p{k}" for k in range(self.n_planners)], "engine", "router"]
-        for name in order:
-            if name in self.procs:
-                codes[name] = self.procs[name].stop(grace=20 if name == "engine" else 10)
-        return codes
+            # One planner drives every World it finds, so a worker started by hand joins the run;
+            # several planners share the Worlds out between them.
+            worlds = "all" if self.n_planners == 1 else ",".join(self.planner_worlds(k))
+            self.planner(f"p{k}", worlds, *(["--rematch"] if self.rematch else []), seed=self.seed + 1000 + k,
+                         wait=False)
+        self.wait_ready()
+        for i, wid in enumerate(self.world_ids):
+            self.world(wid, seed=self.seed + i, wait=False)
+        self.wait_ready()
 
 
 class Monitor:
@@ -144,11 +106,9 @@ class Monitor:
                 continue
 
     def engine_stats(self) -> dict | None:
-        for reply in self.session.get(keys.key(self.ns, keys.ENGINE_STATS, keys.DEFAULT_ENGINE),
-                                      payload=S.pack({"t": "stats"}), timeout=2.0):
-            if reply.ok is not None:
-                return S.unpack(reply.ok.payload.to_bytes(), "changes")
-        return None
+        from slearn.services.client.client import ProtocolClient
+
+        return answered(ProtocolClient(self.session, self.ns, timeout=2.0).engine_stats)
 
     def row(self, t0: float, world_ids: list[str]) -> dict:
         """The run's figures now; worlds are the ones started plus any that joined by hand."""
@@ -171,15 +131,11 @@ class Monitor:
 
 
 def run(args, stop: threading.Event) -> dict:
-    import zenoh
-
-    from slearn.services.common.zenoh_config import zenoh_config
-
     out = Path(args.out or f"runs/up-{args.world}-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     budget = args.moves if args.moves is not None else (None if args.minutes else 20000)
-    cluster = Cluster(out, args.world, args.workers, args.planners, args.port, args.namespace, args.seed,
-                      args.settings, args.rematch)
+    cluster = UpCluster(out, args.world, args.workers, args.planners, args.port, args.namespace, args.seed,
+                        args.settings, args.rematch)
     printer = ProgressPrinter(quiet=args.quiet, interval=1.0)
     metrics = MetricsLog(out / "metrics.jsonl")
     print(f"slearn up: router {cluster.endpoint}, engine, {cluster.n_planners} planner(s), {args.workers} "
@@ -191,39 +147,38 @@ def run(args, stop: threading.Event) -> dict:
     engine_errors = None
     try:
         cluster.start_all()
-        with zenoh.open(zenoh_config(mode="client", connect=[cluster.endpoint])) as session:
-            monitor = Monitor(session, args.namespace)
-            t0 = None
-            deadline = time.monotonic() + args.minutes * 60 if args.minutes else None
-            last_row = 0.0
-            while not stop.is_set():
-                time.sleep(0.2)
-                cluster.check()
-                monitor.poll()
-                if t0 is None:
-                    if monitor.latest:
-                        t0 = time.monotonic()  # the clock starts when the first planner reports
-                    continue
-                now = time.monotonic()
-                if now - last_row >= 1.0:
-                    last_row = now
-                    row = monitor.row(t0, cluster.world_ids)
-                    metrics.write(row)
-                    printer(row)
-                if (budget is not None and row.get("moves", 0) >= budget) or (deadline and now >= deadline):
-                    break
+        monitor = Monitor(cluster.session, args.namespace)
+        t0 = None
+        deadline = time.monotonic() + args.minutes * 60 if args.minutes else None
+        last_row = 0.0
+        while not stop.is_set():
+            time.sleep(0.2)
+            cluster.check()
             monitor.poll()
-            if t0 is not None:
+            if t0 is None:
+                if monitor.latest:
+                    t0 = time.monotonic()  # the clock starts when the first planner reports
+                continue
+            now = time.monotonic()
+            if now - last_row >= 1.0:
+                last_row = now
                 row = monitor.row(t0, cluster.world_ids)
-                engine = monitor.engine_stats()
-                if engine is not None:
-                    row["library"] = engine["library"]["sequences"]
-                    engine_errors = engine["errors"]
                 metrics.write(row)
-                printer(row, force=True)
-            monitor.close()
+                printer(row)
+            if (budget is not None and row.get("moves", 0) >= budget) or (deadline and now >= deadline):
+                break
+        monitor.poll()
+        if t0 is not None:
+            row = monitor.row(t0, cluster.world_ids)
+            engine = monitor.engine_stats()
+            if engine is not None:
+                row["library"] = engine["library"]["sequences"]
+                engine_errors = engine["errors"]
+            metrics.write(row)
+            printer(row, force=True)
+        monitor.close()
     finally:
-        codes = cluster.stop()
+        codes = cluster.close()
         metrics.close()
     summary = {**row, "workers": args.workers, "planners": cluster.n_planners, "world": args.world,
                "engine_errors": engine_errors, "exit_codes": codes, "run_folder": str(out)}

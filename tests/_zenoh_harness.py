@@ -1,24 +1,21 @@
-"""What the deploy, security and fuzz tests share: free ports, config files made from the
-committed ones, certificates, service processes and polling.
+"""What the deploy, security and fuzz tests share: config files made from the committed
+ones, certificates, routers on their own config, and polling.
 
-Every router and service runs in its own process (``python -m slearn.services.cli ...``), started
-and stopped here; sessions in the test process are opened only after those processes are
-started (nothing forks a process holding a session) and are always closed.
+Every router and service is a ServiceProcess of services.common.cluster (its own process,
+``python -m slearn.services.cli ...``); client configs are services.common.zenoh_config's.
+Sessions in the test process are always closed.
 """
 
 from __future__ import annotations
 
-import json
 import os
-import re
-import signal
 import subprocess
-import sys
 from pathlib import Path
 
 import zenoh
 
-from slearn.services.common.processes import free_port, wait_until  # noqa: F401 (free_port: for the tests)
+from slearn.services.common.cluster import ServiceProcess, free_port, listening, says, wait_until  # noqa: F401
+from slearn.services.common.zenoh_config import zenoh_config
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
@@ -39,24 +36,13 @@ def config_file(src: str | Path, out: Path, **overrides) -> Path:
     The file is loaded by zenoh itself (so it must parse), changed with ``insert_json5``
     (test ports and certificate paths) and saved as JSON, which zenoh reads back.
     """
-    conf = zenoh.Config.from_file(str(src))
-    for key, value in overrides.items():
-        conf.insert_json5(key, json.dumps(value))
-    out.write_text(str(conf))
+    out.write_text(str(zenoh_config(file=src, overrides=overrides)))
     return out
 
 
 def client_conf(endpoint: str, file: str | Path | None = None, **overrides) -> zenoh.Config:
-    """A client-mode config for this process, connecting to ``endpoint`` only."""
-    conf = zenoh.Config.from_file(str(file)) if file else zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    conf.insert_json5("connect/timeout_ms", "0")
-    conf.insert_json5("listen/endpoints", "[]")
-    for key, value in overrides.items():
-        conf.insert_json5(key, json.dumps(value))
-    return conf
+    """A client-mode config for this process, connecting to ``endpoint`` only, failing at once if refused."""
+    return zenoh_config(mode="client", connect=[endpoint], file=file, connect_timeout_ms=0, overrides=overrides)
 
 
 def make_certs(out: Path, names: list[str]) -> Path:
@@ -79,58 +65,17 @@ def tls_paths(certs: Path, name: str | None = None, listen: bool = False) -> dic
     return out
 
 
-class Service:
-    """One ``slearn`` command in its own process, its output in a log file."""
-
-    def __init__(self, log: Path, *args: str, ready: str, timeout: float = 30.0):
-        self.log = log
-        self.args = args
-        env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1"}
-        with open(log, "wb") as out:
-            self.proc = subprocess.Popen([sys.executable, "-m", "slearn.services.cli", *args], cwd=REPO, env=env,
-                                         stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
-        try:
-            self.wait_output(ready, timeout)
-        except BaseException:
-            self.stop()
-            raise
-
-    def output(self) -> str:
-        return self.log.read_text(errors="replace")
-
-    def wait_output(self, pattern: str, timeout: float = 30.0) -> re.Match:
-        def seen():
-            m = re.search(pattern, self.output())
-            if m is None and self.proc.poll() is not None:
-                raise AssertionError(f"{' '.join(self.args[:1])} exited ({self.proc.returncode}):\n{self.output()[-3000:]}")
-            return m
-
-        return wait_for(seen, timeout, 0.05, f"{pattern!r} from {' '.join(self.args)}")
-
-    def alive(self) -> bool:
-        return self.proc.poll() is None
-
-    def stop(self, timeout: float = 15.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return self.proc.returncode
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.stop()
+def service(log: Path, *args: str, ready: str, timeout: float = 30.0) -> ServiceProcess:
+    """`slearn <args>` in its own process, up when its log shows ``ready``: for a service on a
+    TLS or ACL config, which this process's plain client could not ask whether it is up."""
+    return ServiceProcess(log.stem, args, log, ready=says(ready), cwd=REPO).start().wait_ready(timeout)
 
 
-def router(tmp: Path, config: Path | None, endpoint: str, name: str = "router", *extra: str) -> Service:
-    """`slearn router [--config FILE] --listen ENDPOINT ...`, up when it says it listens."""
+def router(tmp: Path, config: Path | None, endpoint: str, name: str = "router", *extra: str) -> ServiceProcess:
+    """`slearn router [--config FILE] --listen ENDPOINT ...`, up when its port takes connections."""
     args = ["router", "--listen", endpoint, *(["--config", str(config)] if config else []), *extra]
-    return Service(tmp / f"{name}.log", *args, ready=r"router \S+ listening")
+    return ServiceProcess(name, args, tmp / f"{name}.log", kind="router", ready=listening(endpoint),
+                          cwd=REPO).start().wait_ready(30)
 
 
 def until_received(send, received: list, marker, timeout: float = 10.0) -> None:

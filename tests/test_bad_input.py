@@ -15,7 +15,7 @@ from slearn.services.world import describe_world
 from slearn.shared import keys
 from slearn.shared import schemas as S
 from slearn.shared.channels import ChannelLayout
-from services_harness import Services
+from services_harness import local_cluster
 
 WORLD = describe_world("planar")
 LAYOUT = ChannelLayout.from_list(WORLD["layout"])
@@ -57,7 +57,7 @@ class Blocking:
 
 @pytest.fixture
 def services(tmp_path):
-    s = Services(tmp_path)
+    s = local_cluster(tmp_path)
     yield s
     s.close()
 

@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from slearn.services.cli import COMMANDS
-from services_harness import Services
+from services_harness import local_cluster
 
 
 def slearn(*args, timeout=300):
@@ -52,7 +52,7 @@ def test_bench_pipeline_json_line():
 
 @pytest.fixture
 def running(tmp_path):
-    s = Services(tmp_path)
+    s = local_cluster(tmp_path)
     s.engine()
     s.planner("p0", "w0")
     s.world("w0", seed=1)

@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from _zenoh_harness import ZENOH, Service, client_conf, free_port, random_episode, router, until_received, wait_for
+from _zenoh_harness import ZENOH, client_conf, free_port, random_episode, router, until_received, wait_for
+from slearn.services.common.cluster import Cluster
 from slearn.shared import keys
 from slearn.shared import schemas as S
 
@@ -184,12 +185,9 @@ def stack(tmp_path_factory):
     """An embedded router with no limits of its own (the services must defend themselves) and
     the engine with a journal on disk."""
     tmp = tmp_path_factory.mktemp("fuzz")
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    with router(tmp, None, ep):
-        flags = ["--connect", ep, "--namespace", NS]
-        with Service(tmp / "engine.log", "engine", *flags, "--world", "planar", "--data", str(tmp / "engine"),
-                     ready="engine main up") as engine:
-            yield {"tmp": tmp, "ep": ep, "flags": flags, "engine": engine}
+    with Cluster(tmp, namespace=NS, world="planar") as cluster:
+        cluster.router()
+        yield {"tmp": tmp, "ep": cluster.endpoint, "cluster": cluster, "engine": cluster.engine()}
 
 
 def k(topic: str, id: str) -> str:
@@ -257,8 +255,7 @@ def test_engine_takes_thousands_of_bad_requests_and_its_library_does_not_move(st
 
 
 def test_world_takes_thousands_of_bad_commands_and_resets_and_still_moves(stack, planar):
-    with Service(stack["tmp"] / "world.log", "world", *stack["flags"], "--world", "planar", "--id", "w0", "--seed", "1",
-                 ready="world w0 .* up") as w:
+    with stack["cluster"].world("w0", seed=1) as w:
         with zenoh.open(client_conf(stack["ep"])) as s:
             def info():
                 replies = [r for r in s.get(k(keys.WORLD_INFO, "w0"), timeout=5) if r.ok]
@@ -308,8 +305,7 @@ def test_planner_takes_thousands_of_bad_goals_states_and_changes_and_keeps_a_tru
         s.declare_subscriber(k(keys.WORLD_RESET, "w9"), lambda x: resets.append(x.payload.to_bytes()))
         s.declare_queryable(k(keys.WORLD_INFO, "w9"), lambda q: q.reply(q.key_expr, S.pack({"t": "info", "id": "w9", **info})))
         token = s.liveliness().declare_token(k(keys.WORLD_ALIVE, "w9"))
-        with Service(stack["tmp"] / "planner.log", "planner", *stack["flags"], "--world", "planar", "--id", "p0",
-                     "--worlds", "w9", ready="planner p0 up") as planner:
+        with stack["cluster"].planner("p0", "w9") as planner:
             wait_for(lambda: resets, 30, 0.1, "the planner to take on w9")
 
             def stats():
@@ -357,8 +353,7 @@ def test_planner_takes_thousands_of_bad_goals_states_and_changes_and_keeps_a_tru
 
 
 def test_world_survives_a_reset_with_a_negative_seed(stack):
-    with Service(stack["tmp"] / "world-seed.log", "world", *stack["flags"], "--world", "planar", "--id", "w5",
-                 ready="world w5 .* up") as w:
+    with stack["cluster"].world("w5") as w:
         with zenoh.open(client_conf(stack["ep"])) as s:
             wait_for(lambda: [r for r in s.get(k(keys.WORLD_INFO, "w5"), timeout=2) if r.ok], 30, 0.2, "the world")
             s.put(k(keys.WORLD_RESET, "w5"), S.pack({"t": "reset", "progress": 0.0, "seed": -1}))
@@ -367,8 +362,7 @@ def test_world_survives_a_reset_with_a_negative_seed(stack):
 
 
 def test_planner_survives_a_liveliness_token_with_an_invalid_world_id(stack):
-    with Service(stack["tmp"] / "planner-alive.log", "planner", *stack["flags"], "--world", "planar", "--id", "p5",
-                 ready="planner p5 up") as planner:
+    with stack["cluster"].planner("p5") as planner:
         with zenoh.open(client_conf(stack["ep"])) as s:
             token = s.liveliness().declare_token(f"slearn/{NS}/world/not a valid id/alive")
             replies = [r for r in s.get(k(keys.PLANNER_STATS, "p5"), timeout=5) if r.ok]
@@ -383,8 +377,7 @@ def test_planner_survives_a_state_without_a_move_number(stack, planar):
         s.declare_subscriber(k(keys.WORLD_RESET, "w8"), lambda x: resets.append(x.payload.to_bytes()))
         s.declare_queryable(k(keys.WORLD_INFO, "w8"), lambda q: q.reply(q.key_expr, S.pack({"t": "info", "id": "w8", **info})))
         token = s.liveliness().declare_token(k(keys.WORLD_ALIVE, "w8"))
-        with Service(stack["tmp"] / "planner-move.log", "planner", *stack["flags"], "--world", "planar", "--id", "p8",
-                     "--worlds", "w8", ready="planner p8 up") as planner:
+        with stack["cluster"].planner("p8", "w8") as planner:
             wait_for(lambda: resets, 30, 0.1, "the planner to take on w8")
             s.put(k(keys.WORLD_STATE, "w8"), S.pack({"t": "state", "world": "w8", "seq": 5,
                                                       "state": S.encode_state(world.layout, world.layout.sparse([1]))}))

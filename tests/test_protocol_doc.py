@@ -4,7 +4,7 @@ import contextlib
 import io
 from pathlib import Path
 
-from services_harness import Services
+from services_harness import local_cluster
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 
@@ -16,7 +16,7 @@ def doc_client_source(endpoint: str) -> str:
 
 
 def test_the_documented_client_queries_the_library_and_drives_a_world(tmp_path):
-    services = Services(tmp_path)
+    services = local_cluster(tmp_path)
     try:
         services.engine(world="arm")
         services.world("w0", world="arm")

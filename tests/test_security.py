@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from _zenoh_harness import (REPO, ZENOH, Service, client_conf, config_file, free_port, make_certs, router, tls_paths,
+from _zenoh_harness import (REPO, ZENOH, client_conf, config_file, free_port, make_certs, router, service, tls_paths,
                             random_episode, until_received, wait_for)
 from slearn.shared import keys
 from slearn.shared import schemas as S
@@ -141,8 +141,8 @@ class AclStack:
         return config_file(self.tmp / "auth" / f"{user}.json5", self.tmp / f"{user}.json",
                            **tls_paths(self.certs), **{"connect/endpoints": [self.ep]})
 
-    def service(self, command: str, user: str, *args: str, ready: str) -> Service:
-        return Service(self.tmp / f"{user}.log", command, "--config", str(self.service_config(user)), *args, ready=ready)
+    def service(self, command: str, user: str, *args: str, ready: str):
+        return service(self.tmp / f"{user}.log", command, "--config", str(self.service_config(user)), *args, ready=ready)
 
     def login(self, user: str, password: str | None = None) -> zenoh.Config:
         overrides = {} if password is None else {"transport/auth/usrpwd/password": password}
@@ -309,7 +309,7 @@ def test_two_experiments_on_one_router_do_not_see_each_other(tmp_path, pki):
     def engine(ns):
         cfg = config_file(tmp_path / "auth" / f"{ns}.engine-main.json5", tmp_path / f"{ns}.engine.json",
                           **tls_paths(certs), **{"connect/endpoints": [ep]})
-        return Service(tmp_path / f"{ns}.engine.log", "engine", "--config", str(cfg), "--namespace", ns,
+        return service(tmp_path / f"{ns}.engine.log", "engine", "--config", str(cfg), "--namespace", ns,
                        "--world", "planar", "--memory", ready="engine main up")
 
     def version(session, ns, timeout=10.0):

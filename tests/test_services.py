@@ -1,7 +1,7 @@
 """The distributed system: real processes over a real Zenoh router on loopback.
 
 End to end on the arm world, pooling across planners, faults (a world, the engine and the
-planner killed), clean shutdown. Every service is its own process (tests/services_harness.py).
+planner killed), clean shutdown. Every service is its own process (services.common.cluster).
 """
 
 from __future__ import annotations
@@ -12,14 +12,14 @@ import sys
 
 import pytest
 
-from slearn.services.common.processes import free_port
+from slearn.services.common.cluster import free_port
 from slearn.shared.metrics import read_jsonl
-from services_harness import Services
+from services_harness import local_cluster
 
 
 @pytest.fixture
 def services(tmp_path):
-    s = Services(tmp_path)
+    s = local_cluster(tmp_path)
     yield s
     s.close()
 
@@ -151,17 +151,17 @@ def test_clean_shutdown_leaves_nothing_behind(services):
 def test_a_worker_started_by_hand_joins_a_running_slearn_up(tmp_path):
     import time
 
-    from slearn.services.common.processes import ServiceProcess, wait_until
+    from slearn.services.common.cluster import ServiceProcess, says, wait_until
 
     port = free_port()
     out = tmp_path / "run"
     up = ServiceProcess("up", ["up", "--world", "planar", "--workers", "1", "--minutes", "2", "--port", str(port),
-                               "--out", str(out), "--quiet"], tmp_path / "up.log")
-    extra = None
+                               "--out", str(out), "--quiet"], tmp_path / "up.log", ready=says("add a worker"), grace=30)
+    extra = ServiceProcess("w1", ["world", "--world", "planar", "--id", "w1", "--connect", f"tcp/127.0.0.1:{port}"],
+                           tmp_path / "w1.log")
     try:
-        wait_until(lambda: "add a worker" in up.log_text(), 60, "slearn up to start")
-        extra = ServiceProcess("w1", ["world", "--world", "planar", "--id", "w1", "--connect",
-                                      f"tcp/127.0.0.1:{port}"], tmp_path / "w1.log")
+        up.start().wait_ready(60)
+        extra.start()
 
         def joined():
             rows = read_jsonl(out / "metrics.jsonl") if (out / "metrics.jsonl").exists() else []
@@ -171,7 +171,6 @@ def test_a_worker_started_by_hand_joins_a_running_slearn_up(tmp_path):
         assert "driving world w1" in (out / "logs" / "p0.log").read_text()
         time.sleep(0.5)
     finally:
-        assert up.stop(grace=30) == 0
-        if extra is not None:
-            extra.stop()
+        assert up.stop() == 0
+        extra.stop()
     assert (out / "progress.png").exists()

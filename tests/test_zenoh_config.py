@@ -47,3 +47,13 @@ def test_a_config_file_is_the_base(tmp_path):
     f.write_text('{ mode: "peer", connect: { endpoints: ["tcp/127.0.0.1:9"] } }')
     conf = zenoh_config(parse("--config", str(f)))
     assert get(conf, "mode") == "peer" and get(conf, "connect/endpoints") == ["tcp/127.0.0.1:9"]
+
+
+def test_a_connect_timeout_and_overrides_go_last(tmp_path):
+    f = tmp_path / "c.json5"
+    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:9"], timeout_ms: 60000 } }')
+    conf = zenoh_config(mode="client", connect=["tcp/127.0.0.1:7"], file=f, connect_timeout_ms=0,
+                        overrides={"transport/auth/usrpwd/user": "world-w0", "connect/endpoints": ["tcp/127.0.0.1:8"]})
+    assert get(conf, "connect/timeout_ms") == 0
+    assert get(conf, "transport/auth/usrpwd/user") == "world-w0"
+    assert get(conf, "connect/endpoints") == ["tcp/127.0.0.1:8"]

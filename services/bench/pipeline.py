@@ -65,36 +65,28 @@ def inproc_moves_per_s(moves: int, seed: int) -> float:
 
 def cluster_moves_per_s(workers: int, moves: int, seed: int) -> tuple[float, float]:
     """Aggregate moves/s over ``moves`` moves after warm-up, and the cores the processes used."""
-    import zenoh
+    from slearn.services.runner_parallel import Monitor, UpCluster
 
-    from slearn.services.common.zenoh_config import zenoh_config
-    from slearn.services.runner_parallel import Cluster, Monitor
+    with tempfile.TemporaryDirectory() as tmp, UpCluster(Path(tmp), "arm", workers, seed=seed) as cluster:
+        cluster.start_all()
+        monitor = Monitor(cluster.session, cluster.ns)
 
-    with tempfile.TemporaryDirectory() as tmp:
-        cluster = Cluster(Path(tmp), "arm", workers, seed=seed)
-        try:
-            cluster.start_all()
-            with zenoh.open(zenoh_config(mode="client", connect=[cluster.endpoint])) as session:
-                monitor = Monitor(session, cluster.namespace)
+        def total() -> int:
+            monitor.poll()
+            w = [x for m in monitor.latest.values() for x in m.get("worlds", {}).values()]
+            return sum(x["moves"] for x in w) if len(w) == workers else -1
 
-                def total() -> int:
-                    monitor.poll()
-                    w = [x for m in monitor.latest.values() for x in m.get("worlds", {}).values()]
-                    return sum(x["moves"] for x in w) if len(w) == workers else -1
-
-                deadline = time.monotonic() + 120
-                while total() < 100 and time.monotonic() < deadline:  # warm-up: every world moving
-                    cluster.check()
-                    time.sleep(0.05)
-                pids = [p.pid for p in cluster.procs.values()]
-                m0, t0, c0 = total(), time.perf_counter(), cpu_seconds(pids)
-                while total() < m0 + moves and time.monotonic() < deadline:
-                    cluster.check()
-                    time.sleep(0.05)
-                m1, t1, c1 = total(), time.perf_counter(), cpu_seconds(pids)
-                monitor.close()
-        finally:
-            cluster.stop()
+        deadline = time.monotonic() + 120
+        while total() < 100 and time.monotonic() < deadline:  # warm-up: every world moving
+            cluster.check()
+            time.sleep(0.05)
+        pids = [p.pid for p in cluster.procs.values()]
+        m0, t0, c0 = total(), time.perf_counter(), cpu_seconds(pids)
+        while total() < m0 + moves and time.monotonic() < deadline:
+            cluster.check()
+            time.sleep(0.05)
+        m1, t1, c1 = total(), time.perf_counter(), cpu_seconds(pids)
+        monitor.close()
     return (m1 - m0) / (t1 - t0), (c1 - c0) / (t1 - t0)
 
 
@@ -119,11 +111,7 @@ def synthetic_episodes(n: int, seed: int) -> list[dict]:
 
 
 def engine_capacity(seconds: float, seed: int) -> dict:
-    import zenoh
-
-    from slearn.services.client.client import ProtocolClient
-    from slearn.services.common.processes import ServiceProcess, free_port, port_open, wait_until
-    from slearn.services.common.zenoh_config import zenoh_config
+    from slearn.services.common.cluster import Cluster
     from slearn.shared import keys
     from slearn.shared import schemas as S
     from slearn.shared.arm_like_states import ArmLikeStates
@@ -132,65 +120,48 @@ def engine_capacity(seconds: float, seed: int) -> dict:
     layout = arm_layout()
     episodes = synthetic_episodes(4000, seed)
     queries = ArmLikeStates(seed + 1).states(500)
-    with tempfile.TemporaryDirectory() as tmp:
-        port = free_port()
-        ep = f"tcp/127.0.0.1:{port}"
-        router = ServiceProcess("router", ["router", "--listen", ep], Path(tmp) / "router.log")
-        wait_until(lambda: port_open(port), 20, "router")
-        engine = ServiceProcess("engine", ["engine", "--world", "arm", "--data", str(Path(tmp) / "engine"),
-                                           "--connect", ep], Path(tmp) / "engine.log")
-        try:
-            with zenoh.open(zenoh_config(mode="client", connect=[ep])) as session:
-                client = ProtocolClient(session, timeout=10)
-                wait_until(lambda: _try(client.engine_stats), 60, "engine")
-                key = keys.key(keys.DEFAULT_NAMESPACE, keys.ENGINE_INGEST, keys.DEFAULT_ENGINE)
-                sent = [0]
-                lock = threading.Lock()
+    with tempfile.TemporaryDirectory() as tmp, Cluster(tmp, world="arm") as cluster:
+        cluster.router()
+        cluster.engine()
+        session, client = cluster.session, cluster.client(timeout=10)
+        key = keys.key(cluster.ns, keys.ENGINE_INGEST, keys.DEFAULT_ENGINE)
+        sent = [0]
+        lock = threading.Lock()
 
-                def ingest_worker(k: int, stop_at: float):
-                    i = k * 64
-                    while time.monotonic() < stop_at and i + 64 <= len(episodes):
-                        batch = episodes[i : i + 64]
-                        for r in session.get(key, payload=S.pack({"t": "batch", "episodes": batch}), timeout=10):
-                            if r.ok is not None:
-                                with lock:
-                                    sent[0] += len(S.unpack(r.ok.payload.to_bytes(), "query")["ids"])
-                        i += 2 * 64
-
-                t0 = time.monotonic()
-                threads = [threading.Thread(target=ingest_worker, args=(k, t0 + seconds)) for k in range(2)]
-                [t.start() for t in threads]
-                [t.join() for t in threads]
-                ep_rate = sent[0] / (time.monotonic() - t0)
-                library = client.engine_stats()["library"]
-                done = [0]
-
-                def match_worker(k: int, stop_at: float):
-                    j = k
-                    while time.monotonic() < stop_at:
-                        client.match(layout, [queries[j % len(queries)]])
+        def ingest_worker(k: int, stop_at: float):
+            i = k * 64
+            while time.monotonic() < stop_at and i + 64 <= len(episodes):
+                batch = episodes[i : i + 64]
+                for r in session.get(key, payload=S.pack({"t": "batch", "episodes": batch}), timeout=10):
+                    if r.ok is not None:
                         with lock:
-                            done[0] += 1
-                        j += 2
+                            sent[0] += len(S.unpack(r.ok.payload.to_bytes(), "query")["ids"])
+                i += 2 * 64
 
-                t0 = time.monotonic()
-                threads = [threading.Thread(target=match_worker, args=(k, t0 + seconds)) for k in range(2)]
-                [t.start() for t in threads]
-                [t.join() for t in threads]
-                match_rate = done[0] / (time.monotonic() - t0)
-        finally:
-            engine.stop()
-            router.stop()
+        t0 = time.monotonic()
+        threads = [threading.Thread(target=ingest_worker, args=(k, t0 + seconds)) for k in range(2)]
+        [t.start() for t in threads]
+        [t.join() for t in threads]
+        ep_rate = sent[0] / (time.monotonic() - t0)
+        library = client.engine_stats()["library"]
+        done = [0]
+
+        def match_worker(k: int, stop_at: float):
+            j = k
+            while time.monotonic() < stop_at:
+                client.match(layout, [queries[j % len(queries)]])
+                with lock:
+                    done[0] += 1
+                j += 2
+
+        t0 = time.monotonic()
+        threads = [threading.Thread(target=match_worker, args=(k, t0 + seconds)) for k in range(2)]
+        [t.start() for t in threads]
+        [t.join() for t in threads]
+        match_rate = done[0] / (time.monotonic() - t0)
     return {"engine_episodes_per_s": ep_rate, "engine_matches_per_s": match_rate,
             "engine_library_sequences": library["sequences"], "engine_library_states": library["states"],
             "engine_episodes": library["episodes"]}
-
-
-def _try(fn):
-    try:
-        return fn()
-    except RuntimeError:
-        return None
 
 
 def main(args) -> int:

@@ -33,9 +33,15 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, default_mode: str = "client"
     p.set_defaults(_default_mode=default_mode)
 
 
-def zenoh_config(args=None, *, mode: str | None = None, connect=(), listen=(), file: str | None = None,
-                 user: str | None = None, password: str | None = None):
-    """A ``zenoh.Config`` from parsed flags (or keywords, for tests and `slearn up`)."""
+def zenoh_config(args=None, *, mode: str | None = None, connect=(), listen=(), file=None,
+                 user: str | None = None, password: str | None = None, connect_timeout_ms: int | None = None,
+                 overrides: dict | None = None):
+    """A ``zenoh.Config`` from parsed flags (or keywords, for tests and `slearn up`).
+
+    ``connect_timeout_ms=0`` makes opening a session fail at once when no router takes it
+    (a test of a refused login must not wait for retries); ``overrides`` (``{"a/b/c": value}``)
+    are set last, over the file and the flags.
+    """
     import os
 
     import zenoh
@@ -50,7 +56,7 @@ def zenoh_config(args=None, *, mode: str | None = None, connect=(), listen=(), f
             password = open(pw_file).read().strip() if pw_file else os.environ.get("SLEARN_ZENOH_PASSWORD")
             if not password:
                 raise SystemExit("--user needs --password-file FILE or SLEARN_ZENOH_PASSWORD")
-    conf = zenoh.Config.from_file(file) if file else zenoh.Config()
+    conf = zenoh.Config.from_file(str(file)) if file else zenoh.Config()
     if not file:
         conf.insert_json5("scouting/multicast/enabled", "false")
     if mode:
@@ -67,6 +73,10 @@ def zenoh_config(args=None, *, mode: str | None = None, connect=(), listen=(), f
     if user:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    if connect_timeout_ms is not None:
+        conf.insert_json5("connect/timeout_ms", json.dumps(connect_timeout_ms))
+    for key, value in (overrides or {}).items():
+        conf.insert_json5(key, json.dumps(value))
     return conf
 
 

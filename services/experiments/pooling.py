@@ -1,6 +1,6 @@
 """Pooling: 1, 2 and 4 workers sharing one engine, p against total moves and against wall time.
 
-Real services as `slearn up` starts them (:class:`slearn.services.runner_parallel.Cluster`): a
+Real services as `slearn up` starts them (:func:`slearn.services.runner_parallel.run`): a
 router, the Engine with the one library, one Planner and N World processes on loopback,
 each World with its own curriculum (p is their mean, as `slearn up` reports it). Pooling
 works if the total moves to a given p stay close to the single worker's while the wall
