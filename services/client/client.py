@@ -24,7 +24,11 @@ class ProtocolClient:
         payload = S.pack(msg or {})
         for reply in self.session.get(key, payload=payload, timeout=self.timeout):
             if reply.ok is None:
-                err = S.unpack(reply.err.payload.to_bytes(), "query")
+                raw = reply.err.payload.to_bytes()
+                try:
+                    err = S.unpack(raw, "query")
+                except S.ProtocolError:  # zenoh's own error, e.g. a service too busy to answer in time
+                    raise RuntimeError(f"{key}: {raw[:200].decode(errors='replace')}") from None
                 raise RuntimeError(f"{key}: {err.get('code')}: {err.get('error')}")
             return S.unpack(reply.ok.payload.to_bytes(), kind)
         raise RuntimeError(f"{key}: no reply within {self.timeout} s")
