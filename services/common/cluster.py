@@ -263,7 +263,8 @@ class Cluster:
                 *([] if seed is None else ["--seed", str(seed)]), *self.service_flags(), *extra]
         return self.add(pid, "planner", args, lambda p: self.client(READY_QUERY_S).planner_stats(pid)["synced"], wait)
 
-    def world(self, wid: str, *extra: str, world: str | None = None, seed: int = 0, wait: bool = True) -> ServiceProcess:
+    def world(self, wid: str, *extra: str, world: str | None = None, seed: int = 0,
+              wait: bool = True) -> ServiceProcess:
         args = ["world", "--id", wid, "--world", world or self.world_kind, "--seed", str(seed),
                 *self.service_flags(), *extra]
         return self.add(wid, "world", args, lambda p: self.client(READY_QUERY_S).world_info(wid), wait)
