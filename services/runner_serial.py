@@ -2,9 +2,10 @@
 
 The serial runner of the system (Sample Factory's ``runner_serial``): the same classes the
 services use, wired by function calls instead of Zenoh, for fast tests and exact
-experiments. Every move: the Planner picks a command, the World executes it, the Agent
-judges the goal, the curriculum updates p (Eq. 2); at the end of each task the Engine's
-library ingests the episode. It prints a live progress line and writes ``metrics.jsonl``
+experiments. Every move is one step of :class:`~slearn.shared.control.Control`, the same
+step the Planner service takes on each state message: the Planner picks a command, the World
+executes it, the Agent judges the goal, the curriculum updates p (Eq. 2); at the end of each
+task the Engine's library ingests the episode. It prints a live progress line and writes ``metrics.jsonl``
 and the paper's Fig. 4 (``progress.png``) into the run folder.
 
     slearn learn --world planar --moves 20000 --seed 1
@@ -25,6 +26,7 @@ import numpy as np
 
 from slearn.shared import config as configfile
 from slearn.shared.agent import Agent
+from slearn.shared.control import Control, Step
 from slearn.shared.curriculum import Curriculum, CurriculumConfig
 from slearn.shared.goals import flag_goal
 from slearn.shared.library import LibraryConfig, SequenceLibrary
@@ -66,23 +68,21 @@ def make_learner(kind: str, world, agent: Agent, library: SequenceLibrary | None
     raise ValueError(f"unknown learner {kind!r}; known: {LEARNERS}")
 
 
-def run_episode(world, learner, curriculum: Curriculum, on_move: Callable[[bool], None] | None = None):
-    """One task attempt; returns (episode report or None, moves made, goal reached)."""
-    obs, info = world.reset(options={"progress": curriculum.p})
-    state = world.layout.from_dense(obs)
-    learner.begin_episode(state, curriculum.p)
-    moves, reached = 0, False
+def run_episode(world, control: Control, on_move: Callable[[bool], None] | None = None) -> Step:
+    """One task attempt, from a reset to the control step that ends it (which it returns).
+
+    ``on_move`` hears, after every move, whether it reached the goals.
+    """
+    obs, _ = world.reset(options={"progress": control.curriculum.p})
+    move, terminated, truncated = 0, False, False
     while True:
-        cmd = learner.act(state)
-        obs, _, terminated, truncated, info = world.step(cmd)
-        state = world.layout.from_dense(obs)
-        reached = learner.observe(state)
-        curriculum.update(reached)
-        moves += 1
-        if on_move:
-            on_move(reached)
-        if reached or terminated or truncated:
-            return learner.end_episode(), moves, reached
+        step = control.step(world.layout.from_dense(obs), move, terminated, truncated)
+        if move and on_move:
+            on_move(step.reached)
+        if step.ended:
+            return step
+        obs, _, terminated, truncated, _ = world.step(step.command)
+        move += 1
 
 
 class SerialRunner:
@@ -97,24 +97,29 @@ class SerialRunner:
         self.library = SequenceLibrary(self.world.layout.size, cfg.library) if cfg.learner == "slearn" else None
         self.learner = make_learner(cfg.learner, self.world, self.agent, self.library, cfg, seed=cfg.seed + 1)
         self.curriculum = Curriculum(cfg.curriculum)
+        self.control = Control(self.learner, self.curriculum)
         self.out = Path(out) if out else None
         self.metrics = MetricsLog(self.out / "metrics.jsonl" if self.out else None)
         self.printer = printer or ProgressPrinter(quiet=True)
-        self.moves = 0
-        self.episodes = 0
-        self.successes = 0
+        self.started: float | None = None
+        """``perf_counter`` at the start of :meth:`run`: every row's seconds and moves/s count from it."""
         self.first_reach: dict[int, int] = {}
 
-    def record(self, t0: float) -> dict[str, Any]:
-        elapsed = max(time.perf_counter() - t0, 1e-9)
+    @property
+    def moves(self) -> int:
+        return self.control.moves
+
+    def record(self) -> dict[str, Any]:
+        """Write one metrics row (the run's figures so far) and return it."""
+        elapsed = max(time.perf_counter() - self.started, 1e-9)
         row = {
             "moves": self.moves,
             "seconds": round(elapsed, 3),
             "moves_per_s": self.moves / elapsed,
             "p": self.curriculum.p,
             "success_rate": self.curriculum.success_rate,
-            "episodes": self.episodes,
-            "successes": self.successes,
+            "episodes": self.control.episodes,
+            "successes": self.control.successes,
         }
         if self.library is not None:
             row["library"] = len(self.library)
@@ -126,23 +131,20 @@ class SerialRunner:
 
     def run(self, moves: int | None = None, stop: Callable[[], bool] | None = None) -> dict[str, Any]:
         budget = self.cfg.moves if moves is None else moves
-        t0 = time.perf_counter()
+        self.started = time.perf_counter()
         next_log = self.cfg.log_every
-        self.record(t0)
+        self.record()
         while self.moves < budget and not (stop and stop()):
-            episode, n, reached = run_episode(self.world, self.learner, self.curriculum)
-            self.moves += n
-            self.episodes += 1
-            self.successes += reached
+            step = run_episode(self.world, self.control)
             for mark in (25, 50, 75, 100):
                 if mark not in self.first_reach and self.curriculum.p >= mark:
                     self.first_reach[mark] = self.moves
-            if episode is not None and self.library is not None:
-                self.library.ingest(episode)
+            if step.episode is not None and self.library is not None:
+                self.library.ingest(step.episode)
             if self.moves >= next_log:
                 next_log += self.cfg.log_every
-                self.printer(self.record(t0))
-        final = self.record(t0)
+                self.printer(self.record())
+        final = self.record()
         self.printer(final, force=True)
         return self.summary(final)
 
@@ -198,8 +200,8 @@ def main(args) -> int:
     runner = SerialRunner(cfg, out, ProgressPrinter(quiet=args.quiet))
     try:
         summary = runner.run()
-    except KeyboardInterrupt:
-        summary = runner.summary(runner.record(time.perf_counter()))
+    except KeyboardInterrupt:  # Ctrl-C: the figures so far, timed from the run's start
+        summary = runner.summary(runner.record())
     finally:
         runner.close()
     plot_progress({cfg.learner: runner.metrics.rows}, out / "progress.png",

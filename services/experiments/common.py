@@ -22,6 +22,7 @@ from typing import Any, Callable
 import numpy as np
 
 from slearn.services.runner_serial import LearnConfig, SerialRunner, make_learner, run_episode
+from slearn.shared.control import Control
 from slearn.shared.curriculum import Curriculum, CurriculumConfig
 from slearn.shared.library import SequenceLibrary
 from slearn.shared.metrics import ProgressPrinter, save_figure
@@ -157,6 +158,7 @@ def phase(runner: SerialRunner, learner, moves: int, p: float, until_threshold: 
     cc = runner.cfg.curriculum
     cur = Curriculum(CurriculumConfig(alpha=0.0, n_t=cc.n_t, window=cc.window, p_start=p))
     library = getattr(learner, "library", None)
+    control = Control(learner, cur)
     tally = {"moves": 0, "successes": 0, "first_success": None, "threshold_at": None, "early": 0}
 
     def on_move(reached: bool) -> None:
@@ -176,7 +178,7 @@ def phase(runner: SerialRunner, learner, moves: int, p: float, until_threshold: 
     while tally["moves"] < moves and not done():
         if stop is not None and stop():
             break
-        episode, _, _ = run_episode(runner.world, learner, cur, on_move)
+        episode = run_episode(runner.world, control, on_move).episode
         if episode is not None and library is not None:
             library.ingest(episode)
     tally["success_rate"] = tally["successes"] / max(tally["moves"], 1)
