@@ -47,6 +47,9 @@ class EngineService:
         ]
         self.changes = session.declare_publisher(keys.key(ns, keys.ENGINE_CHANGES, eid))
         self.token = session.liveliness().declare_token(keys.key(ns, keys.ENGINE_ALIVE, eid))
+        # The queries answered one by one (ingest is answered in batches, in _dispatch).
+        self._answers = {"match": engine.match, "snapshot": engine.snapshot, "since": engine.since,
+                         "stats": lambda payload: _with_service_counts(engine.stats(payload), self)}
 
     def _enqueue(self, kind: str):
         def callback(query):  # runs on a Zenoh thread: no blocking, no Zenoh calls
@@ -90,13 +93,8 @@ class EngineService:
             for q, reply in zip(ingest, replies):
                 _answer(q, reply)
         for kind, q in batch:
-            if kind == "ingest":
-                continue
-            if kind == "stats":
-                reply = _with_service_counts(self.engine.stats(_payload(q)), self)
-            else:
-                reply = getattr(self.engine, kind)(_payload(q))
-            _answer(q, reply)
+            if kind != "ingest":
+                _answer(q, self._answers[kind](_payload(q)))
 
     def close(self) -> None:
         self.token.undeclare()

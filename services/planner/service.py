@@ -1,12 +1,14 @@
 """`slearn planner`: Planner + Agent (sections II.A.1, II.A.2) for one or more Worlds.
 
 For every World it drives (discovered by their liveliness tokens) it keeps a Planner with
-its own curriculum p (Eq. 2) and runs the move loop: a state arrives, the Planner matches
-it against the local library replica (or explores), the command goes back; at the end of a
-task the episode goes to the Engine, retried until acknowledged, and the World is reset
-with a start drawn from [0, p]. The Agent's goals (default: the goal flag) are replaced or
-extended at run time by a message on ``planner/<id>/goals``. Progress (moves, p per World,
-success rate, library size) is published on ``planner/<id>/progress`` every second.
+its own curriculum p (Eq. 2) and runs the move loop: a state arrives, one control step
+(``shared/control.py``, the serial runner's too) has the Planner match it against the local
+library replica (or explore), the command goes back; at the end of a task the episode goes
+to the Engine, retried until acknowledged, and the World is reset with a start drawn from
+[0, p]. A World silent for ``STALL_S`` seconds is reset; the episode it was in is discarded
+(``Control.cut``). The Agent's goals (default: the goal flag) are replaced or extended at
+run time by a message on ``planner/<id>/goals``. Progress (moves, p per World, success
+rate, library size) is published on ``planner/<id>/progress`` every second.
 
     slearn planner --id p0 --worlds w0,w1 --connect tcp/127.0.0.1:7447
     slearn planner --worlds all            # every World it finds, for a single planner
@@ -21,6 +23,7 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass, field
+from typing import Any, NamedTuple
 
 import numpy as np
 import zenoh
@@ -32,10 +35,12 @@ from slearn.shared import config as configfile
 from slearn.shared import keys
 from slearn.shared import schemas as S
 from slearn.shared.agent import Agent
+from slearn.shared.control import Control
 from slearn.shared.curriculum import Curriculum, CurriculumConfig
 from slearn.shared.goals import GoalSet, flag_goal
 from slearn.shared.library import LibraryConfig
 from slearn.shared.planner import Planner, PlannerConfig
+from slearn.shared.plans import GoalView
 from slearn.shared.world import combine_commands
 
 log = logging.getLogger("slearn.planner")
@@ -43,18 +48,25 @@ STALL_S = 5.0
 CATCH_UP_S = 10.0
 
 
+class WorldPublishers(NamedTuple):
+    """The two keys a Planner puts on for one World."""
+
+    command: Any
+    """``world/<id>/command``: the answer to each state."""
+    reset: Any
+    """``world/<id>/reset``: the start of a task."""
+
+
 @dataclass
 class Slot:
-    """One World this Planner drives."""
+    """One World this Planner drives: its Planner and curriculum inside one :class:`Control`."""
 
     wid: str
     planner: Planner
-    curriculum: Curriculum
+    control: Control
     alive: bool = True
     last_seq: int = 0
     last_seen: float = field(default_factory=time.monotonic)
-    episodes: int = 0
-    successes: int = 0
     generation: int = -1
     first_plan_episode: int | None = None
     """The episode (1-based) in which this World's Planner first found a plan."""
@@ -81,7 +93,6 @@ class PlannerService:
         self.boot = uuid.uuid4().hex[:8]
         self.slots: dict[str, Slot] = {}
         self.errors: dict[str, int] = {}
-        self.moves = 0
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.sender = EpisodeSender(session, keys.key(ns, keys.ENGINE_INGEST, engine_id))
         put = self.inbox.put
@@ -92,52 +103,62 @@ class PlannerService:
             session.declare_subscriber(keys.key(ns, keys.PLANNER_GOALS, self.pid),
                                        lambda s: put(("goals", s.payload.to_bytes()))),
             session.liveliness().declare_subscriber(keys.key(ns, keys.WORLD_ALIVE),
-                                                    lambda s: put(("alive", (str(s.key_expr), str(s.kind)))),
+                                                    lambda s: put(("alive", (str(s.key_expr), s.kind))),
                                                     history=True),
             session.declare_queryable(keys.key(ns, keys.PLANNER_STATS, self.pid), lambda q: put(("stats", q))),
         ]
         self.progress_pub = session.declare_publisher(keys.key(ns, keys.PLANNER_PROGRESS, self.pid))
         self.token = session.liveliness().declare_token(keys.key(ns, keys.PLANNER_ALIVE, self.pid))
-        self._pubs: dict[str, tuple] = {}
+        self._pubs: dict[str, WorldPublishers] = {}
         self._asking: dict[str, float] = {}  # world id -> when its info query went out
+        self._handlers = {"state": self._on_state, "changes": self._on_changes, "since": self._on_since,
+                          "goals": self._on_goals, "alive": self._on_alive, "info": self._on_info,
+                          "stats": self._on_stats}
+        self._next = {"sync": 0.0, "report": 0.0, "check": 0.0}  # when each periodic task is due
 
     # -- the loop ------------------------------------------------------------------------
 
     def serve(self, stop: threading.Event) -> None:
         self.sender.start()
-        next_sync = next_report = next_check = 0.0
         while not stop.is_set():
-            now = time.monotonic()
-            if now >= next_sync:
-                if not self.replica.synced:
-                    next_sync = now + 2.0
-                    if self.replica.sync():
-                        print(f"planner {self.pid}: library replica at version {self.replica.library.version} "
-                              f"({len(self.replica.library)} sequences)", flush=True)
-                else:
-                    # Change batches may be dropped under congestion; a gap shows at the next
-                    # batch, but after the last one only asking tells. The answer comes back
-                    # through the inbox: the move loop never waits for the engine.
-                    next_sync = now + CATCH_UP_S
-                    self._ask_since()
-            if now >= next_report:
-                next_report = now + 1.0
-                self.progress_pub.put(S.pack(self.progress()))
-            if now >= next_check:
-                next_check = now + 1.0
-                self._unstall(now)
+            self._handle("tick", self._tick, time.monotonic())
             try:
                 kind, item = self.inbox.get(timeout=0.1)
             except queue.Empty:
                 continue
-            try:
-                getattr(self, "_on_" + kind)(item)
-            except S.ProtocolError as e:
-                self._count(kind, e.code)
-                log.warning("planner %s rejected %s: %s", self.pid, kind, e)
-            except Exception:  # a bug must not take the Planner down: count it, log it, go on
-                self._count(kind, "internal")
-                log.exception("planner %s: internal error on %s", self.pid, kind)
+            self._handle(kind, self._handlers[kind], item)
+
+    def _handle(self, kind: str, handler, item) -> None:
+        try:
+            handler(item)
+        except S.ProtocolError as e:
+            self._count(kind, e.code)
+            log.warning("planner %s rejected %s: %s", self.pid, kind, e)
+        except Exception:  # a bug must not take the Planner down: count it, log it, go on
+            self._count(kind, "internal")
+            log.exception("planner %s: internal error on %s", self.pid, kind)
+
+    def _tick(self, now: float) -> None:
+        """The periodic work: replica sync or catch-up, the progress report, stalled Worlds."""
+        due = self._next
+        if now >= due["sync"]:
+            if not self.replica.synced:
+                due["sync"] = now + 2.0
+                if self.replica.sync():
+                    print(f"planner {self.pid}: library replica at version {self.replica.library.version} "
+                          f"({len(self.replica.library)} sequences)", flush=True)
+            else:
+                # Change batches may be dropped under congestion; a gap shows at the next
+                # batch, but after the last one only asking tells. The answer comes back
+                # through the inbox: the move loop never waits for the engine.
+                due["sync"] = now + CATCH_UP_S
+                self._ask_since()
+        if now >= due["report"]:
+            due["report"] = now + 1.0
+            self.progress_pub.put(S.pack(self.progress()))
+        if now >= due["check"]:
+            due["check"] = now + 1.0
+            self._unstall(now)
 
     def _count(self, kind: str, code: str) -> None:
         key = f"{kind}.{code}"
@@ -146,13 +167,13 @@ class PlannerService:
     def _topic(self, wid: str, topic: str) -> str:
         return keys.key(self.ns, topic, wid)
 
-    def _publisher(self, wid: str):
+    def _publisher(self, wid: str) -> WorldPublishers:
         if wid not in self._pubs:
             block = zenoh.CongestionControl.BLOCK  # a lost command or reset would stall the World
-            self._pubs[wid] = (
-                self.session.declare_publisher(self._topic(wid, keys.WORLD_COMMAND), express=True,
-                                               congestion_control=block),
-                self.session.declare_publisher(self._topic(wid, keys.WORLD_RESET), congestion_control=block))
+            self._pubs[wid] = WorldPublishers(
+                command=self.session.declare_publisher(self._topic(wid, keys.WORLD_COMMAND), express=True,
+                                                       congestion_control=block),
+                reset=self.session.declare_publisher(self._topic(wid, keys.WORLD_RESET), congestion_control=block))
         return self._pubs[wid]
 
     def _on_alive(self, item) -> None:
@@ -163,7 +184,7 @@ class PlannerService:
             raise S.ProtocolError("schema", f"liveliness token {key_expr}: {e}") from None
         if self.wanted is not None and wid not in self.wanted:
             return
-        if "DELETE" in kind.upper():
+        if kind == zenoh.SampleKind.DELETE:
             if wid in self.slots:
                 self.slots[wid].alive = False
                 log.warning("world %s is gone", wid)
@@ -178,6 +199,8 @@ class PlannerService:
                 self.session.get(self._topic(wid, keys.WORLD_INFO), lambda r: self.inbox.put(("info", (wid, r))),
                                  timeout=5.0)
             return
+        if not slot.alive:
+            print(f"planner {self.pid}: world {wid} back", flush=True)
         slot.alive = True
         self._reset(slot)
 
@@ -193,7 +216,7 @@ class PlannerService:
             return
         planner = Planner(self.replica.library, self.agent, self.n_actuators, self.n_magnitudes, self.planner_cfg,
                           seed=int(self.rng.integers(2**31)), worker=wid, combine=self._combine)
-        slot = self.slots[wid] = Slot(wid, planner, Curriculum(self.curriculum_cfg))
+        slot = self.slots[wid] = Slot(wid, planner, Control(planner, Curriculum(self.curriculum_cfg)))
         print(f"planner {self.pid}: driving world {wid}", flush=True)
         self._reset(slot)
 
@@ -201,8 +224,11 @@ class PlannerService:
         return combine_commands(a, b, self.world["magnitudes"])
 
     def _reset(self, slot: Slot) -> None:
+        """Start a task on the World; the episode in progress, if any, is discarded."""
+        if slot.control.cut():
+            log.warning("world %s: episode cut by a reset, discarded", slot.wid)
         slot.last_seen = time.monotonic()
-        self._publisher(slot.wid)[1].put(S.pack({"t": "reset", "progress": slot.curriculum.p}))
+        self._publisher(slot.wid).reset.put(S.pack({"t": "reset", "progress": slot.control.curriculum.p}))
 
     def _unstall(self, now: float) -> None:
         for wid, since in list(self._asking.items()):
@@ -212,7 +238,6 @@ class PlannerService:
         for slot in self.slots.values():
             if slot.alive and now - slot.last_seen > STALL_S:
                 log.warning("world %s silent for %.0f s: resetting it", slot.wid, now - slot.last_seen)
-                slot.planner.end_episode()
                 self._reset(slot)
 
     def _on_state(self, payload: bytes) -> None:
@@ -228,37 +253,25 @@ class PlannerService:
             return
         slot.last_seq, slot.last_seen = seq, time.monotonic()
         self._bind(slot)
-        p = slot.planner
-        if move == 0:
-            p.begin_episode(state, slot.curriculum.p)
-        else:
-            if len(p.commands) != move:
-                return  # a state for a command this planner did not send (e.g. before a restart)
-            reached = p.observe(state)
-            slot.curriculum.update(reached)
-            self.moves += 1
-            if reached or msg.get("terminated") is True or msg.get("truncated") is True:
-                self._finish(slot, reached)
-                return
-        cmd = p.act(state)
-        self._publisher(wid)[0].put(S.pack({"t": "command", "seq": seq, "command": S.encode_command(cmd)}))
+        step = slot.control.step(state, move, msg.get("terminated") is True, msg.get("truncated") is True)
+        if step.command is not None:
+            reply = {"t": "command", "seq": seq, "command": S.encode_command(step.command)}
+            self._publisher(wid).command.put(S.pack(reply))
+        elif step.ended:
+            self._finish(slot, step.episode)
 
     def _bind(self, slot: Slot) -> None:
         """After a replica resync, point the slot's Planner at the new library object."""
         if slot.generation != self.replica.generation:
-            from slearn.shared.plans import GoalView
-
             slot.planner.library = self.replica.library
             slot.planner.view = GoalView(self.replica.library, self.agent.goals)
             slot.generation = self.replica.generation
 
-    def _finish(self, slot: Slot, reached: bool) -> None:
-        episode = slot.planner.end_episode()
-        slot.episodes += 1
+    def _finish(self, slot: Slot, episode) -> None:
+        episodes = slot.control.episodes
         if slot.first_plan_episode is None and slot.planner.plans_found:
-            slot.first_plan_episode = slot.episodes
-        slot.successes += reached
-        ep_id = f"{self.pid}:{self.boot}:{slot.wid}:{slot.episodes}"
+            slot.first_plan_episode = episodes
+        ep_id = f"{self.pid}:{self.boot}:{slot.wid}:{episodes}"
         self.sender.submit(ep_id, S.encode_episode(episode, self.layout, ep_id))
         self._reset(slot)
 
@@ -302,11 +315,17 @@ class PlannerService:
         finally:
             query.drop()
 
+    @property
+    def moves(self) -> int:
+        """Moves observed, over every World this Planner drives."""
+        return sum(s.control.moves for s in self.slots.values())
+
     def progress(self) -> dict:
         worlds = {
-            s.wid: {"p": s.curriculum.p, "moves": s.curriculum.moves, "episodes": s.episodes, "successes": s.successes,
-                    "success_rate": s.curriculum.success_rate, "alive": s.alive, "plans": s.planner.plans_found,
-                    "first_plan_episode": s.first_plan_episode}
+            s.wid: {"p": s.control.curriculum.p, "moves": s.control.moves, "episodes": s.control.episodes,
+                    "successes": s.control.successes, "cut": s.control.cut_episodes,
+                    "success_rate": s.control.curriculum.success_rate, "alive": s.alive,
+                    "plans": s.planner.plans_found, "first_plan_episode": s.first_plan_episode}
             for s in self.slots.values()
         }
         return {"t": "progress", "planner": self.pid, "time": time.time(), "moves": self.moves, "worlds": worlds,

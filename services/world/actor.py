@@ -50,6 +50,7 @@ class WorldActor:
             session.declare_queryable(k(keys.WORLD_INFO), lambda q: self.inbox.put(("info", q))),
         ]
         self.token = session.liveliness().declare_token(k(keys.WORLD_ALIVE))
+        self._handlers = {"reset": self._reset, "command": self._command}
 
     def _error(self, kind: str, err: S.ProtocolError) -> None:
         key = f"{kind}.{err.code}"
@@ -66,7 +67,7 @@ class WorldActor:
                 self._info(item)
                 continue
             try:
-                (self._reset if kind == "reset" else self._command)(item)
+                self._handlers[kind](item)
             except S.ProtocolError as e:
                 self._error(kind, e)
             except Exception as e:  # a bug must not take the World down: count it, log it, go on
