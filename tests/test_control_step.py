@@ -11,7 +11,7 @@ import json
 import os
 import signal
 
-from slearn.services.common.processes import ServiceProcess, wait_until
+from slearn.services.common.cluster import ServiceProcess, wait_until
 from slearn.services.planner.service import STALL_S
 from slearn.services.runner_serial import LearnConfig, SerialRunner, run_episode
 from slearn.services.world import make_world
@@ -21,7 +21,7 @@ from slearn.shared.curriculum import Curriculum
 from slearn.shared.goals import flag_goal
 from slearn.shared.library import SequenceLibrary
 from slearn.shared.planner import Planner
-from services_harness import Services
+from services_harness import local_cluster
 
 
 def planar_control(seed: int = 0):
@@ -92,7 +92,7 @@ def test_the_serial_runner_counts_through_its_control():
 def test_ctrl_c_figures_count_from_the_run_start(tmp_path):
     out = tmp_path / "run"
     proc = ServiceProcess("learn", ["learn", "--world", "planar", "--moves", str(10**9), "--out", str(out), "--quiet"],
-                          tmp_path / "learn.log")
+                          tmp_path / "learn.log").start()
     try:
         wait_until(lambda: (out / "metrics.jsonl").exists() and len((out / "metrics.jsonl").read_text().splitlines()) >= 3
                    or not proc.alive(), 120, "a few metrics rows")
@@ -106,7 +106,7 @@ def test_ctrl_c_figures_count_from_the_run_start(tmp_path):
 
 
 def test_a_world_stopped_past_the_stall_timeout_is_reset_and_driven_again(tmp_path):
-    services = Services(tmp_path)
+    services = local_cluster(tmp_path)
     try:
         services.engine()
         services.planner("p0", "w0")
