@@ -7,7 +7,7 @@ and the reports can tell which goals a move was judged against.
 
 from __future__ import annotations
 
-from slearn.shared.goals import Goal, GoalSet
+from slearn.shared.goals import GoalSet
 
 
 class Agent:
@@ -20,9 +20,6 @@ class Agent:
     def set_goals(self, goals: GoalSet) -> None:
         self.goals = goals
         self.version += 1
-
-    def add_goal(self, goal: Goal) -> None:
-        self.set_goals(GoalSet([*self.goals.goals, goal]))
 
     def reached(self, state) -> bool:
         return self.goals.satisfied(state)

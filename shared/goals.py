@@ -19,11 +19,12 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
-from slearn.shared.similarity import DEFAULT_THRESHOLD, matches, required_overlap
+from slearn.shared.channels import pack
+from slearn.shared.similarity import DEFAULT_THRESHOLD, match_mask_packed, matches, popcount_rows
 
 
 def _bit_columns(channels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -80,20 +81,28 @@ class StateGoal:
         return matches(np.asarray(self.state), state, self.threshold)
 
     def mask_packed(self, rows: np.ndarray) -> np.ndarray:
-        n_bytes = rows.shape[1] if rows.ndim == 2 else 0
-        goal = np.zeros(n_bytes, dtype=np.uint8)
-        byte, bit = _bit_columns(np.asarray(self.state))
-        np.bitwise_or.at(goal, byte, bit)
-        shared = np.bitwise_count(rows & goal).sum(axis=1, dtype=np.int64)
-        m = np.minimum(np.bitwise_count(rows).sum(axis=1, dtype=np.int64), len(self.state))
-        return (m > 0) & (shared >= required_overlap(m, self.threshold))
+        goal = pack(self.state, 8 * rows.shape[1])
+        return match_mask_packed(rows, popcount_rows(rows), goal, self.threshold)
 
     def to_dict(self) -> dict[str, Any]:
         return {"kind": "state", "state": list(self.state), "threshold": self.threshold, "name": self.name}
 
 
+class _AnyOf:
+    """Reached when any of ``members()`` is: a set of states, and the goals in force."""
+
+    def satisfied(self, state: np.ndarray) -> bool:
+        return any(g.satisfied(state) for g in self.members())
+
+    def mask_packed(self, rows: np.ndarray) -> np.ndarray:
+        out = np.zeros(len(rows), dtype=bool)
+        for g in self.members():
+            out |= g.mask_packed(rows)
+        return out
+
+
 @dataclass(frozen=True)
-class AnyStateGoal:
+class AnyStateGoal(_AnyOf):
     """A set of states: reached when the observed state matches any of them."""
 
     states: tuple[StateGoal, ...]
@@ -103,14 +112,8 @@ class AnyStateGoal:
         if not self.states:
             raise ValueError("a state-set goal needs at least one state")
 
-    def satisfied(self, state: np.ndarray) -> bool:
-        return any(g.satisfied(state) for g in self.states)
-
-    def mask_packed(self, rows: np.ndarray) -> np.ndarray:
-        out = np.zeros(len(rows), dtype=bool)
-        for g in self.states:
-            out |= g.mask_packed(rows)
-        return out
+    def members(self) -> tuple[StateGoal, ...]:
+        return self.states
 
     def to_dict(self) -> dict[str, Any]:
         return {"kind": "any", "states": [g.to_dict() for g in self.states], "name": self.name}
@@ -158,7 +161,7 @@ def goal_from_dict(d: Any, n_channels: int | None = None) -> Goal:
 
 
 @dataclass
-class GoalSet:
+class GoalSet(_AnyOf):
     """The goals in force (the Agent's output): reached when any goal is satisfied."""
 
     goals: list[Goal] = field(default_factory=list)
@@ -167,14 +170,8 @@ class GoalSet:
         if not self.goals:
             raise ValueError("a goal set needs at least one goal")
 
-    def satisfied(self, state: np.ndarray) -> bool:
-        return any(g.satisfied(state) for g in self.goals)
-
-    def mask_packed(self, rows: np.ndarray) -> np.ndarray:
-        out = np.zeros(len(rows), dtype=bool)
-        for g in self.goals:
-            out |= g.mask_packed(rows)
-        return out
+    def members(self) -> list[Goal]:
+        return self.goals
 
     def to_list(self) -> list[dict[str, Any]]:
         return [g.to_dict() for g in self.goals]
@@ -194,7 +191,3 @@ class GoalSet:
 def flag_goal(channel: int) -> GoalSet:
     """The default goal of a World with a goal flag: that one channel active."""
     return GoalSet([ChannelGoal((int(channel),), name="goal-flag")])
-
-
-def union(goal_sets: Iterable[GoalSet]) -> GoalSet:
-    return GoalSet([g for gs in goal_sets for g in gs.goals])

@@ -35,7 +35,8 @@ import math
 
 import numpy as np
 
-from slearn.shared.similarity import DEFAULT_THRESHOLD, match_mask_packed, required_overlap
+from slearn.shared.growable import Growable
+from slearn.shared.similarity import DEFAULT_THRESHOLD, match_mask_packed, overlap_matches, required_overlap
 
 # Columns of the node table and of the per-row table that build_tree returns.
 LO, HI, LEFT, RIGHT, A, B, SMIN, SMAX, DSTART, DMID, DEND, RSTART = range(12)
@@ -44,78 +45,43 @@ MAJORITY_SAMPLE = 256  # a node's representative is voted by about this many of 
 _CHUNK = 1024  # states packed at a time by add_many: small temporaries, no page faults
 
 
-class _Growable:
-    """A numpy array that grows by doubling, so that appending k items costs O(k) amortized."""
-
-    def __init__(self, dtype, width: int | None = None):
-        self._a = np.zeros((16,) if width is None else (16, width), dtype)
-        self.n = 0
-
-    def reserve(self, k: int) -> None:
-        if self.n + k > len(self._a):
-            grown = np.zeros((max(2 * len(self._a), self.n + k),) + self._a.shape[1:], self._a.dtype)
-            grown[: self.n] = self._a[: self.n]
-            self._a = grown
-
-    def append(self, values) -> None:
-        values = np.asarray(values)
-        k = len(values)
-        self.reserve(k)
-        self._a[self.n : self.n + k] = values
-        self.n += k
-
-    def grow_zeroed(self, k: int) -> np.ndarray:
-        """k more zeroed items, returned as a writable view."""
-        self.reserve(k)
-        self._a[self.n : self.n + k] = 0
-        self.n += k
-        return self._a[self.n - k : self.n]
-
-    @property
-    def view(self) -> np.ndarray:
-        return self._a[: self.n]
-
-    def nbytes(self) -> int:
-        return self._a.nbytes
-
-
 class _Forest:
     """Trees over disjoint rows, their tables concatenated so that one walk covers them all."""
 
     def __init__(self, ent_dtype):
-        self.roots = _Growable(np.int64)
-        self.nodes = _Growable(np.int64, 12)
-        self.d_ent = _Growable(ent_dtype)
-        self.perm = _Growable(np.int64)
-        self.meta = _Growable(ent_dtype, 4)
-        self.r_ent = _Growable(ent_dtype)
+        self.roots = Growable(np.int64)
+        self.nodes = Growable(np.int64, (12,))
+        self.d_ent = Growable(ent_dtype)
+        self.perm = Growable(np.int64)
+        self.meta = Growable(ent_dtype, (4,))
+        self.r_ent = Growable(ent_dtype)
         self._parts = (self.roots, self.nodes, self.d_ent, self.perm, self.meta, self.r_ent)
 
     def add(self, tree, row_ids: np.ndarray) -> None:
         """Append one tree whose local row i is the index's row ``row_ids[i]``."""
         nodes, d_ent, perm, meta, r_ent = tree
         nodes = np.array(nodes)
-        nodes[:, [LO, HI]] += self.perm.n
+        nodes[:, [LO, HI]] += len(self.perm)
         for col in (LEFT, RIGHT):
-            nodes[nodes[:, col] >= 0, col] += self.nodes.n
-        nodes[:, [DSTART, DMID, DEND]] += self.d_ent.n
-        nodes[:, RSTART] += self.r_ent.n
-        self.roots.append([self.nodes.n])
-        self.nodes.append(nodes)
-        self.d_ent.append(d_ent)
-        self.perm.append(row_ids[perm])
-        self.meta.append(meta)
-        self.r_ent.append(r_ent)
+            nodes[nodes[:, col] >= 0, col] += len(self.nodes)
+        nodes[:, [DSTART, DMID, DEND]] += len(self.d_ent)
+        nodes[:, RSTART] += len(self.r_ent)
+        self.roots.append(len(self.nodes))
+        self.nodes.extend(nodes)
+        self.d_ent.extend(d_ent)
+        self.perm.extend(row_ids[perm])
+        self.meta.extend(meta)
+        self.r_ent.extend(r_ent)
 
     def clear(self) -> None:
         for g in self._parts:
-            g.n = 0
+            g.truncate(0)
 
     def tables(self):
         return tuple(g.view for g in self._parts)
 
     def nbytes(self) -> int:
-        return sum(g.nbytes() for g in self._parts)
+        return sum(g.nbytes for g in self._parts)
 
 
 class _RowStore:
@@ -131,9 +97,9 @@ class _RowStore:
         self.threshold = threshold
         self.n_bytes = (self.n_channels + 7) // 8
         self._stride = -(-self.n_bytes // pad) * pad
-        self._packed = _Growable(np.uint8, self._stride)
-        self._sizes = _Growable(np.int64)
-        self._live = _Growable(np.uint64)  # bit r % 64 of word r // 64: row r not removed
+        self._packed = Growable(np.uint8, (self._stride,))
+        self._sizes = Growable(np.int64)
+        self._live = Growable(np.uint64)  # bit r % 64 of word r // 64: row r not removed
         self._n_live = 0
         self._req_cache: dict[float, np.ndarray] = {}
 
@@ -142,7 +108,7 @@ class _RowStore:
     @property
     def n_rows(self) -> int:
         """Rows ever added; row ids are 0 .. n_rows - 1."""
-        return self._sizes.n
+        return len(self._sizes)
 
     def __len__(self) -> int:
         return self._n_live
@@ -164,7 +130,7 @@ class _RowStore:
     def add_many(self, states) -> np.ndarray:
         """Append states; their new row ids. If any state is malformed, none is added."""
         arrays = [self._check(s, full=False) for s in states]
-        first, lengths = self._packed.n, []
+        first, lengths = len(self._packed), []
         try:
             for lo in range(0, len(arrays), _CHUNK):
                 chunk = arrays[lo : lo + _CHUNK]
@@ -173,7 +139,7 @@ class _RowStore:
                 self._pack_chunk(sizes, channels, self._packed.grow_zeroed(len(chunk)))
                 lengths.append(sizes)
         except ValueError:
-            self._packed.n = first
+            self._packed.truncate(first)
             raise
         return self._added(np.concatenate(lengths) if lengths else np.empty(0, np.int64))
 
@@ -190,8 +156,8 @@ class _RowStore:
     def _added(self, lengths: np.ndarray) -> np.ndarray:
         """Book the rows just packed: sizes, live bits, then let the index catch up."""
         first, k = self.n_rows, len(lengths)
-        self._sizes.append(lengths)
-        self._live.grow_zeroed(-(-self.n_rows // 64) - self._live.n)
+        self._sizes.extend(lengths)
+        self._live.grow_zeroed(-(-self.n_rows // 64) - len(self._live))
         ids = np.arange(first, first + k)
         if k == 1:
             self._live.view[first >> 6] |= np.uint64(1) << np.uint64(first & 63)
@@ -336,10 +302,10 @@ class SimilarityIndex(_RowStore):
             for forest in (self._big, self._small):
                 query_forest(*forest.tables(), qd, nq, req, out)
             return np.flatnonzero(out & self._live_mask()).astype(np.int64)
-        out = np.zeros(self._live.n, np.uint64)
+        out = np.zeros(len(self._live), np.uint64)
         nb.scan_rows(words, sizes, self._tail_start, self.n_rows, qp.view(np.uint64), nq, req, out)
         for forest in (self._big, self._small):
-            if forest.roots.n:
+            if len(forest.roots):
                 nb.query_forest(*forest.tables(), qd, nq, req, out)
         return nb.bits_to_rows(out, self._live.view)
 
@@ -362,9 +328,9 @@ class SimilarityIndex(_RowStore):
         """Sizes of the parts, for benchmarks and the engine's stats."""
         return {
             "rows": self.n_rows, "live": len(self), "tail_rows": self.n_rows - self._tail_start,
-            "big_trees": self._big.roots.n, "small_trees": self._small.roots.n,
-            "nodes": self._big.nodes.n + self._small.nodes.n,
-            "bytes": self._packed.nbytes() + self._sizes.nbytes() + self._live.nbytes()
+            "big_trees": len(self._big.roots), "small_trees": len(self._small.roots),
+            "nodes": len(self._big.nodes) + len(self._small.nodes),
+            "bytes": self._packed.nbytes + self._sizes.nbytes + self._live.nbytes
             + self._big.nbytes() + self._small.nbytes(),
         }
 
@@ -562,4 +528,4 @@ def scan_rows(packed, sizes, lo, hi, q_packed, nq, req, out) -> None:
     """Brute force over rows lo..hi-1 (the unindexed tail), marking matches in out."""
     shared = np.bitwise_count(packed[lo:hi] & q_packed).sum(axis=1, dtype=np.int64)
     m = np.minimum(nq, sizes[lo:hi])
-    out[lo:hi] |= (m > 0) & (shared >= req[m])
+    out[lo:hi] |= overlap_matches(shared, m, required=req[m])

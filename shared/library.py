@@ -41,7 +41,7 @@ import numpy as np
 
 from slearn.shared.episode import Episode
 from slearn.shared.growable import Growable
-from slearn.shared.similarity import DEFAULT_THRESHOLD, required_overlap
+from slearn.shared.similarity import DEFAULT_THRESHOLD, overlap_matches
 
 SUCCESS = "success"
 FAILURE = "failure"
@@ -239,7 +239,7 @@ class SequenceLibrary:
     def _state_matches(self, state: np.ndarray, row: int) -> bool:
         m = min(len(state), int(self.row_nnz.view[row]))
         shared = int(self.index.overlaps(state, np.array([row]))[0])
-        return m > 0 and shared >= required_overlap(m, self.config.duplicate_threshold)
+        return bool(overlap_matches(shared, m, self.config.duplicate_threshold))
 
     # -- changes: made here, replayed by replicas --------------------------------------
 

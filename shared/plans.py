@@ -28,7 +28,7 @@ import numpy as np
 from slearn.shared.goals import GoalSet
 from slearn.shared.growable import Growable
 from slearn.shared.library import FAILURE, KIND_CODE, SequenceLibrary, position_key
-from slearn.shared.similarity import required_overlap
+from slearn.shared.similarity import overlap_matches
 
 SELECT_RULES = ("length", "weight")
 
@@ -157,5 +157,5 @@ def _history_matches(library, rows, pos, recent, history, threshold) -> np.ndarr
         prev_rows = rows[idx] - back
         shared = library.index.overlaps(prev_state, prev_rows)
         m = np.minimum(library.row_nnz.view[prev_rows], len(prev_state))
-        ok[idx] = (m > 0) & (shared >= required_overlap(m.astype(np.int64), t))
+        ok[idx] = overlap_matches(shared, m.astype(np.int64), t)
     return ok

@@ -31,6 +31,17 @@ def required_overlap(m: int | np.ndarray, threshold: float = DEFAULT_THRESHOLD):
     return int(math.ceil(threshold * m - _EPS))
 
 
+def overlap_matches(shared, m, threshold: float = DEFAULT_THRESHOLD, required=None):
+    """Eq. 1's decision from N_s (``shared``) and m = min(N_A, N_B): ``m > 0 and N_s >= required_overlap(m, t)``.
+
+    Works elementwise on arrays as on scalars. ``required`` is ``required_overlap(m, threshold)``
+    where the caller already has it (the index keeps it as a table over m).
+    """
+    if required is None:
+        required = required_overlap(m, threshold)
+    return (m > 0) & (shared >= required)
+
+
 def shared_count(a: np.ndarray, b: np.ndarray) -> int:
     """N_s of two sparse (sorted, unique) states."""
     return int(np.intersect1d(a, b, assume_unique=True).size)
@@ -45,8 +56,7 @@ def similarity(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def matches(a: np.ndarray, b: np.ndarray, threshold: float = DEFAULT_THRESHOLD) -> bool:
-    m = min(len(a), len(b))
-    return m > 0 and shared_count(a, b) >= required_overlap(m, threshold)
+    return bool(overlap_matches(shared_count(a, b), min(len(a), len(b)), threshold))
 
 
 def popcount_rows(rows: np.ndarray) -> np.ndarray:
@@ -73,5 +83,5 @@ def match_mask_packed(
         block = rows[lo : lo + chunk]
         shared = np.bitwise_count(block & query).sum(axis=1, dtype=np.int64)
         m = np.minimum(row_counts[lo : lo + chunk], q_count)
-        out[lo : lo + chunk] = (m > 0) & (shared >= required_overlap(m, threshold))
+        out[lo : lo + chunk] = overlap_matches(shared, m, threshold)
     return out
