@@ -138,7 +138,7 @@ class Monitor:
             if sample is None:
                 break
             try:
-                msg = S.unpack(sample.payload.to_bytes(), "progress")
+                msg = S.unpack(sample.payload.to_bytes(), S.Limit.PROGRESS)
                 self.latest[str(msg["planner"])] = msg
             except (S.ProtocolError, KeyError):
                 continue
@@ -147,7 +147,7 @@ class Monitor:
         for reply in self.session.get(keys.key(self.ns, keys.ENGINE_STATS, keys.DEFAULT_ENGINE),
                                       payload=S.pack({"t": "stats"}), timeout=2.0):
             if reply.ok is not None:
-                return S.unpack(reply.ok.payload.to_bytes(), "changes")
+                return S.unpack(reply.ok.payload.to_bytes(), S.Limit.STATS)
         return None
 
     def row(self, t0: float, world_ids: list[str]) -> dict:

@@ -45,7 +45,7 @@ from slearn.shared.similarity import DEFAULT_THRESHOLD, overlap_matches
 
 SUCCESS = "success"
 FAILURE = "failure"
-KINDS = (SUCCESS, FAILURE)
+SEQUENCE_KINDS = (SUCCESS, FAILURE)
 KIND_CODE = {SUCCESS: 0, FAILURE: 1}
 
 
@@ -160,7 +160,7 @@ class SequenceLibrary:
         return [self.state(int(r)) for r in seq.rows]
 
     def stats(self) -> dict[str, Any]:
-        kinds = {k: 0 for k in KINDS}
+        kinds = {k: 0 for k in SEQUENCE_KINDS}
         for s in self.sequences.values():
             kinds[s.kind] += 1
         weights = [s.weight for s in self.sequences.values() if s.kind == SUCCESS]
@@ -363,6 +363,11 @@ class SequenceLibrary:
 
     @classmethod
     def from_snapshot(cls, snap: dict[str, Any], n_channels: int, config: LibraryConfig | None = None, **kw):
+        """The library that :meth:`snapshot` saw: the one way a library is rebuilt.
+
+        ``snap["sequences"]`` is any iterable of add changes in id order (a replica's or a
+        restarted Engine's come from ``schemas.decode_snapshot``); ``counters`` is optional.
+        """
         lib = cls(n_channels, config, **kw)
         for add in snap["sequences"]:
             lib.apply(add)

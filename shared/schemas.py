@@ -2,8 +2,8 @@
 
 Every payload is a msgpack map with ``"v": 1``. States travel as ``{"f": form, "d": bytes}``
 (form ``"packed"`` or ``"sparse"``, see :mod:`slearn.shared.channels`), commands as bytes of
-one uint8 magnitude index per actuator. :func:`unpack` refuses oversized payloads before
-parsing, and every ``decode_*`` raises :class:`ProtocolError` with a short code
+one uint8 magnitude index per actuator. :func:`unpack` refuses payloads over their :class:`Limit`
+before parsing, and every ``decode_*`` raises :class:`ProtocolError` with a short code
 (``size``, ``msgpack``, ``version``, ``schema``) and a message naming the bad field: the
 services count it, log it, answer it where it was a query, and go on. docs/protocol.md
 shows one example of every message.
@@ -19,24 +19,49 @@ import numpy as np
 
 from slearn.shared.channels import PACKED, ChannelLayout
 from slearn.shared.episode import Episode, PlanOutcome
-from slearn.shared.library import KINDS
+from slearn.shared.library import SEQUENCE_KINDS
 
 VERSION = 1
 KB = 1024
 MB = 1024 * KB
-# Largest payload accepted per message kind (bytes), checked before parsing.
-LIMITS = {
-    "state": 64 * KB,
-    "command": 4 * KB,
-    "reset": 16 * KB,
-    "goals": 256 * KB,
-    "info": 64 * KB,
-    "progress": 256 * KB,
-    "episode": 4 * MB,
-    "match": 256 * KB,
-    "query": 16 * KB,
-    "changes": 16 * MB,
-}
+
+
+class Limit:
+    """Largest payload (bytes) :func:`unpack` accepts, per message type, checked before parsing.
+
+    The routers' size filters (deploy/zenoh) drop the inbound messages at the same numbers.
+    """
+
+    STATE = 64 * KB
+    """``world/<id>/state``."""
+    COMMAND = 4 * KB
+    """``world/<id>/command``."""
+    RESET = 16 * KB
+    """``world/<id>/reset``."""
+    INFO = 64 * KB
+    """A World's answer on ``world/<id>/info``."""
+    GOALS = 256 * KB
+    """``planner/<id>/goals``."""
+    PROGRESS = 256 * KB
+    """``planner/<id>/progress``."""
+    EPISODE = 4 * MB
+    """An ingest request: one episode or a batch of them."""
+    ACK = 256 * KB
+    """The Engine's answer to an ingest request (ids acknowledged, duplicate, rejected)."""
+    MATCH = 256 * KB
+    """A match request: recent states and goals."""
+    PLAN = 64 * KB
+    """The Engine's answer to a match request."""
+    REQUEST = 16 * KB
+    """A stats, snapshot, since or info request."""
+    ERROR = 16 * KB
+    """An error answer to any request."""
+    STATS = 1 * MB
+    """The Engine's or a Planner's stats (a Planner's carry its goals)."""
+    CHANGES = 16 * MB
+    """A published change batch, or the Engine's answer to a since request."""
+    SNAPSHOT = 16 * MB
+    """One page of the Engine's answer to a snapshot request."""
 
 
 class ProtocolError(ValueError):
@@ -52,19 +77,18 @@ def pack(msg: dict[str, Any]) -> bytes:
     return msgpack.packb({"v": VERSION, **msg}, use_bin_type=True)
 
 
-def unpack(data: bytes, kind: str) -> dict[str, Any]:
-    """Parse a payload of ``kind`` (a key of LIMITS) into a map, or raise ProtocolError."""
-    limit = LIMITS[kind]
+def unpack(data: bytes, limit: int) -> dict[str, Any]:
+    """Parse a payload of at most ``limit`` bytes (a :class:`Limit`) into a map, or raise ProtocolError."""
     if data is None:
         raise ProtocolError("schema", "empty payload")
     if len(data) > limit:
-        raise ProtocolError("size", f"{kind} payload of {len(data)} bytes exceeds {limit}")
+        raise ProtocolError("size", f"payload of {len(data)} bytes exceeds the limit of {limit}")
     try:
         msg = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
     except Exception as e:  # msgpack raises several exception types for garbage
         raise ProtocolError("msgpack", f"not msgpack: {type(e).__name__}") from None
     if not isinstance(msg, dict):
-        raise ProtocolError("schema", f"{kind} payload must be a map")
+        raise ProtocolError("schema", "a payload must be a map")
     if msg.get("v") != VERSION:
         raise ProtocolError("version", f"schema version {msg.get('v')!r} is not {VERSION}")
     return msg
@@ -209,8 +233,8 @@ def decode_change(obj: Any, layout: ChannelLayout, n_actuators: int, n_magnitude
     if op != "add":
         raise ProtocolError("schema", f"unknown change op {op!r}")
     kind = field(obj, "kind", str)
-    if kind not in KINDS:
-        raise ProtocolError("schema", f"kind must be one of {KINDS}")
+    if kind not in SEQUENCE_KINDS:
+        raise ProtocolError("schema", f"kind must be one of {SEQUENCE_KINDS}")
     states = [decode_state(layout, s) for s in field(obj, "states", list)]
     if not states:
         raise ProtocolError("schema", "a sequence holds at least one state")
@@ -221,6 +245,18 @@ def decode_change(obj: Any, layout: ChannelLayout, n_actuators: int, n_magnitude
         "successes": integer(obj, "successes", 0, 2**62, 0), "failures": integer(obj, "failures", 0, 2**62, 0),
         "source": integer(obj, "source", -1, 2**62, -1), "source_offset": integer(obj, "source_offset", 0, 2**31, 0),
         "worker": field(obj, "worker", str, ""),
+    }
+
+
+def decode_snapshot(doc: dict, layout: ChannelLayout, n_actuators: int, n_magnitudes: int) -> dict[str, Any]:
+    """An encoded library snapshot (the Engine's file, or a download's pages joined) in the
+    form ``SequenceLibrary.from_snapshot`` takes; its adds are decoded as they are read."""
+    adds = field(doc, "sequences", list)
+    return {
+        "version": integer(doc, "version", 0, 2**62),
+        "next_id": integer(doc, "next_id", 0, 2**62),
+        "counters": field(doc, "counters", dict, {}),
+        "sequences": (decode_change(a, layout, n_actuators, n_magnitudes) for a in adds),
     }
 
 

@@ -21,12 +21,12 @@ WORLD = describe_world("planar")
 LAYOUT = ChannelLayout.from_list(WORLD["layout"])
 
 
-def bad_payloads(kind: str, valid: dict, wrong_types: dict) -> dict[str, bytes]:
+def bad_payloads(limit: int, valid: dict, wrong_types: dict) -> dict[str, bytes]:
     return {
         "msgpack": b"\xc1\xff not msgpack",
         "version": msgpack.packb({**valid, "v": 99}),
         "schema": S.pack({**valid, **wrong_types}),
-        "size": S.pack({**valid, "pad": b"x" * (S.LIMITS[kind] + 1)}),
+        "size": S.pack({**valid, "pad": b"x" * (limit + 1)}),
     }
 
 
@@ -36,12 +36,16 @@ def episode_msg(i: int) -> dict:
             "states": [S.encode_state(LAYOUT, s) for s in states], "commands": bytes([4, 4, 0]), "plans": []}
 
 
+REPLY_LIMIT = {keys.ENGINE_INGEST: S.Limit.ACK, keys.ENGINE_MATCH: S.Limit.PLAN, keys.ENGINE_STATS: S.Limit.STATS,
+               keys.ENGINE_SNAPSHOT: S.Limit.SNAPSHOT, keys.ENGINE_SINCE: S.Limit.CHANGES}
+
+
 def query(services, topic: str, payload: bytes, engine_id: str = "main"):
     """One reply to a raw payload: ("ok" | "err", decoded map)."""
     for reply in services.client().session.get(keys.key(services.ns, topic, engine_id), payload=payload, timeout=5):
         if reply.ok is not None:
-            return "ok", S.unpack(reply.ok.payload.to_bytes(), "changes")
-        return "err", S.unpack(reply.err.payload.to_bytes(), "query")
+            return "ok", S.unpack(reply.ok.payload.to_bytes(), REPLY_LIMIT[topic])
+        return "err", S.unpack(reply.err.payload.to_bytes(), S.Limit.ERROR)
     raise AssertionError(f"no reply on {topic}")
 
 
@@ -63,12 +67,12 @@ def services(tmp_path):
 
 
 ENGINE_CASES = {
-    keys.ENGINE_INGEST: ("episode", episode_msg(99), {"states": "not a list"}),
-    keys.ENGINE_MATCH: ("match", {"t": "match", "states": [S.encode_state(LAYOUT, LAYOUT.sparse([3, 40]))]},
+    keys.ENGINE_INGEST: (S.Limit.EPISODE, episode_msg(99), {"states": "not a list"}),
+    keys.ENGINE_MATCH: (S.Limit.MATCH, {"t": "match", "states": [S.encode_state(LAYOUT, LAYOUT.sparse([3, 40]))]},
                         {"states": [{"f": "packed", "d": b"short"}]}),
-    keys.ENGINE_STATS: ("query", {"t": "stats"}, {}),
-    keys.ENGINE_SNAPSHOT: ("query", {"t": "snapshot", "page": 0}, {"page": "first"}),
-    keys.ENGINE_SINCE: ("query", {"t": "since", "version": 0}, {"version": -5}),
+    keys.ENGINE_STATS: (S.Limit.REQUEST, {"t": "stats"}, {}),
+    keys.ENGINE_SNAPSHOT: (S.Limit.REQUEST, {"t": "snapshot", "page": 0}, {"page": "first"}),
+    keys.ENGINE_SINCE: (S.Limit.REQUEST, {"t": "since", "version": 0}, {"version": -5}),
 }
 
 
@@ -82,9 +86,9 @@ def test_engine_rejects_bad_requests_and_keeps_its_library(services):
     version = before["library"]["version"]
     assert version > 0
     expected = {}
-    for topic, (limit_kind, valid, wrong) in ENGINE_CASES.items():
+    for topic, (limit, valid, wrong) in ENGINE_CASES.items():
         name = topic.split("/")[-1]
-        for code, payload in bad_payloads(limit_kind, valid, wrong).items():
+        for code, payload in bad_payloads(limit, valid, wrong).items():
             if topic == keys.ENGINE_STATS and code == "schema":
                 continue  # stats takes no fields: nothing to get wrong
             kind, body = query(services, topic, payload)
@@ -112,9 +116,9 @@ def test_world_rejects_bad_commands_and_resets(services):
     services.wait(lambda: client.world_info("w0")["counts"]["resets"] == 1, 10, "a reset")
     seq = client.world_info("w0")["seq"]
     cases = {
-        keys.WORLD_COMMAND: bad_payloads("command", {"t": "command", "seq": seq, "command": bytes([4, 4, 4])},
+        keys.WORLD_COMMAND: bad_payloads(S.Limit.COMMAND, {"t": "command", "seq": seq, "command": bytes([4, 4, 4])},
                                          {"command": bytes([4, 4, 99])}),
-        keys.WORLD_RESET: bad_payloads("reset", {"t": "reset", "progress": 10.0}, {"progress": 1000}),
+        keys.WORLD_RESET: bad_payloads(S.Limit.RESET, {"t": "reset", "progress": 10.0}, {"progress": 1000}),
     }
     for topic, payloads in cases.items():
         for payload in payloads.values():
@@ -141,14 +145,14 @@ def test_planner_rejects_bad_goals_states_and_changes(services):
     session = Blocking(client.session)
     ns = services.ns
     valid_goals = {"t": "goals", "goals": [{"kind": "channels", "active": [LAYOUT.offset("goal")]}]}
-    for payload in bad_payloads("goals", valid_goals, {"goals": [{"kind": "channels", "active": [10**6]}]}).values():
+    for payload in bad_payloads(S.Limit.GOALS, valid_goals, {"goals": [{"kind": "channels", "active": [10**6]}]}).values():
         session.put(keys.key(ns, keys.PLANNER_GOALS, "p0"), payload)
     state = {"t": "state", "world": "w9", "seq": 1, "episode": 1, "move": 0,
              "state": S.encode_state(LAYOUT, LAYOUT.sparse([1, 2])), "goal": False}
-    for payload in bad_payloads("state", state, {"seq": "one"}).values():
+    for payload in bad_payloads(S.Limit.STATE, state, {"seq": "one"}).values():
         session.put(keys.key(ns, keys.WORLD_STATE, "w9"), payload)
     changes = {"t": "changes", "from": version, "to": version + 1, "changes": [{"op": "remove", "id": 0}]}
-    for payload in bad_payloads("changes", changes, {"from": "x"}).values():
+    for payload in bad_payloads(S.Limit.CHANGES, changes, {"from": "x"}).values():
         session.put(keys.key(ns, keys.ENGINE_CHANGES, "main"), payload)
     want = {f"goals.{c}": 1 for c in ("msgpack", "version", "schema", "size")}
     want.update({f"state.{c}": 1 for c in ("msgpack", "version", "size")})

@@ -501,19 +501,19 @@ def test_kubernetes_manifests_match_the_cli_and_the_router_port():
 
 def test_every_router_enforces_the_message_size_limits_of_shared_schemas():
     """The routers drop what the services would refuse anyway: the same numbers, one source."""
-    from slearn.shared.schemas import LIMITS
+    from slearn.shared.schemas import Limit
 
     any_key = lambda topic: f"{keys.ROOT}/*/{topic.format(id='*')}"  # noqa: E731  (any namespace)
     expected = {
-        "state": ({"put"}, {any_key(keys.WORLD_STATE)}, LIMITS["state"]),
-        "command": ({"put"}, {any_key(keys.WORLD_COMMAND)}, LIMITS["command"]),
-        "reset": ({"put"}, {any_key(keys.WORLD_RESET)}, LIMITS["reset"]),
-        "goals": ({"put"}, {any_key(keys.PLANNER_GOALS)}, LIMITS["goals"]),
-        "episode": ({"query"}, {any_key(keys.ENGINE_INGEST)}, LIMITS["episode"]),
-        "match": ({"query"}, {any_key(keys.ENGINE_MATCH)}, LIMITS["match"]),
+        "state": ({"put"}, {any_key(keys.WORLD_STATE)}, Limit.STATE),
+        "command": ({"put"}, {any_key(keys.WORLD_COMMAND)}, Limit.COMMAND),
+        "reset": ({"put"}, {any_key(keys.WORLD_RESET)}, Limit.RESET),
+        "goals": ({"put"}, {any_key(keys.PLANNER_GOALS)}, Limit.GOALS),
+        "episode": ({"query"}, {any_key(keys.ENGINE_INGEST)}, Limit.EPISODE),
+        "match": ({"query"}, {any_key(keys.ENGINE_MATCH)}, Limit.MATCH),
         "query": ({"query"}, {any_key(t) for t in (keys.ENGINE_STATS, keys.ENGINE_SNAPSHOT, keys.ENGINE_SINCE,
-                                                   keys.PLANNER_STATS, keys.WORLD_INFO)}, LIMITS["query"]),
-        "changes": ({"put"}, {any_key(keys.ENGINE_CHANGES)}, LIMITS["changes"]),
+                                                   keys.PLANNER_STATS, keys.WORLD_INFO)}, Limit.REQUEST),
+        "changes": ({"put"}, {any_key(keys.ENGINE_CHANGES)}, Limit.CHANGES),
     }
     routers = [f for f in ZENOH.rglob("*.json5") if zenoh_json(f, "mode") == "router"]
     assert len(routers) == 5
@@ -521,4 +521,4 @@ def test_every_router_enforces_the_message_size_limits_of_shared_schemas():
         got = {r["id"]: (set(r["messages"]), set(r["key_exprs"]), r["size_limit"]) for r in zenoh_json(f, "low_pass_filter")}
         assert got == expected, f
         assert all(r["flows"] == ["ingress"] for r in zenoh_json(f, "low_pass_filter")), f
-        assert max(LIMITS.values()) < zenoh_json(f, "transport/link/rx/max_message_size"), f
+        assert max(v for n, v in vars(Limit).items() if n.isupper()) < zenoh_json(f, "transport/link/rx/max_message_size"), f

@@ -21,7 +21,7 @@ def episode(i: int, moves: int = 2, goal: bool = True) -> dict:
 
 def ingest(engine, *eps):
     replies, pub = engine.ingest_batch([S.pack({"t": "batch", "episodes": list(eps)})])
-    return S.unpack(replies[0], "query"), pub
+    return S.unpack(replies[0], S.Limit.ACK), pub
 
 
 def test_careless_episodes_up_to_twice_max_moves_are_accepted(tmp_path):
@@ -60,19 +60,18 @@ def test_since_and_snapshot_pages_rebuild_the_library():
     engine = Engine(WORLD, EngineConfig(data_dir=None, snapshot_page=2))
     for i in range(5):
         ingest(engine, episode(i))
-    first = S.unpack(engine.snapshot(S.pack({"t": "snapshot", "page": 0})), "changes")
+    first = S.unpack(engine.snapshot(S.pack({"t": "snapshot", "page": 0})), S.Limit.SNAPSHOT)
     assert first["pages"] == 3
     version = first["version"]
     seqs = list(first["sequences"])
     ingest(engine, episode(9))  # the library moves on while a replica pages
     for page in (1, 2):
         seqs += S.unpack(engine.snapshot(S.pack({"t": "snapshot", "page": page, "version": version})),
-                         "changes")["sequences"]
-    replica = SequenceLibrary(LAYOUT.size)
-    for enc in seqs:
-        replica.apply(S.decode_change(enc, LAYOUT, 3, WORLD["n_magnitudes"]))
-    replica.version = version
-    since = S.unpack(engine.since(S.pack({"t": "since", "version": version})), "changes")
+                         S.Limit.SNAPSHOT)["sequences"]
+    replica = SequenceLibrary.from_snapshot(S.decode_snapshot({**first, "sequences": seqs}, LAYOUT, 3, WORLD["n_magnitudes"]),
+                                            LAYOUT.size)
+    assert replica.version == version
+    since = S.unpack(engine.since(S.pack({"t": "since", "version": version})), S.Limit.CHANGES)
     assert since["from"] == version and not since["more"]
     for enc in since["changes"]:
         replica.apply(S.decode_change(enc, LAYOUT, 3, WORLD["n_magnitudes"]))
@@ -83,7 +82,7 @@ def test_since_and_snapshot_pages_rebuild_the_library():
     # A version from the future is an error; an old page of a re-frozen copy is stale.
     assert S.is_error(engine.since(S.pack({"t": "since", "version": 10**6})))
     engine.snapshot(S.pack({"t": "snapshot", "page": 0}))
-    stale = S.unpack(engine.snapshot(S.pack({"t": "snapshot", "page": 1, "version": version})), "changes")
+    stale = S.unpack(engine.snapshot(S.pack({"t": "snapshot", "page": 1, "version": version})), S.Limit.SNAPSHOT)
     assert stale["stale"] is True
 
 
@@ -91,10 +90,10 @@ def test_match_answers_a_plan_for_a_stored_state():
     engine = Engine(WORLD, EngineConfig(data_dir=None))
     ingest(engine, episode(1))
     start = LAYOUT.sparse([3, 41, 450])
-    reply = S.unpack(engine.match(S.pack({"t": "match", "states": [S.encode_state(LAYOUT, start)]})), "changes")
+    reply = S.unpack(engine.match(S.pack({"t": "match", "states": [S.encode_state(LAYOUT, start)]})), S.Limit.PLAN)
     plan = reply["plan"]
     assert plan["expected"] == 2 and plan["offset"] == 0
     assert np.frombuffer(plan["commands"], np.uint8).tolist() == [4, 4, 0, 4, 4, 0]
     other = S.unpack(engine.match(S.pack({"t": "match", "states": [S.encode_state(LAYOUT, LAYOUT.sparse([300]))]})),
-                     "changes")
+                     S.Limit.PLAN)
     assert other["plan"] is None and other["candidates"] == 0

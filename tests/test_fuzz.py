@@ -162,7 +162,7 @@ def episodes(world, n: int) -> list[dict]:
 def would_ingest(payload: bytes, world, info: dict) -> bool:
     """Whether the engine would take anything from ``payload``: its own decoders, as the oracle."""
     try:
-        msg = S.unpack(payload, "episode")
+        msg = S.unpack(payload, S.Limit.EPISODE)
     except S.ProtocolError:
         return False
     items = msg.get("episodes") if msg.get("t") == "batch" else [msg]
@@ -203,9 +203,9 @@ def ask(session, key: str, payload: bytes | None = None, timeout: float = 10.0):
 
 
 def engine_state(session, tmp) -> tuple:
-    stats = S.unpack(ask(session, k(keys.ENGINE_STATS, "main"), S.pack({"t": "stats"})).ok.payload.to_bytes(), "changes")
+    stats = S.unpack(ask(session, k(keys.ENGINE_STATS, "main"), S.pack({"t": "stats"})).ok.payload.to_bytes(), S.Limit.STATS)
     snap = S.unpack(ask(session, k(keys.ENGINE_SNAPSHOT, "main"), S.pack({"t": "snapshot", "page": 0})).ok.payload.to_bytes(),
-                    "changes")
+                    S.Limit.SNAPSHOT)
     files = sorted((p.name, p.stat().st_size) for p in (tmp / "engine").iterdir())
     return stats, (stats["library"], snap["sequences"], snap["pages"], files)
 
@@ -217,32 +217,32 @@ def test_engine_takes_thousands_of_bad_requests_and_its_library_does_not_move(st
         wait_for(lambda: [r for r in s.get(k(keys.ENGINE_STATS, "main"), payload=S.pack({"t": "stats"}), timeout=2) if r.ok],
                  30, 0.2, "the engine")
         ack = ask(s, k(keys.ENGINE_INGEST, "main"), S.pack({"t": "batch", "episodes": pre}))
-        assert len(S.unpack(ack.ok.payload.to_bytes(), "query")["ids"]) == 3
+        assert len(S.unpack(ack.ok.payload.to_bytes(), S.Limit.ACK)["ids"]) == 3
         stats0, library0 = engine_state(s, stack["tmp"])
         assert library0[0]["version"] >= 3
         layout = world.layout
         state = lambda e, i: e["states"][i]  # noqa: E731
         valid = {
-            keys.ENGINE_INGEST: ("episode", [*pre, {"v": 1, "t": "batch", "episodes": pre[:2]}]),
-            keys.ENGINE_MATCH: ("match", [{"v": 1, "t": "match", "states": [state(e, 0), state(e, 1)]} for e in pre] + [
+            keys.ENGINE_INGEST: (S.Limit.EPISODE, [*pre, {"v": 1, "t": "batch", "episodes": pre[:2]}]),
+            keys.ENGINE_MATCH: (S.Limit.MATCH, [{"v": 1, "t": "match", "states": [state(e, 0), state(e, 1)]} for e in pre] + [
                 {"v": 1, "t": "match", "states": [state(pre[0], 2)], "select": "weight", "threshold": 0.95,
                  "goals": [{"kind": "channels", "active": [layout.offset("goal")], "inactive": []}]}]),
-            keys.ENGINE_STATS: ("query", [{"v": 1, "t": "stats"}]),
-            keys.ENGINE_SNAPSHOT: ("query", [{"v": 1, "t": "snapshot", "page": 0},
+            keys.ENGINE_STATS: (S.Limit.REQUEST, [{"v": 1, "t": "stats"}]),
+            keys.ENGINE_SNAPSHOT: (S.Limit.REQUEST, [{"v": 1, "t": "snapshot", "page": 0},
                                              {"v": 1, "t": "snapshot", "page": 0, "version": library0[0]["version"]}]),
-            keys.ENGINE_SINCE: ("query", [{"v": 1, "t": "since", "version": 0}, {"v": 1, "t": "since", "version": 2}]),
+            keys.ENGINE_SINCE: (S.Limit.REQUEST, [{"v": 1, "t": "since", "version": 0}, {"v": 1, "t": "since", "version": 2}]),
         }
         fuzz = Fuzzer(SEED)
         sent = errors = skipped = 0
         for topic, (limit, msgs) in valid.items():
-            for payload in fuzz.payloads(msgs, N_ENGINE, S.LIMITS[limit]):
+            for payload in fuzz.payloads(msgs, N_ENGINE, limit):
                 if topic == keys.ENGINE_INGEST and would_ingest(payload, world, info):
                     skipped += 1  # a valid episode after all: the library would rightly take it
                     continue
                 reply = ask(s, k(topic, "main"), payload)
                 sent += 1
                 if reply.ok is None:
-                    err = S.unpack(reply.err.payload.to_bytes(), "query")
+                    err = S.unpack(reply.err.payload.to_bytes(), S.Limit.ERROR)
                     assert err["t"] == "error" and err["code"] in ("size", "msgpack", "version", "schema"), err
                     errors += 1
         assert sent >= 5 * N_ENGINE - 50 and skipped < 50
@@ -252,7 +252,7 @@ def test_engine_takes_thousands_of_bad_requests_and_its_library_does_not_move(st
         assert stack["engine"].alive()
         # ...and it still does its job.
         fresh = {**episodes(world, 4)[3], "id": "fuzz:after"}  # a trail the library does not hold yet
-        ack = S.unpack(ask(s, k(keys.ENGINE_INGEST, "main"), S.pack(fresh)).ok.payload.to_bytes(), "query")
+        ack = S.unpack(ask(s, k(keys.ENGINE_INGEST, "main"), S.pack(fresh)).ok.payload.to_bytes(), S.Limit.ACK)
         assert ack["ids"] == ["fuzz:after"] and ack["version"] > library0[0]["version"]
 
 
@@ -262,29 +262,29 @@ def test_world_takes_thousands_of_bad_commands_and_resets_and_still_moves(stack,
         with zenoh.open(client_conf(stack["ep"])) as s:
             def info():
                 replies = [r for r in s.get(k(keys.WORLD_INFO, "w0"), timeout=5) if r.ok]
-                return S.unpack(replies[0].ok.payload.to_bytes(), "goals") if replies else None
+                return S.unpack(replies[0].ok.payload.to_bytes(), S.Limit.INFO) if replies else None
 
             def handled(i):
                 return sum(i["counts"].values()) + sum(i["errors"].values())
 
             states = []
-            s.declare_subscriber(k(keys.WORLD_STATE, "w0"), lambda x: states.append(S.unpack(x.payload.to_bytes(), "state")))
+            s.declare_subscriber(k(keys.WORLD_STATE, "w0"), lambda x: states.append(S.unpack(x.payload.to_bytes(), S.Limit.STATE)))
             wait_for(info, 30, 0.2, "the world")
             # Its subscribers are declared before its info queryable: a put now reaches it.
             s.put(k(keys.WORLD_RESET, "w0"), S.pack({"t": "reset", "progress": 0.0}))
             wait_for(lambda: states, 10, what="the first state")
             seq = states[-1]["seq"]
             valid = {
-                keys.WORLD_COMMAND: ("command", [{"v": 1, "t": "command", "seq": seq, "command": bytes([4, 4, 4])},
+                keys.WORLD_COMMAND: (S.Limit.COMMAND, [{"v": 1, "t": "command", "seq": seq, "command": bytes([4, 4, 4])},
                                                  {"v": 1, "t": "command", "seq": seq + 1, "command": bytes([0, 8, 2])}]),
-                keys.WORLD_RESET: ("reset", [{"v": 1, "t": "reset", "progress": 50.0},
+                keys.WORLD_RESET: (S.Limit.RESET, [{"v": 1, "t": "reset", "progress": 50.0},
                                              {"v": 1, "t": "reset", "progress": 10.0, "seed": 3},
                                              {"v": 1, "t": "reset", "progress": 100.0, "faults": []}]),
             }
             before = handled(info())
             fuzz, sent = Fuzzer(SEED + 1), 0
             for topic, (limit, msgs) in valid.items():
-                for payload in fuzz.payloads(msgs, N_WORLD, S.LIMITS[limit]):
+                for payload in fuzz.payloads(msgs, N_WORLD, limit):
                     s.put(k(topic, "w0"), payload, congestion_control=BLOCK)
                     sent += 1
             # Every payload was handled: a reset, a move, a stale command, or a counted error.
@@ -314,10 +314,10 @@ def test_planner_takes_thousands_of_bad_goals_states_and_changes_and_keeps_a_tru
 
             def stats():
                 r = ask(s, k(keys.PLANNER_STATS, "p0"))
-                return S.unpack(r.ok.payload.to_bytes(), "changes")
+                return S.unpack(r.ok.payload.to_bytes(), S.Limit.STATS)
 
             engine = lambda: S.unpack(ask(s, k(keys.ENGINE_STATS, "main"), S.pack({"t": "stats"})).ok.payload.to_bytes(),  # noqa: E731
-                                      "changes")
+                                      S.Limit.STATS)
             enc = lambda ids: S.encode_state(layout, layout.sparse(ids))  # noqa: E731
             st0 = wait_for(lambda: (x := stats())["synced"] and x, 30, 0.2, "the planner's replica")
             state = {"v": 1, "t": "state", "world": "w9", "seq": 1, "episode": 1, "move": 0, "state": enc([1, 2, 30]),
@@ -325,22 +325,22 @@ def test_planner_takes_thousands_of_bad_goals_states_and_changes_and_keeps_a_tru
             add = {"op": "add", "id": 10**6, "kind": "success", "states": [enc([1, 2]), enc([3, layout.offset("goal")])],
                    "commands": bytes([4, 4, 4]), "weight": 1.0}
             valid = {
-                k(keys.PLANNER_GOALS, "p0"): ("goals", [
+                k(keys.PLANNER_GOALS, "p0"): (S.Limit.GOALS, [
                     {"v": 1, "t": "goals", "goals": [{"kind": "channels", "active": [layout.offset("goal")]}]},
                     {"v": 1, "t": "goals", "mode": "add", "goals": [{"kind": "channels", "active": [3], "inactive": [4]}]}]),
-                k(keys.WORLD_STATE, "w9"): ("state", [state, {**state, "seq": 2, "move": 1, "progress": None},
+                k(keys.WORLD_STATE, "w9"): (S.Limit.STATE, [state, {**state, "seq": 2, "move": 1, "progress": None},
                                                       {**state, "seq": 3, "move": 2, "goal": True, "terminated": True}]),
                 # Valid in form, but from a library this planner does not hold: never applied.
-                k(keys.ENGINE_CHANGES, "main"): ("changes", [
+                k(keys.ENGINE_CHANGES, "main"): (S.Limit.CHANGES, [
                     {"v": 1, "t": "changes", "library": "forged", "from": st0["version"], "to": st0["version"] + 1,
                      "changes": [add]},
                     {"v": 1, "t": "changes", "library": "forged", "from": 0, "to": 1, "changes": [{"op": "remove", "id": 0}]}]),
             }
             fuzz = Fuzzer(SEED + 2)
             for key, (limit, msgs) in valid.items():
-                for payload in fuzz.payloads(msgs, N_PLANNER, S.LIMITS[limit]):
+                for payload in fuzz.payloads(msgs, N_PLANNER, limit):
                     s.put(key, payload, congestion_control=BLOCK)
-            for payload in fuzz.payloads([{"v": 1, "t": "stats"}], 100, S.LIMITS["query"]):
+            for payload in fuzz.payloads([{"v": 1, "t": "stats"}], 100, S.Limit.REQUEST):
                 assert ask(s, k(keys.PLANNER_STATS, "p0"), payload).ok is not None  # answered, whatever was asked
             # Still up, errors counted, and its replica is the engine's library, not the fuzzer's.
             def caught_up():
@@ -406,15 +406,16 @@ def test_router_json5_drops_messages_over_the_limits_at_the_byte(tmp_path):
             rx.declare_queryable(k(keys.ENGINE_INGEST, "main"),
                                  lambda q: (asked.append(len(q.payload.to_bytes())), q.reply(q.key_expr, b"ok")))
             until_received(lambda m: tx.put(k(keys.WORLD_STATE, "w0"), m), _Sizes(got), b"up")
-            for topic, kind in ((keys.WORLD_STATE, "state"), (keys.WORLD_COMMAND, "command"), (keys.WORLD_RESET, "reset"),
-                                (keys.PLANNER_GOALS, "goals"), (keys.ENGINE_CHANGES, "changes")):
+            for topic, limit in ((keys.WORLD_STATE, S.Limit.STATE), (keys.WORLD_COMMAND, S.Limit.COMMAND),
+                                 (keys.WORLD_RESET, S.Limit.RESET), (keys.PLANNER_GOALS, S.Limit.GOALS),
+                                 (keys.ENGINE_CHANGES, S.Limit.CHANGES)):
                 key = k(topic, "main" if topic == keys.ENGINE_CHANGES else ("p0" if "planner" in topic else "w0"))
-                limit = S.LIMITS[kind]
+                kind = topic.split("/")[-1]
                 tx.put(key, os.urandom(limit + 1), congestion_control=BLOCK)
                 tx.put(key, os.urandom(limit), congestion_control=BLOCK)
                 wait_for(lambda: (key, limit) in got, 20, what=f"a {kind} of exactly {limit} bytes")
                 assert (key, limit + 1) not in got, f"a {kind} over {limit} bytes passed the router"
-            limit = S.LIMITS["episode"]
+            limit = S.Limit.EPISODE
             assert [r for r in tx.get(k(keys.ENGINE_INGEST, "main"), payload=os.urandom(limit + 1), timeout=1) if r.ok] == []
             assert [r.ok.payload.to_bytes() for r in tx.get(k(keys.ENGINE_INGEST, "main"), payload=os.urandom(limit), timeout=10)
                     if r.ok] == [b"ok"]

@@ -167,9 +167,9 @@ def query(session, key: str, payload: bytes | None = None, timeout: float = 10.0
 
 def library(session) -> tuple[int, list]:
     """The engine's library version and its whole content, as a client sees them."""
-    (stats,) = [S.unpack(r.ok.payload.to_bytes(), "changes") for r in query(session, k(keys.ENGINE_STATS, "main"),
+    (stats,) = [S.unpack(r.ok.payload.to_bytes(), S.Limit.STATS) for r in query(session, k(keys.ENGINE_STATS, "main"),
                                                                              S.pack({"t": "stats"}))]
-    (snap,) = [S.unpack(r.ok.payload.to_bytes(), "changes") for r in query(session, k(keys.ENGINE_SNAPSHOT, "main"),
+    (snap,) = [S.unpack(r.ok.payload.to_bytes(), S.Limit.SNAPSHOT) for r in query(session, k(keys.ENGINE_SNAPSHOT, "main"),
                                                                             S.pack({"t": "snapshot", "page": 0}))]
     assert snap["pages"] == 1
     return stats["library"]["version"], snap["sequences"]
@@ -250,18 +250,18 @@ def test_acl_lets_only_the_engine_write_the_library(acl):
         fake = w0.declare_queryable(k(keys.ENGINE_STATS, "main"), lambda q: q.reply(q.key_expr, b"forged stats"))
         stealer = w0.declare_queryable(k(keys.ENGINE_INGEST, "main"), lambda q: q.reply(q.key_expr, b"stolen"))
         answers = [r.ok.payload.to_bytes() for r in query(client, k(keys.ENGINE_STATS, "main"), S.pack({"t": "stats"})) if r.ok]
-        assert len(answers) == 1 and S.unpack(answers[0], "changes")["engine"] == "main", answers
+        assert len(answers) == 1 and S.unpack(answers[0], S.Limit.STATS)["engine"] == "main", answers
         fake.undeclare()
         assert library(client) == (v0, content0), "the library changed"
         # The same episode from a planner is taken: only the ACL stopped it above.
-        (ack,) = [S.unpack(r.ok.payload.to_bytes(), "query") for r in query(planner, k(keys.ENGINE_INGEST, "main"), episode)]
+        (ack,) = [S.unpack(r.ok.payload.to_bytes(), S.Limit.ACK) for r in query(planner, k(keys.ENGINE_INGEST, "main"), episode)]
         stealer.undeclare()
         assert ack["t"] == "ack" and ack["ids"] == ["test:acl:1"] and ack["version"] == v0 + 1
         wait_for(lambda: changes, what="the engine's change publication")
-        assert S.unpack(changes[-1], "changes")["to"] == v0 + 1
+        assert S.unpack(changes[-1], S.Limit.CHANGES)["to"] == v0 + 1
         # The engine's error answers pass the ACL too (`reply` covers reply_err).
         (bad,) = query(planner, k(keys.ENGINE_INGEST, "main"), b"\xc1 not msgpack")
-        assert bad.ok is None and S.unpack(bad.err.payload.to_bytes(), "query")["code"] == "msgpack"
+        assert bad.ok is None and S.unpack(bad.err.payload.to_bytes(), S.Limit.ERROR)["code"] == "msgpack"
         assert library(client)[0] == v0 + 1
 
 
@@ -271,7 +271,7 @@ def test_the_engine_planner_world_and_status_run_under_the_acl(acl):
         with zenoh.open(acl.login("client")) as client:
             def planner_stats():
                 replies = [r for r in query(client, k(keys.PLANNER_STATS, "p0")) if r.ok]
-                return S.unpack(replies[0].ok.payload.to_bytes(), "changes") if replies else None
+                return S.unpack(replies[0].ok.payload.to_bytes(), S.Limit.STATS) if replies else None
 
             def episodes_acked():
                 st = planner_stats()
@@ -279,7 +279,7 @@ def test_the_engine_planner_world_and_status_run_under_the_acl(acl):
 
             st = wait_for(episodes_acked, 60, 0.5, "the planner to drive w0 and the engine to take its episodes")
             assert st["worlds"]["w0"]["moves"] > 0 and st["errors_total"] == 0
-            info = [S.unpack(r.ok.payload.to_bytes(), "goals") for r in query(client, k(keys.WORLD_INFO, "w0")) if r.ok]
+            info = [S.unpack(r.ok.payload.to_bytes(), S.Limit.INFO) for r in query(client, k(keys.WORLD_INFO, "w0")) if r.ok]
             assert info and info[0]["id"] == "w0"
         status = subprocess.run([sys.executable, "-m", "slearn.services.cli", "status", "--json", "--timeout", "10", "--config",
                                  str(acl.service_config("client"))], cwd=REPO, capture_output=True, text=True, timeout=60)
@@ -314,7 +314,7 @@ def test_two_experiments_on_one_router_do_not_see_each_other(tmp_path, pki):
 
     def version(session, ns, timeout=10.0):
         replies = [r for r in query(session, k(keys.ENGINE_STATS, "main", ns), S.pack({"t": "stats"}), timeout) if r.ok]
-        return S.unpack(replies[0].ok.payload.to_bytes(), "changes")["library"]["version"] if replies else None
+        return S.unpack(replies[0].ok.payload.to_bytes(), S.Limit.STATS)["library"]["version"] if replies else None
 
     with router(tmp_path, conf, ep), engine("expA"), engine("expB"):
         with zenoh.open(conf_of("expA.planner-p0")) as plan_a, zenoh.open(conf_of("expB.planner-p0")) as plan_b, \
@@ -323,7 +323,7 @@ def test_two_experiments_on_one_router_do_not_see_each_other(tmp_path, pki):
             # Each experiment's engine serves its own namespace; an episode sent to A stays in A.
             assert version(client_a, "expA") == 0 and version(client_b, "expB") == 0
             (ack,) = [r for r in query(plan_a, k(keys.ENGINE_INGEST, "main", "expA"), planar_episode("A:1")) if r.ok]
-            assert S.unpack(ack.ok.payload.to_bytes(), "query")["version"] == 1
+            assert S.unpack(ack.ok.payload.to_bytes(), S.Limit.ACK)["version"] == 1
             assert version(client_a, "expA") == 1 and version(client_b, "expB") == 0
             # A's planner cannot reach B's engine, even by its full key.
             assert [r for r in query(plan_a, k(keys.ENGINE_INGEST, "main", "expB"), planar_episode("A:2"), DENIED_WAIT) if r.ok] == []

@@ -154,7 +154,7 @@ def engine_capacity(seconds: float, seed: int) -> dict:
                         for r in session.get(key, payload=S.pack({"t": "batch", "episodes": batch}), timeout=10):
                             if r.ok is not None:
                                 with lock:
-                                    sent[0] += len(S.unpack(r.ok.payload.to_bytes(), "query")["ids"])
+                                    sent[0] += len(S.unpack(r.ok.payload.to_bytes(), S.Limit.ACK)["ids"])
                         i += 2 * 64
 
                 t0 = time.monotonic()

@@ -19,14 +19,15 @@ class ProtocolClient:
                  timeout: float = 5.0):
         self.session, self.ns, self.engine, self.timeout = session, ns, engine, timeout
 
-    def get(self, key: str, msg: dict | None = None, kind: str = "changes") -> dict[str, Any]:
-        """One reply as a map; raises RuntimeError on an error reply or no reply."""
+    def get(self, key: str, msg: dict | None, limit: int) -> dict[str, Any]:
+        """One reply of at most ``limit`` bytes (a ``schemas.Limit``) as a map; raises
+        RuntimeError on an error reply or no reply."""
         payload = S.pack(msg or {})
         for reply in self.session.get(key, payload=payload, timeout=self.timeout):
             if reply.ok is None:
-                err = S.unpack(reply.err.payload.to_bytes(), "query")
+                err = S.unpack(reply.err.payload.to_bytes(), S.Limit.ERROR)
                 raise RuntimeError(f"{key}: {err.get('code')}: {err.get('error')}")
-            return S.unpack(reply.ok.payload.to_bytes(), kind)
+            return S.unpack(reply.ok.payload.to_bytes(), limit)
         raise RuntimeError(f"{key}: no reply within {self.timeout} s")
 
     def alive(self, part: str) -> list[str]:
@@ -37,32 +38,43 @@ class ProtocolClient:
                 found.append(keys.id_of(str(reply.ok.key_expr)))
         return sorted(found)
 
+    def _engine_key(self, topic: str) -> str:
+        return keys.key(self.ns, topic, self.engine)
+
     def engine_stats(self) -> dict[str, Any]:
-        return self.get(keys.key(self.ns, keys.ENGINE_STATS, self.engine), {"t": "stats"})
+        return self.get(self._engine_key(keys.ENGINE_STATS), {"t": "stats"}, S.Limit.STATS)
 
     def planner_stats(self, pid: str) -> dict[str, Any]:
-        return self.get(keys.key(self.ns, keys.PLANNER_STATS, pid), {})
+        return self.get(keys.key(self.ns, keys.PLANNER_STATS, pid), {}, S.Limit.STATS)
 
     def world_info(self, wid: str) -> dict[str, Any]:
-        return self.get(keys.key(self.ns, keys.WORLD_INFO, wid), {})
+        return self.get(keys.key(self.ns, keys.WORLD_INFO, wid), {}, S.Limit.INFO)
 
     def match(self, layout, states, goals: list[dict] | None = None, select: str = "length") -> dict[str, Any]:
         msg: dict[str, Any] = {"t": "match", "states": [S.encode_state(layout, s) for s in states], "select": select}
         if goals is not None:
             msg["goals"] = goals
-        return self.get(keys.key(self.ns, keys.ENGINE_MATCH, self.engine), msg)
+        return self.get(self._engine_key(keys.ENGINE_MATCH), msg, S.Limit.PLAN)
 
-    def snapshot(self) -> dict[str, Any]:
-        """The whole library: every page of one frozen version."""
-        key = keys.key(self.ns, keys.ENGINE_SNAPSHOT, self.engine)
-        for _ in range(5):
-            first = self.get(key, {"t": "snapshot", "page": 0})
-            seqs = list(first["sequences"])
-            for page in range(1, int(first["pages"])):
-                nxt = self.get(key, {"t": "snapshot", "page": page, "version": first["version"]})
+    def since(self, version: int) -> dict[str, Any]:
+        """The library changes after ``version`` (some of them while ``more``)."""
+        return self.get(self._engine_key(keys.ENGINE_SINCE), {"t": "since", "version": version}, S.Limit.CHANGES)
+
+    def snapshot(self, tries: int = 5) -> dict[str, Any]:
+        """The whole library: every page of one frozen version, joined into one page.
+
+        Raises RuntimeError when the library moved on under ``tries`` downloads (a page of an
+        old version is answered ``stale``), ProtocolError on a malformed page.
+        """
+        key = self._engine_key(keys.ENGINE_SNAPSHOT)
+        for _ in range(tries):
+            first = self.get(key, {"t": "snapshot", "page": 0}, S.Limit.SNAPSHOT)
+            seqs = list(S.field(first, "sequences", list))
+            for page in range(1, S.integer(first, "pages", 1, 2**31)):
+                nxt = self.get(key, {"t": "snapshot", "page": page, "version": first.get("version")}, S.Limit.SNAPSHOT)
                 if nxt.get("stale"):
                     break
-                seqs.extend(nxt["sequences"])
+                seqs.extend(S.field(nxt, "sequences", list))
             else:
                 return {**first, "sequences": seqs, "pages": 1, "page": 0}
-        raise RuntimeError("the library kept changing under five snapshot downloads")
+        raise RuntimeError(f"the library kept changing under {tries} snapshot downloads")

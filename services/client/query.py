@@ -44,7 +44,7 @@ def _state_from_world(session, ns: str, wid: str, layout, timeout: float):
         while time.monotonic() < deadline:
             sample = sub.try_recv()
             if sample is not None:
-                return S.decode_state(layout, S.unpack(sample.payload.to_bytes(), "state")["state"])
+                return S.decode_state(layout, S.unpack(sample.payload.to_bytes(), S.Limit.STATE)["state"])
             time.sleep(0.01)
     finally:
         sub.undeclare()

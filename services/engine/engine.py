@@ -23,8 +23,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from slearn.services.engine.journal import Journal
 from slearn.shared import schemas as S
 from slearn.shared.channels import ChannelLayout
@@ -33,7 +31,7 @@ from slearn.shared.library import LibraryConfig, SequenceLibrary
 from slearn.shared.plans import SELECT_RULES, GoalView, select_plan
 
 log = logging.getLogger("slearn.engine")
-MAX_BATCH = 256
+MAX_BATCH_EPISODES = 256
 """Most episodes one ingest request may carry."""
 MAX_SINCE = 5000
 """Most changes one catch-up reply carries (ask again from its ``to`` while ``more``)."""
@@ -160,11 +158,11 @@ class Engine:
         v0 = self.library.version
         for payload in payloads:
             try:
-                msg = S.unpack(payload, "episode")
+                msg = S.unpack(payload, S.Limit.EPISODE)
                 batch = msg.get("t") == "batch"
                 items = S.field(msg, "episodes", list) if batch else [msg]
-                if batch and not 1 <= len(items) <= MAX_BATCH:
-                    raise S.ProtocolError("schema", f"a batch holds 1 to {MAX_BATCH} episodes")
+                if batch and not 1 <= len(items) <= MAX_BATCH_EPISODES:
+                    raise S.ProtocolError("schema", f"a batch holds 1 to {MAX_BATCH_EPISODES} episodes")
             except S.ProtocolError as e:
                 replies.append(self._error("ingest", e))
                 continue
@@ -216,7 +214,7 @@ class Engine:
 
     def since(self, payload: bytes) -> bytes:
         try:
-            msg = S.unpack(payload, "query")
+            msg = S.unpack(payload, S.Limit.REQUEST)
             version = S.integer(msg, "version", 0, 2**62)
         except S.ProtocolError as e:
             return self._error("since", e)
@@ -240,7 +238,7 @@ class Engine:
     def snapshot(self, payload: bytes) -> bytes:
         """One page of a frozen copy of the library; ask with the same version for the next pages."""
         try:
-            msg = S.unpack(payload, "query")
+            msg = S.unpack(payload, S.Limit.REQUEST)
             page = S.integer(msg, "page", 0, 2**31, 0)
             want = S.field(msg, "version", int, None)
         except S.ProtocolError as e:
@@ -268,7 +266,7 @@ class Engine:
     def match(self, payload: bytes) -> bytes:
         """The best plan for the given most recent state(s) under the given goals."""
         try:
-            msg = S.unpack(payload, "match")
+            msg = S.unpack(payload, S.Limit.MATCH)
             raw = S.field(msg, "states", list)
             if not 1 <= len(raw) <= self.library.config.max_length + 1:
                 raise S.ProtocolError("schema", "states must hold 1 to N + 1 states, most recent last")
@@ -311,16 +309,8 @@ class Engine:
 
     def stats(self, payload: bytes) -> bytes:
         try:
-            S.unpack(payload, "query")
+            S.unpack(payload, S.Limit.REQUEST)
         except S.ProtocolError as e:
             return self._error("stats", e)
         return S.pack({"t": "stats", **self.stats_dict()})
 
-
-def plan_from_reply(reply: dict[str, Any], n_actuators: int) -> dict[str, Any] | None:
-    """The plan of a match reply with its commands as an array (for clients)."""
-    plan = reply.get("plan")
-    if plan is None:
-        return None
-    cmds = np.frombuffer(plan["commands"], dtype=np.uint8).reshape(-1, n_actuators)
-    return {**plan, "commands": cmds}

@@ -25,11 +25,12 @@ from slearn.shared import schemas as S
 from slearn.shared.library import LibraryConfig
 
 log = logging.getLogger("slearn.engine")
-KINDS = ("ingest", "match", "stats", "snapshot", "since")
-TOPIC = {"ingest": keys.ENGINE_INGEST, "match": keys.ENGINE_MATCH, "stats": keys.ENGINE_STATS,
-         "snapshot": keys.ENGINE_SNAPSHOT, "since": keys.ENGINE_SINCE}
+REQUEST_TOPICS = {"ingest": keys.ENGINE_INGEST, "match": keys.ENGINE_MATCH, "stats": keys.ENGINE_STATS,
+                  "snapshot": keys.ENGINE_SNAPSHOT, "since": keys.ENGINE_SINCE}
+"""The Engine's queryables: request kind -> key."""
 MAX_QUEUE = 10_000
-MAX_BATCH = 256
+MAX_GROUP = 256
+"""Most queued requests handled together (their ingests journaled with one fsync)."""
 
 
 class EngineService:
@@ -43,7 +44,7 @@ class EngineService:
         self.dropped = 0
         eid = engine.config.id
         self._decls = [
-            session.declare_queryable(keys.key(ns, TOPIC[k], eid), self._enqueue(k)) for k in KINDS
+            session.declare_queryable(keys.key(ns, topic, eid), self._enqueue(k)) for k, topic in REQUEST_TOPICS.items()
         ]
         self.changes = session.declare_publisher(keys.key(ns, keys.ENGINE_CHANGES, eid))
         self.token = session.liveliness().declare_token(keys.key(ns, keys.ENGINE_ALIVE, eid))
@@ -64,7 +65,7 @@ class EngineService:
             except queue.Empty:
                 continue
             batch = [first]
-            while len(batch) < MAX_BATCH:
+            while len(batch) < MAX_GROUP:
                 try:
                     batch.append(self.inbox.get_nowait())
                 except queue.Empty:
@@ -125,7 +126,7 @@ def _answer(query, reply: bytes) -> None:
 def _with_service_counts(reply: bytes, service: EngineService) -> bytes:
     if S.is_error(reply):
         return reply
-    msg = S.unpack(reply, "changes")
+    msg = S.unpack(reply, S.Limit.STATS)
     msg["requests"]["dropped_overload"] = service.dropped
     msg.pop("v", None)
     return S.pack(msg)

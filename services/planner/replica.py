@@ -1,4 +1,4 @@
-"""A Planner's local replica of the Engine's library (DESIGN.md: the hot path never waits).
+"""A Planner's local replica of the Engine's library, so that a move never waits on the Engine.
 
 The Planner matches against this replica on every move; the Engine, the only writer,
 publishes every change with the library version before and after it. The replica
@@ -17,8 +17,10 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+from slearn.services.client.client import ProtocolClient
 from slearn.shared import keys
 from slearn.shared import schemas as S
+from slearn.shared.channels import ChannelLayout
 from slearn.shared.library import LibraryConfig, SequenceLibrary
 
 log = logging.getLogger("slearn.planner.replica")
@@ -30,16 +32,12 @@ class LibraryReplica:
 
     def __init__(self, world: dict[str, Any], session, ns: str, engine_id: str = keys.DEFAULT_ENGINE,
                  config: LibraryConfig | None = None, timeout: float = 5.0):
-        from slearn.shared.channels import ChannelLayout
-
         self.world = world
         self.layout = ChannelLayout.from_list(world["layout"])
         self.n_actuators, self.n_magnitudes = int(world["n_actuators"]), int(world["n_magnitudes"])
-        self.session = session
         self.config = config or LibraryConfig()
-        self.snapshot_key = keys.key(ns, keys.ENGINE_SNAPSHOT, engine_id)
+        self.engine = ProtocolClient(session, ns, engine_id, timeout)
         self.since_key = keys.key(ns, keys.ENGINE_SINCE, engine_id)
-        self.timeout = timeout
         self.library = SequenceLibrary(self.layout.size, self.config)
         self.synced = False
         self.library_id: str | None = None
@@ -49,45 +47,31 @@ class LibraryReplica:
         self.buffer: list[dict] = []
         self.counts = {"snapshots": 0, "batches": 0, "changes": 0, "gaps": 0, "resyncs": 0, "bad": 0}
 
-    # -- requests to the engine (blocking; never from a Zenoh callback) ------------------
+    def _decode(self, enc) -> dict:
+        return S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes)
 
-    def _get(self, key: str, msg: dict, kind: str = "changes") -> dict | None:
-        for reply in self.session.get(key, payload=S.pack(msg), timeout=self.timeout):
-            if reply.ok is None:
-                log.warning("engine answered %s with an error", key)
-                return None
-            return S.unpack(reply.ok.payload.to_bytes(), kind)
-        return None
+    # -- requests to the engine (blocking; never from a Zenoh callback) ------------------
 
     def sync(self) -> bool:
         """Load a snapshot (all pages of one frozen version); True when in sync."""
-        first = self._get(self.snapshot_key, {"t": "snapshot", "page": 0})
-        if first is None:
+        try:
+            snap = self.engine.snapshot(tries=1)
+            if snap.get("world", {}).get("layout") != self.world["layout"]:
+                raise SystemExit("the engine stores another world layout than this planner's worlds")
+            lib = SequenceLibrary.from_snapshot(
+                S.decode_snapshot(snap, self.layout, self.n_actuators, self.n_magnitudes), self.layout.size, self.config)
+        except (RuntimeError, S.ProtocolError) as e:
+            log.info("no snapshot this time: %s", e)
             return False
-        if first.get("world", {}).get("layout") != self.world["layout"]:
-            raise SystemExit("the engine stores another world layout than this planner's worlds")
-        version, pages = int(first["version"]), int(first["pages"])
-        lib = SequenceLibrary(self.layout.size, self.config)
-        page = first
-        for i in range(pages):
-            if i:
-                page = self._get(self.snapshot_key, {"t": "snapshot", "page": i, "version": version})
-                if page is None or page.get("stale"):
-                    log.info("snapshot moved on while paging; starting again")
-                    return False
-            for enc in page["sequences"]:
-                lib.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
-        lib.next_id = max(lib.next_id, int(first["next_id"]))
-        lib.version = version
         self.library = lib
-        self.library_id = first.get("library")
+        self.library_id = snap.get("library")
         self.generation += 1
         self.synced = True
         self.counts["snapshots"] += 1
         buffered, self.buffer = self.buffer, []
         for msg in buffered:
             self._apply_batch(msg)
-        log.info("replica synced: %d sequences at version %d", len(lib), version)
+        log.info("replica synced: %d sequences at version %d", len(lib), lib.version)
         return True
 
     # -- published changes -------------------------------------------------------------
@@ -106,7 +90,7 @@ class LibraryReplica:
 
     def on_changes(self, payload: bytes) -> None:
         try:
-            msg = S.unpack(payload, "changes")
+            msg = S.unpack(payload, S.Limit.CHANGES)
         except S.ProtocolError as e:
             self.counts["bad"] += 1
             log.warning("bad library change batch: %s", e)
@@ -134,15 +118,17 @@ class LibraryReplica:
                 return
         lib = self.library
         for enc in changes[lib.version - v0 :]:
-            lib.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
+            lib.apply(self._decode(enc))
             self.counts["changes"] += 1
         self.counts["batches"] += 1
 
     def catch_up(self) -> bool:
         """Ask for the changes after our version until none are left (blocking)."""
         while True:
-            reply = self._get(self.since_key, self.since_request())
-            if reply is None:
+            try:
+                reply = self.engine.since(self.library.version)
+            except (RuntimeError, S.ProtocolError) as e:
+                log.info("no catch-up this time: %s", e)
                 return False  # no engine right now: keep what we have, ask again later
             step = self.apply_since(reply)
             if step != "more":
@@ -171,7 +157,7 @@ class LibraryReplica:
         if reply.get("library") != self.library_id or reply.get("from") != self.library.version:
             return "resynced" if self._resync("catch-up answered from another version") else "failed"
         for enc in reply["changes"]:
-            self.library.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
+            self.library.apply(self._decode(enc))
             self.counts["changes"] += 1
         return "more" if reply.get("more") else "done"
 

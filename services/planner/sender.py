@@ -86,7 +86,7 @@ class EpisodeSender:
                 self.counts["rejected"] += len(batch)
                 log.error("engine rejected a batch of %d episodes: %s", len(batch), reply.err.payload.to_bytes()[:200])
                 return {i for i, _ in batch}
-            ack = S.unpack(reply.ok.payload.to_bytes(), "query")
+            ack = S.unpack(reply.ok.payload.to_bytes(), S.Limit.ACK)
             if ack.get("t") != "ack":
                 continue
             acked, dups, rejected = ack.get("ids", []), ack.get("duplicates", []), ack.get("rejected", [])

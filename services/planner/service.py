@@ -187,7 +187,7 @@ class PlannerService:
             return
         if reply.ok is None:
             raise S.ProtocolError("schema", f"world {wid} answered its info query with an error")
-        info = S.unpack(reply.ok.payload.to_bytes(), "info")
+        info = S.unpack(reply.ok.payload.to_bytes(), S.Limit.INFO)
         if info.get("layout") != self.world["layout"] or info.get("n_actuators") != self.n_actuators:
             log.error("world %s has another layout or command space than this planner's; ignored", wid)
             return
@@ -216,7 +216,7 @@ class PlannerService:
                 self._reset(slot)
 
     def _on_state(self, payload: bytes) -> None:
-        msg = S.unpack(payload, "state")
+        msg = S.unpack(payload, S.Limit.STATE)
         wid = S.field(msg, "world", str)
         slot = self.slots.get(wid)
         if slot is None:
@@ -272,13 +272,13 @@ class PlannerService:
     def _on_since(self, reply) -> None:
         if reply.ok is None or not self.replica.synced:
             return
-        msg = S.unpack(reply.ok.payload.to_bytes(), "changes")
+        msg = S.unpack(reply.ok.payload.to_bytes(), S.Limit.CHANGES)
         # Batches may have arrived since the question: the answer is applied like one of them.
         if self.replica.apply_since_async(msg) and msg.get("more"):
             self._ask_since()
 
     def _on_goals(self, payload: bytes) -> None:
-        msg = S.unpack(payload, "goals")
+        msg = S.unpack(payload, S.Limit.GOALS)
         mode = S.field(msg, "mode", str, "replace")
         if mode not in ("replace", "add"):
             raise S.ProtocolError("schema", "mode must be 'replace' or 'add'")

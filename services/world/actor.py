@@ -74,7 +74,7 @@ class WorldActor:
                 self._error(kind, S.ProtocolError("internal", f"{type(e).__name__}: {e}"))
 
     def _reset(self, payload: bytes) -> None:
-        msg = S.unpack(payload, "reset")
+        msg = S.unpack(payload, S.Limit.RESET)
         options = {"progress": S.number(msg, "progress", 0.0, 100.0, 0.0)}
         faults = S.field(msg, "faults", list, None)
         if faults is not None:
@@ -93,7 +93,7 @@ class WorldActor:
         self._publish(obs, False, False, 0.0, info)
 
     def _command(self, payload: bytes) -> None:
-        msg = S.unpack(payload, "command")
+        msg = S.unpack(payload, S.Limit.COMMAND)
         seq = S.integer(msg, "seq", 0, 2**62)
         cmd = S.decode_command(S.field(msg, "command", bytes), self.world.n_actuators, self.world.n_magnitudes)
         if seq != self.seq:

@@ -89,7 +89,7 @@ class Obstruction:
 
 
 Fault = FrozenJoint | SensorFailure | CameraMisalignment | Obstruction
-KINDS = {cls.kind: cls for cls in (FrozenJoint, SensorFailure, CameraMisalignment, Obstruction)}
+FAULT_KINDS = {cls.kind: cls for cls in (FrozenJoint, SensorFailure, CameraMisalignment, Obstruction)}
 
 
 def to_dict(fault: Fault) -> dict[str, Any]:
@@ -98,9 +98,9 @@ def to_dict(fault: Fault) -> dict[str, Any]:
 
 
 def from_dict(data: dict[str, Any]) -> Fault:
-    if not isinstance(data, dict) or data.get("kind") not in KINDS:
-        raise ValueError(f"a fault is a map with 'kind' one of {sorted(KINDS)}, got {data!r}")
-    cls = KINDS[data["kind"]]
+    if not isinstance(data, dict) or data.get("kind") not in FAULT_KINDS:
+        raise ValueError(f"a fault is a map with 'kind' one of {sorted(FAULT_KINDS)}, got {data!r}")
+    cls = FAULT_KINDS[data["kind"]]
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = set(data) - names
     if unknown:
@@ -115,9 +115,9 @@ def parse(faults: Iterable[Fault | dict] | Fault | dict | None) -> tuple[Fault, 
     """Faults from dataclasses, plain dicts, or a mix (``None`` means no fault)."""
     if faults is None:
         return ()
-    if isinstance(faults, (dict, *KINDS.values())):
+    if isinstance(faults, (dict, *FAULT_KINDS.values())):
         faults = [faults]
-    out = tuple(f if isinstance(f, tuple(KINDS.values())) else from_dict(f) for f in faults)
+    out = tuple(f if isinstance(f, tuple(FAULT_KINDS.values())) else from_dict(f) for f in faults)
     if sum(isinstance(f, CameraMisalignment) for f in out) > 1:
         raise ValueError("one camera misalignment at a time")
     if sum(isinstance(f, Obstruction) for f in out) > 1:

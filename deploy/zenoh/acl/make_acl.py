@@ -150,7 +150,7 @@ def identities(namespaces=(K.DEFAULT_NAMESPACE,), engines=DEFAULT_ENGINES, plann
 # What both router configs share: the per-message size limits and the TLS listener.
 _ROUTER_COMMON = """\
   // Per-message size limits, enforced here before a message goes any further: the same
-  // numbers as shared/schemas.py LIMITS, which every service checks again on arrival
+  // numbers as shared/schemas.py Limit, which every service checks again on arrival
   // (docs/security.md). A bigger message is dropped at the router.
   low_pass_filter: [
     { id: "state", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/world/*/state"], size_limit: 65536 },
