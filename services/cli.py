@@ -3,16 +3,17 @@
 Each subcommand lives in its own module, which provides ``add_arguments(parser)`` and
 ``main(args) -> int`` and whose docstring's first line is the command's help. Modules are
 imported only when their command is used or its ``--help`` is asked for, so ``slearn``
-starts fast and a module's heavy imports (PyBullet, Zenoh) stay out of unrelated commands.
+starts fast and a module's heavy imports (PyBullet, numba) stay out of unrelated commands.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import logging
 import sys
+
+import zenoh
 
 # name -> module, or name -> {sub-name: module} for command groups.
 COMMANDS: dict[str, object] = {
@@ -55,13 +56,6 @@ def _load(module: str):
     return importlib.import_module(module)
 
 
-def _exists(module: str) -> bool:
-    try:
-        return importlib.util.find_spec(module) is not None
-    except ModuleNotFoundError:  # its package is not there either
-        return False
-
-
 def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="slearn", description="S-Learning as a distributed actor-learner service over Zenoh."
@@ -72,15 +66,12 @@ def build_parser(argv: list[str]) -> argparse.ArgumentParser:
     wanted = [a for a in argv if not a.startswith("-")]
     for name, target in COMMANDS.items():
         if isinstance(target, dict):
-            present = {k: m for k, m in target.items() if _exists(m)}
-            if not present:
-                continue
             group = sub.add_parser(name, help=HELP.get(name), description=HELP.get(name))
             gsub = group.add_subparsers(dest="subcommand", metavar="SUBCOMMAND")
             gsub.required = True
-            for sname, module in present.items():
+            for sname, module in target.items():
                 _add(gsub, sname, module, load=wanted[:2] == [name, sname])
-        elif _exists(target):
+        else:
             _add(sub, name, target, load=wanted[:1] == [name])
     return parser
 
@@ -98,6 +89,9 @@ def _add(sub, name: str, module: str, load: bool) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # Zenoh's own log (RUST_LOG, else errors only), first, as zenoh-python's examples do:
+    # every slearn process, services and tools alike, starts here.
+    zenoh.init_log_from_env_or("error")
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(argv)
     args = parser.parse_args(argv)

@@ -70,12 +70,6 @@ class ChannelLayout:
         g = self._by_name[name]
         return slice(g.offset, g.stop)
 
-    def group_of(self, channel: int) -> ChannelGroup:
-        for g in self.groups:
-            if g.offset <= channel < g.stop:
-                return g
-        raise IndexError(f"channel {channel} outside layout of {self.size}")
-
     def to_list(self) -> list[list]:
         """The layout as ``[[name, size, offset], ...]``, the form the protocol exports."""
         return [[g.name, g.size, g.offset] for g in self.groups]
@@ -102,11 +96,6 @@ class ChannelLayout:
         if dense.shape != (self.size,):
             raise ValueError(f"dense state must have shape ({self.size},), got {dense.shape}")
         return np.flatnonzero(dense).astype(self.dtype)
-
-    def to_dense(self, state: np.ndarray) -> np.ndarray:
-        dense = np.zeros(self.size, dtype=np.int8)
-        dense[state] = 1
-        return dense
 
     def pack(self, state: np.ndarray) -> np.ndarray:
         return pack(state, self.size)

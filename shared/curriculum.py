@@ -56,16 +56,6 @@ class Curriculum:
         """Successes per move over the window (n_s / window length so far)."""
         return self.n_s / len(self._window) if self._window else 0.0
 
-    def state(self) -> dict:
-        return {"p": self.p, "n_s": self.n_s, "moves": self.moves, "window": list(self._window)}
-
-    def restore(self, state: dict) -> None:
-        self.p = float(state["p"])
-        self.moves = int(state["moves"])
-        self._window.clear()
-        self._window.extend(bool(x) for x in state["window"][-self.config.window :])
-        self.n_s = sum(self._window)
-
 
 def step(p: float, n_s: int, alpha: float = 0.0025, n_t: int = 5, p_min: float = 0.0, p_max: float = 100.0) -> float:
     """One application of Eq. 2, clamped to [p_min, p_max]."""

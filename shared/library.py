@@ -19,7 +19,7 @@ The rules, as the paper states them and as this module decides where it is silen
 - **Weaken** it by ``weaken`` when the goal does not come; once its weight falls below
   ``floor`` it is removed (with the failure records that predicted its failures). The
   weakening is additive, not a halving: a prototype that halved weights emptied its library
-  again and again (DESIGN.md), whereas here a sequence that succeeds more than
+  again and again, whereas here a sequence that succeeds more than
   weaken / (reinforce + weaken) of the time (20% with the defaults) grows stronger.
 - **Append a failure.** The events of a failed plan are appended as a ``failure`` sequence
   whose ``source`` is the sequence the plan came from, "allowing future prediction of the
@@ -91,10 +91,6 @@ class Sequence:
     source: int = -1
     source_offset: int = 0
     worker: str = ""
-
-    @property
-    def n_events(self) -> int:
-        return len(self.commands)
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""The arm world of section II.C (issue 3): channels, Gym contract, physics, curriculum, faults."""
+"""The arm world of section II.C: channels, Gym contract, physics, curriculum, faults."""
 
 from __future__ import annotations
 

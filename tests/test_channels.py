@@ -25,7 +25,9 @@ def test_codec_round_trip(form):
         back = L.decode(f, data)
         assert back.dtype == L.dtype and np.array_equal(back, state)
         assert np.array_equal(L.unpack(L.pack(state)), state)
-        assert np.array_equal(L.from_dense(L.to_dense(state)), state)
+        dense = np.zeros(L.size, np.int8)
+        dense[state] = 1
+        assert np.array_equal(L.from_dense(dense), state)
 
 
 def test_encode_picks_the_smaller_form():
@@ -54,7 +56,6 @@ def test_decode_rejects_malformed(form, data):
 def test_describe_and_bad_layouts():
     L = ChannelLayout([("a", 3), ("b", 2)])
     assert L.describe(L.sparse([0, 2, 4])) == {"a": [0, 2], "b": [1]}
-    assert L.group_of(3).name == "b"
     with pytest.raises(ValueError):
         ChannelLayout([("a", 3), ("a", 2)])
     with pytest.raises(ValueError):

@@ -68,7 +68,3 @@ def test_curriculum_counts_the_last_100_moves():
     for _ in range(100):
         c.update(False)
     assert c.n_s == 0
-    st = c.state()
-    c2 = Curriculum()
-    c2.restore(st)
-    assert (c2.p, c2.n_s, c2.moves) == (c.p, c.n_s, c.moves)

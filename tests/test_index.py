@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from slearn.shared import index as ix
-from slearn.shared.arm_like_states import ArmLikeStates
+from slearn.services.bench.arm_like_states import ArmLikeStates
 from slearn.shared.channels import arm_layout, pack
 from slearn.shared.index import BruteForceIndex, SimilarityIndex
 from slearn.shared.similarity import matches, shared_count

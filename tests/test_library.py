@@ -36,7 +36,7 @@ def test_success_is_appended_once():
     changes = lib.ingest(episode([1, 2, 3, 4], [5, 6, 7]))
     assert [c["op"] for c in changes] == ["add"]
     seq = only(lib)
-    assert seq.n_events == 3 and seq.weight == 1.0 and seq.worker == "w0"
+    assert len(seq.commands) == 3 and seq.weight == 1.0 and seq.worker == "w0"
     assert np.array_equal(lib.states_of(seq)[-1], st(4, True))
     # The same trail again is redundant: nothing appended.
     assert lib.ingest(episode([1, 2, 3, 4], [5, 6, 7])) == []
@@ -65,7 +65,7 @@ def test_at_most_n_events_are_stored():
     lib = SequenceLibrary(N, LibraryConfig(max_length=7))
     lib.ingest(episode(list(range(11)), list(range(10))))
     seq = only(lib)
-    assert seq.n_events == 7 and len(seq.rows) == 8
+    assert len(seq.commands) == 7 and len(seq.rows) == 8
     assert np.array_equal(lib.states_of(seq)[0], st(3))
 
 
@@ -112,7 +112,7 @@ def test_failed_plan_is_appended_as_failure_with_source():
     po = PlanOutcome(sid, offset=1, start=2, expected=2, end=4, success=False)
     lib.ingest(episode([10, 11, 2, 3, 12], [1, 1, 6, 7], goal=False, plans=[po]))
     f = only(lib, FAILURE)
-    assert f.source == sid and f.source_offset == 1 and f.n_events == 2
+    assert f.source == sid and f.source_offset == 1 and len(f.commands) == 2
     assert [int(x[0]) for x in lib.states_of(f)] == [20, 30, 120]
     # The same failure again only counts.
     lib.ingest(episode([10, 11, 2, 3, 12], [1, 1, 6, 7], goal=False, plans=[po]))

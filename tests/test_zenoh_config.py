@@ -47,3 +47,10 @@ def test_a_config_file_is_the_base(tmp_path):
     f.write_text('{ mode: "peer", connect: { endpoints: ["tcp/127.0.0.1:9"] } }')
     conf = zenoh_config(parse("--config", str(f)))
     assert get(conf, "mode") == "peer" and get(conf, "connect/endpoints") == ["tcp/127.0.0.1:9"]
+
+
+def test_keywords_stand_for_flags_and_a_wrong_one_is_refused():
+    conf = zenoh_config(mode="client", connect=["tcp/127.0.0.1:9"])
+    assert get(conf, "connect/endpoints") == ["tcp/127.0.0.1:9"] and get(conf, "listen/endpoints") == []
+    with pytest.raises(TypeError):
+        zenoh_config(endpoints=["tcp/127.0.0.1:9"])

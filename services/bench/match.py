@@ -1,6 +1,6 @@
 """match latency against library size: the similarity index against brute force.
 
-Fills a SimilarityIndex with synthetic arm-like states (shared.arm_like_states: 4141
+Fills a SimilarityIndex with synthetic arm-like states (services/bench/arm_like_states.py: 4141
 channels, about 550 active, drawn along episodes) up to each size, then times Eq. 1
 matching of the same queries with the index and with the brute-force numpy scan of
 packed bits (shared.similarity.match_mask_packed), in this process, in this run. Queries
@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from slearn.shared.arm_like_states import ArmLikeConfig, ArmLikeStates
+from slearn.services.bench.arm_like_states import ArmLikeConfig, ArmLikeStates
 from slearn.shared.channels import pack
 from slearn.shared.index import SimilarityIndex
 from slearn.shared.similarity import DEFAULT_THRESHOLD, match_mask_packed, popcount_rows

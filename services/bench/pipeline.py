@@ -100,7 +100,7 @@ def cluster_moves_per_s(workers: int, moves: int, seed: int) -> tuple[float, flo
 
 def synthetic_episodes(n: int, seed: int) -> list[dict]:
     from slearn.shared import schemas as S
-    from slearn.shared.arm_like_states import ArmLikeStates
+    from slearn.services.bench.arm_like_states import ArmLikeStates
     from slearn.shared.channels import arm_layout
 
     layout = arm_layout()
@@ -126,7 +126,7 @@ def engine_capacity(seconds: float, seed: int) -> dict:
     from slearn.services.common.zenoh_config import zenoh_config
     from slearn.shared import keys
     from slearn.shared import schemas as S
-    from slearn.shared.arm_like_states import ArmLikeStates
+    from slearn.services.bench.arm_like_states import ArmLikeStates
     from slearn.shared.channels import arm_layout
 
     layout = arm_layout()

@@ -38,16 +38,13 @@ def _state_from_world(session, ns: str, wid: str, layout, timeout: float):
 
     import zenoh
 
-    sub = session.declare_subscriber(keys.key(ns, keys.WORLD_STATE, wid), zenoh.handlers.FifoChannel(16))
-    try:
+    with session.declare_subscriber(keys.key(ns, keys.WORLD_STATE, wid), zenoh.handlers.FifoChannel(16)) as sub:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             sample = sub.try_recv()
             if sample is not None:
                 return S.decode_state(layout, S.unpack(sample.payload.to_bytes(), S.Limit.STATE)["state"])
             time.sleep(0.01)
-    finally:
-        sub.undeclare()
     raise SystemExit(f"world {wid} published no state within {timeout} s")
 
 

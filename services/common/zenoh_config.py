@@ -1,15 +1,19 @@
 """The Zenoh flags every service takes, and the session config built from them.
 
-Like zenoh-python's examples: a config from ``--config FILE`` (JSON5, zenoh's own format,
-e.g. deploy/zenoh/*.json5) plus ``--mode``, ``--connect``, ``--listen`` on top, and our
-``--namespace``. Multicast scouting is off unless the file turns it on: every endpoint is
-explicit, so tests and the embedded default never find a stranger's router on the LAN.
+The pair of zenoh-python's examples (``add_config_arguments`` / ``get_config_from_args``
+in their ``common.py``) under our names: :func:`add_zenoh_arguments` adds ``--config FILE``
+(JSON5, zenoh's own format, e.g. deploy/zenoh/*.json5), ``--mode``, ``--connect``,
+``--listen``, the credentials and our ``--namespace``; :func:`zenoh_config` builds the
+config from the file with the flags on top. Multicast scouting is off unless the file
+turns it on: every endpoint is explicit, so tests and the embedded default never find a
+stranger's router on the LAN.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 
 from slearn.shared.keys import DEFAULT_NAMESPACE, check_id
 
@@ -33,41 +37,54 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, default_mode: str = "client"
     p.set_defaults(_default_mode=default_mode)
 
 
-def zenoh_config(args=None, *, mode: str | None = None, connect=(), listen=(), file: str | None = None,
-                 user: str | None = None, password: str | None = None):
-    """A ``zenoh.Config`` from parsed flags (or keywords, for tests and `slearn up`)."""
-    import os
+def zenoh_config(args: argparse.Namespace | None = None, **flags):
+    """A ``zenoh.Config`` from the parsed flags.
 
+    Without parsed flags, keywords stand for them, named as ``args`` names them (``mode``,
+    ``connect``, ``listen``, ``zenoh_config``, ``user``, ``password_file``): the test
+    harness and `slearn up` open their own sessions that way.
+    """
     import zenoh
 
-    if args is not None:
-        file = args.zenoh_config
-        mode = args.mode or (None if file else args._default_mode)
-        connect, listen = args.connect, args.listen
-        user = getattr(args, "user", None)
-        if user:
-            pw_file = getattr(args, "password_file", None)
-            password = open(pw_file).read().strip() if pw_file else os.environ.get("SLEARN_ZENOH_PASSWORD")
-            if not password:
-                raise SystemExit("--user needs --password-file FILE or SLEARN_ZENOH_PASSWORD")
+    if args is None:
+        parser = argparse.ArgumentParser()
+        add_zenoh_arguments(parser)
+        args = parser.parse_args([])
+        for name, value in flags.items():
+            if not hasattr(args, name) or name.startswith("_"):
+                raise TypeError(f"zenoh_config() takes no flag {name!r}")
+            setattr(args, name, value)
+    file = args.zenoh_config
     conf = zenoh.Config.from_file(file) if file else zenoh.Config()
     if not file:
         conf.insert_json5("scouting/multicast/enabled", "false")
+    mode = args.mode or (None if file else args._default_mode)
     if mode:
         conf.insert_json5("mode", json.dumps(mode))
-    effective_mode = mode or json.loads(conf.get_json("mode"))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    elif not file and effective_mode == "client":
+    client = (mode or json.loads(conf.get_json("mode"))) == "client"
+    if args.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(args.connect)))
+    elif not file and client:
         conf.insert_json5("connect/endpoints", json.dumps([DEFAULT_ENDPOINT]))
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    elif not file and effective_mode == "client":
+    if args.listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(args.listen)))
+    elif not file and client:
         conf.insert_json5("listen/endpoints", "[]")
-    if user:
-        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(user))
-        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(password))
+    if args.user:
+        conf.insert_json5("transport/auth/usrpwd/user", json.dumps(args.user))
+        conf.insert_json5("transport/auth/usrpwd/password", json.dumps(_password(args)))
     return conf
+
+
+def _password(args) -> str:
+    if args.password_file:
+        with open(args.password_file) as f:
+            password = f.read().strip()
+    else:
+        password = os.environ.get("SLEARN_ZENOH_PASSWORD")
+    if not password:
+        raise SystemExit("--user needs --password-file FILE or SLEARN_ZENOH_PASSWORD")
+    return password
 
 
 def namespace(args) -> str:

@@ -1,4 +1,4 @@
-"""The experiments of issue 5: the paper's results, pooling, changing goals, robustness, chaining.
+"""The experiments: the paper's results, pooling, changing goals, robustness, chaining.
 
 Each experiment is one module with a docstring (its first line is the help), ``FULL`` and
 ``QUICK`` budgets, ``add_arguments(parser)`` (optional) and ``run(ctx) -> dict``; the

@@ -39,7 +39,7 @@ EXPERIMENTS = {
     "avoid-failures": "slearn.services.experiments.avoid_failures",
 }
 FULL_MINUTES = 38.0
-"""Wall-clock cap of a full command (the issue's limit is 40 minutes; 2 left for set-up and plots)."""
+"""Wall-clock cap of a full command: each ends within 40 minutes, 2 of them left for set-up and plots."""
 QUICK_MINUTES = 3.0
 
 

@@ -1,6 +1,6 @@
 """Delivers finished episodes to the Engine, in order, until each is acknowledged.
 
-The move loop must never wait on the Engine (DESIGN.md), so episodes go into a queue and
+The move loop must never wait on the Engine, so episodes go into a queue and
 this thread sends them with ``engine/<id>/ingest`` queries. An episode is dropped from the
 queue only when the Engine acknowledged it (the Engine journals it before answering) or
 rejected it as malformed; when the Engine is down or slow the same episode is retried

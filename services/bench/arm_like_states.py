@@ -1,8 +1,8 @@
-"""Synthetic states shaped like the arm world's (Table I), for benchmarks and tests.
+"""Synthetic states shaped like the arm world's (Table I), for the benchmarks and the index's tests.
 
 Real states come from the PyBullet World (section II.C); this generator only has to look
 like them to the similarity index, so that the index's speed measured on it is the speed it
-will have in a run. What matters, after DESIGN.md's prototype notes:
+will have in a run. What matters to it:
 
 - 4141 channels in the layout of :func:`slearn.shared.channels.arm_layout`: a 50x50 plan view of
   the table, seven joint groups with exactly one active channel each, a goal flag;
@@ -14,7 +14,8 @@ will have in a run. What matters, after DESIGN.md's prototype notes:
   until the reset after 10 moves. So many stored states lie near each other.
 
 With the defaults a state has about 550 active channels and a fresh state matches roughly
-a fifth to a quarter of the stored states at sigma >= 0.93, like the prototype's 23%.
+a fifth to a quarter of the stored states at sigma >= 0.93, like the 23% a first prototype
+of this system measured on its arm's states.
 ``ArmLikeConfig.step`` is the knob: larger steps spread the states out and lower the number
 of candidates per query; smaller ones crowd them.
 """
