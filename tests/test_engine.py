@@ -97,3 +97,20 @@ def test_match_answers_a_plan_for_a_stored_state():
     other = S.unpack(engine.match(S.pack({"t": "match", "states": [S.encode_state(LAYOUT, LAYOUT.sparse([300]))]})),
                      S.Limit.PLAN)
     assert other["plan"] is None and other["candidates"] == 0
+
+
+def test_the_largest_answers_fit_the_limits_their_askers_check():
+    """A full batch of long ids, half acknowledged and half rejected, fits an acknowledgement's
+    limit but not a request's (which acknowledgements were once parsed at); stats fit theirs."""
+    from slearn.services.engine.engine import MAX_BATCH_EPISODES
+
+    engine = Engine(WORLD, EngineConfig(data_dir=None))
+    half = MAX_BATCH_EPISODES // 2
+    eps = [{**episode(i), "id": f"{i:04d}" + "x" * 196} for i in range(half)]
+    eps += [{**episode(i), "id": f"{i:04d}" + "y" * 196, "commands": b"\x00"} for i in range(half)]
+    replies, _ = engine.ingest_batch([S.pack({"t": "batch", "episodes": eps})])
+    ack = S.unpack(replies[0], S.Limit.ACK)
+    assert len(ack["ids"]) == len(ack["rejected"]) == half
+    assert len(replies[0]) > S.Limit.REQUEST  # what acks were once held to
+    stats = engine.stats(S.pack({"t": "stats"}))
+    assert S.unpack(stats, S.Limit.STATS)["engine"] == "main"

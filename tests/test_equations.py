@@ -5,7 +5,7 @@ import pytest
 
 from slearn.shared.channels import pack
 from slearn.shared.curriculum import Curriculum, CurriculumConfig, step
-from slearn.shared.similarity import match_mask_packed, matches, required_overlap, similarity
+from slearn.shared.similarity import match_mask_packed, matches, overlap_matches, required_overlap, similarity
 
 
 def s(*xs):
@@ -68,3 +68,12 @@ def test_curriculum_counts_the_last_100_moves():
     for _ in range(100):
         c.update(False)
     assert c.n_s == 0
+
+
+def test_one_eq1_decision_for_scalars_and_arrays():
+    shared = np.array([0, 0, 1, 13, 14, 93, 92])
+    m = np.array([0, 1, 1, 15, 15, 100, 100])
+    want = [False, False, True, False, True, True, False]
+    assert list(overlap_matches(shared, m, 0.93)) == want
+    assert [bool(overlap_matches(int(a), int(b), 0.93)) for a, b in zip(shared, m)] == want
+    assert list(overlap_matches(shared, m, required=required_overlap(m, 0.93))) == want

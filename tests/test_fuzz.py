@@ -13,6 +13,7 @@ checks the size limits that deploy/zenoh/router.json5 enforces at the router, at
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import os
 
@@ -196,6 +197,18 @@ def k(topic: str, id: str) -> str:
     return keys.key(NS, topic, id)
 
 
+@contextlib.contextmanager
+def stand_in_world(session, wid: str, info: dict):
+    """A World that only holds its token, answers its info and keeps the resets it gets, so
+    that a Planner takes it on and the test sends its states."""
+    resets = []
+    answer = lambda q: q.reply(q.key_expr, S.pack({"t": "info", "id": wid, **info}))  # noqa: E731
+    with session.declare_subscriber(k(keys.WORLD_RESET, wid), lambda x: resets.append(x.payload.to_bytes())), \
+            session.declare_queryable(k(keys.WORLD_INFO, wid), answer), \
+            session.liveliness().declare_token(k(keys.WORLD_ALIVE, wid)):
+        yield resets
+
+
 def ask(session, key: str, payload: bytes | None = None, timeout: float = 10.0):
     replies = list(session.get(key, payload=payload, timeout=timeout))
     assert len(replies) == 1, f"{key}: {len(replies)} answers to one query"
@@ -302,12 +315,8 @@ def test_world_takes_thousands_of_bad_commands_and_resets_and_still_moves(stack,
 def test_planner_takes_thousands_of_bad_goals_states_and_changes_and_keeps_a_true_replica(stack, planar):
     world, info = planar
     layout = world.layout
-    with zenoh.open(client_conf(stack["ep"])) as s:
-        # A stand-in world w9 (liveliness token and info), so fuzzed states reach the move loop.
-        resets = []
-        s.declare_subscriber(k(keys.WORLD_RESET, "w9"), lambda x: resets.append(x.payload.to_bytes()))
-        s.declare_queryable(k(keys.WORLD_INFO, "w9"), lambda q: q.reply(q.key_expr, S.pack({"t": "info", "id": "w9", **info})))
-        token = s.liveliness().declare_token(k(keys.WORLD_ALIVE, "w9"))
+    # A stand-in world w9, so fuzzed states reach the move loop.
+    with zenoh.open(client_conf(stack["ep"])) as s, stand_in_world(s, "w9", info) as resets:
         with Service(stack["tmp"] / "planner.log", "planner", *stack["flags"], "--world", "planar", "--id", "p0",
                      "--worlds", "w9", ready="planner p0 up") as planner:
             wait_for(lambda: resets, 30, 0.1, "the planner to take on w9")
@@ -350,7 +359,6 @@ def test_planner_takes_thousands_of_bad_goals_states_and_changes_and_keeps_a_tru
             st = wait_for(caught_up, 60, 0.5, "the replica to equal the engine's library")
             assert st["errors_total"] > N_PLANNER and st["replica"]["bad"] > 0
             assert planner.alive()
-        token.undeclare()
 
 
 # -- crashes this fuzz found once, fixed in the services: they stay fixed -------------------
@@ -378,18 +386,13 @@ def test_planner_survives_a_liveliness_token_with_an_invalid_world_id(stack):
 
 def test_planner_survives_a_state_without_a_move_number(stack, planar):
     world, info = planar
-    with zenoh.open(client_conf(stack["ep"])) as s:
-        resets = []
-        s.declare_subscriber(k(keys.WORLD_RESET, "w8"), lambda x: resets.append(x.payload.to_bytes()))
-        s.declare_queryable(k(keys.WORLD_INFO, "w8"), lambda q: q.reply(q.key_expr, S.pack({"t": "info", "id": "w8", **info})))
-        token = s.liveliness().declare_token(k(keys.WORLD_ALIVE, "w8"))
+    with zenoh.open(client_conf(stack["ep"])) as s, stand_in_world(s, "w8", info) as resets:
         with Service(stack["tmp"] / "planner-move.log", "planner", *stack["flags"], "--world", "planar", "--id", "p8",
                      "--worlds", "w8", ready="planner p8 up") as planner:
             wait_for(lambda: resets, 30, 0.1, "the planner to take on w8")
             s.put(k(keys.WORLD_STATE, "w8"), S.pack({"t": "state", "world": "w8", "seq": 5,
                                                       "state": S.encode_state(world.layout, world.layout.sparse([1]))}))
             replies = [r for r in s.get(k(keys.PLANNER_STATS, "p8"), timeout=5) if r.ok]
-            token.undeclare()
             assert replies and planner.alive(), "the planner died of a state without a move number"
 
 
