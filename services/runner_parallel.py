@@ -100,7 +100,7 @@ class Monitor:
             if sample is None:
                 break
             try:
-                msg = S.unpack(sample.payload.to_bytes(), "progress")
+                msg = S.unpack(sample.payload.to_bytes(), S.Limit.PROGRESS)
                 self.latest[str(msg["planner"])] = msg
             except (S.ProtocolError, KeyError):
                 continue

@@ -19,7 +19,7 @@ The rules, as the paper states them and as this module decides where it is silen
 - **Weaken** it by ``weaken`` when the goal does not come; once its weight falls below
   ``floor`` it is removed (with the failure records that predicted its failures). The
   weakening is additive, not a halving: a prototype that halved weights emptied its library
-  again and again (DESIGN.md), whereas here a sequence that succeeds more than
+  again and again, whereas here a sequence that succeeds more than
   weaken / (reinforce + weaken) of the time (20% with the defaults) grows stronger.
 - **Append a failure.** The events of a failed plan are appended as a ``failure`` sequence
   whose ``source`` is the sequence the plan came from, "allowing future prediction of the
@@ -41,11 +41,11 @@ import numpy as np
 
 from slearn.shared.episode import Episode
 from slearn.shared.growable import Growable
-from slearn.shared.similarity import DEFAULT_THRESHOLD, required_overlap
+from slearn.shared.similarity import DEFAULT_THRESHOLD, overlap_matches
 
 SUCCESS = "success"
 FAILURE = "failure"
-KINDS = (SUCCESS, FAILURE)
+SEQUENCE_KINDS = (SUCCESS, FAILURE)
 KIND_CODE = {SUCCESS: 0, FAILURE: 1}
 
 
@@ -91,10 +91,6 @@ class Sequence:
     source: int = -1
     source_offset: int = 0
     worker: str = ""
-
-    @property
-    def n_events(self) -> int:
-        return len(self.commands)
 
 
 @dataclass
@@ -160,7 +156,7 @@ class SequenceLibrary:
         return [self.state(int(r)) for r in seq.rows]
 
     def stats(self) -> dict[str, Any]:
-        kinds = {k: 0 for k in KINDS}
+        kinds = {k: 0 for k in SEQUENCE_KINDS}
         for s in self.sequences.values():
             kinds[s.kind] += 1
         weights = [s.weight for s in self.sequences.values() if s.kind == SUCCESS]
@@ -239,7 +235,7 @@ class SequenceLibrary:
     def _state_matches(self, state: np.ndarray, row: int) -> bool:
         m = min(len(state), int(self.row_nnz.view[row]))
         shared = int(self.index.overlaps(state, np.array([row]))[0])
-        return m > 0 and shared >= required_overlap(m, self.config.duplicate_threshold)
+        return bool(overlap_matches(shared, m, self.config.duplicate_threshold))
 
     # -- changes: made here, replayed by replicas --------------------------------------
 
@@ -363,6 +359,11 @@ class SequenceLibrary:
 
     @classmethod
     def from_snapshot(cls, snap: dict[str, Any], n_channels: int, config: LibraryConfig | None = None, **kw):
+        """The library that :meth:`snapshot` saw: the one way a library is rebuilt.
+
+        ``snap["sequences"]`` is any iterable of add changes in id order (a replica's or a
+        restarted Engine's come from ``schemas.decode_snapshot``); ``counters`` is optional.
+        """
         lib = cls(n_channels, config, **kw)
         for add in snap["sequences"]:
             lib.apply(add)

@@ -36,13 +36,14 @@ def config_file(src: str | Path, out: Path, **overrides) -> Path:
     The file is loaded by zenoh itself (so it must parse), changed with ``insert_json5``
     (test ports and certificate paths) and saved as JSON, which zenoh reads back.
     """
-    out.write_text(str(zenoh_config(file=src, overrides=overrides)))
+    out.write_text(str(zenoh_config(zenoh_config=str(src), overrides=overrides)))
     return out
 
 
 def client_conf(endpoint: str, file: str | Path | None = None, **overrides) -> zenoh.Config:
     """A client-mode config for this process, connecting to ``endpoint`` only, failing at once if refused."""
-    return zenoh_config(mode="client", connect=[endpoint], file=file, connect_timeout_ms=0, overrides=overrides)
+    return zenoh_config(mode="client", connect=[endpoint], zenoh_config=str(file) if file else None, connect_timeout_ms=0,
+                        overrides=overrides)
 
 
 def make_certs(out: Path, names: list[str]) -> Path:

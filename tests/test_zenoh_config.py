@@ -52,8 +52,15 @@ def test_a_config_file_is_the_base(tmp_path):
 def test_a_connect_timeout_and_overrides_go_last(tmp_path):
     f = tmp_path / "c.json5"
     f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:9"], timeout_ms: 60000 } }')
-    conf = zenoh_config(mode="client", connect=["tcp/127.0.0.1:7"], file=f, connect_timeout_ms=0,
+    conf = zenoh_config(mode="client", connect=["tcp/127.0.0.1:7"], zenoh_config=str(f), connect_timeout_ms=0,
                         overrides={"transport/auth/usrpwd/user": "world-w0", "connect/endpoints": ["tcp/127.0.0.1:8"]})
     assert get(conf, "connect/timeout_ms") == 0
     assert get(conf, "transport/auth/usrpwd/user") == "world-w0"
     assert get(conf, "connect/endpoints") == ["tcp/127.0.0.1:8"]
+
+
+def test_keywords_stand_for_flags_and_a_wrong_one_is_refused():
+    conf = zenoh_config(mode="client", connect=["tcp/127.0.0.1:9"])
+    assert get(conf, "connect/endpoints") == ["tcp/127.0.0.1:9"] and get(conf, "listen/endpoints") == []
+    with pytest.raises(TypeError):
+        zenoh_config(endpoints=["tcp/127.0.0.1:9"])

@@ -92,7 +92,7 @@ def cluster_moves_per_s(workers: int, moves: int, seed: int) -> tuple[float, flo
 
 def synthetic_episodes(n: int, seed: int) -> list[dict]:
     from slearn.shared import schemas as S
-    from slearn.shared.arm_like_states import ArmLikeStates
+    from slearn.services.bench.arm_like_states import ArmLikeStates
     from slearn.shared.channels import arm_layout
 
     layout = arm_layout()
@@ -114,7 +114,7 @@ def engine_capacity(seconds: float, seed: int) -> dict:
     from slearn.services.common.cluster import Cluster
     from slearn.shared import keys
     from slearn.shared import schemas as S
-    from slearn.shared.arm_like_states import ArmLikeStates
+    from slearn.services.bench.arm_like_states import ArmLikeStates
     from slearn.shared.channels import arm_layout
 
     layout = arm_layout()
@@ -135,7 +135,7 @@ def engine_capacity(seconds: float, seed: int) -> dict:
                 for r in session.get(key, payload=S.pack({"t": "batch", "episodes": batch}), timeout=10):
                     if r.ok is not None:
                         with lock:
-                            sent[0] += len(S.unpack(r.ok.payload.to_bytes(), "query")["ids"])
+                            sent[0] += len(S.unpack(r.ok.payload.to_bytes(), S.Limit.ACK)["ids"])
                 i += 2 * 64
 
         t0 = time.monotonic()

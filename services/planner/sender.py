@@ -1,6 +1,6 @@
 """Delivers finished episodes to the Engine, in order, until each is acknowledged.
 
-The move loop must never wait on the Engine (DESIGN.md), so episodes go into a queue and
+The move loop must never wait on the Engine, so episodes go into a queue and
 this thread sends them with ``engine/<id>/ingest`` queries. An episode is dropped from the
 queue only when the Engine acknowledged it (the Engine journals it before answering) or
 rejected it as malformed; when the Engine is down or slow the same episode is retried
@@ -86,7 +86,7 @@ class EpisodeSender:
                 self.counts["rejected"] += len(batch)
                 log.error("engine rejected a batch of %d episodes: %s", len(batch), reply.err.payload.to_bytes()[:200])
                 return {i for i, _ in batch}
-            ack = S.unpack(reply.ok.payload.to_bytes(), "query")
+            ack = S.unpack(reply.ok.payload.to_bytes(), S.Limit.ACK)
             if ack.get("t") != "ack":
                 continue
             acked, dups, rejected = ack.get("ids", []), ack.get("duplicates", []), ack.get("rejected", [])
