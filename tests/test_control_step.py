@@ -129,6 +129,10 @@ def test_a_world_stopped_past_the_stall_timeout_is_reset_and_driven_again(tmp_pa
                 os.kill(world.pid, signal.SIGCONT)
             if w0()["cut"] >= 1:
                 break
+            # Let the World run again before the next stop: stops back to back outlast its
+            # Zenoh lease, and a World that is gone is not reset for a stall.
+            moved = w0()["moves"]
+            services.wait(lambda: w0()["moves"] > moved + 20, 60, "w0 driven again before the next stop")
         before = w0()
         assert before["cut"] >= 1
         services.wait(lambda: w0()["moves"] > before["moves"] + 100 and w0()["episodes"] > before["episodes"] + 10,
