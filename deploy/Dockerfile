@@ -1,12 +1,13 @@
 # The slearn image: one image for every part (router, engine, planner, world, clients);
-# the container's command picks the service, e.g. `router --config /etc/slearn/zenoh/router.json5`.
+# the container's command picks the service, e.g. `router --config /etc/slearn/zenoh/acl/router-acl.json5`.
 #
 #     docker build -f deploy/Dockerfile -t slearn:latest .        # from the repository root
 #
 # deploy/compose.yaml and deploy/k8s/ run it. The zenoh configs of deploy/zenoh are in
-# /etc/slearn/zenoh; certificates (/etc/slearn/tls) and passwords (/etc/slearn/auth) are
-# mounted at run time, never built in. (No docker engine runs on the development machine:
-# tests/test_deploy_files.py checks this file by parsing it.)
+# /etc/slearn/zenoh; certificates (/etc/slearn/tls) and each process's own identity
+# (/etc/slearn/auth), from `make_acl.py secrets`, are mounted at run time, never built in.
+# (No docker engine runs on the development machine: tests/test_deploy_files.py checks this
+# file by parsing it.)
 
 # -- build: wheels for slearn and everything it needs (a compiler for any sdist) ------------
 FROM python:3.11-slim AS build
@@ -37,7 +38,7 @@ COPY deploy/slearn.toml /etc/slearn/slearn.toml
 # The engine's library (journal and snapshots) lives here: mount a volume on it.
 WORKDIR /var/lib/slearn
 USER 10001:10001
-# The router's port (deploy/zenoh/router.json5).
+# The router's port (deploy/zenoh/acl/router-acl.json5).
 EXPOSE 7447
 ENTRYPOINT ["slearn"]
 CMD ["--help"]

@@ -1,5 +1,6 @@
 # The S-Learning Engine: the library's single writer, its journal and snapshots on a
-# persistent volume. Exactly one replica, replaced with Recreate (never two at once).
+# persistent volume. Exactly one replica, replaced with Recreate (never two at once). It
+# logs in as engine-main: it mounts that identity's Secret (slearn-engine-main) and the CA.
 apiVersion: v1
 kind: PersistentVolumeClaim
 metadata:
@@ -26,15 +27,18 @@ spec:
     spec:
       # On SIGTERM the engine snapshots the library; give it time.
       terminationGracePeriodSeconds: 60
+      automountServiceAccountToken: false
       securityContext: {runAsUser: 10001, runAsGroup: 10001, fsGroup: 10001}
       containers:
         - name: engine
           image: slearn
-          args: ["engine", "--config", "/etc/slearn/zenoh/client.json5", "--world", "arm",
+          args: ["engine", "--config", "/etc/slearn/auth/engine-main.json5", "--world", "arm",
                  "--data", "/var/lib/slearn/engine"]
           volumeMounts:
             - name: library
               mountPath: /var/lib/slearn/engine
+            - {name: auth, mountPath: /etc/slearn/auth, readOnly: true}
+            - {name: tls, mountPath: /etc/slearn/tls, readOnly: true}
           resources:
             requests: {cpu: "1", memory: "2Gi"}
             limits: {memory: "8Gi"}
@@ -42,3 +46,7 @@ spec:
       volumes:
         - name: library
           persistentVolumeClaim: {claimName: library}
+        - name: auth
+          secret: {secretName: slearn-engine-main, defaultMode: 288}  # 0440
+        - name: tls
+          configMap: {name: slearn-ca, defaultMode: 292}  # 0444: the CA certificate is public

@@ -1,11 +1,11 @@
-# slearn on Kubernetes: `kubectl apply -k deploy/k8s` (image: build deploy/Dockerfile and
-# push it where the cluster pulls from, then set `images` below).
+# slearn on Kubernetes, authenticated (TLS, a password per identity, the ACL). Image: build
+# deploy/Dockerfile and push it where the cluster pulls from, then set `images` below.
 #
-#     kubectl -n slearn scale deployment/world --replicas=8     # more workers
+#     python deploy/zenoh/acl/make_acl.py secrets /secure/slearn     # once, on a trusted machine
+#     kubectl apply -f deploy/k8s/namespace.yaml
+#     kubectl -n slearn apply -f /secure/slearn/kubernetes.yaml      # one Secret per identity
+#     kubectl apply -k deploy/k8s
 #     kubectl -n slearn logs deploy/planner -f
-#
-# world-acl.yaml (worlds with their own credentials, for the ACL) is not in this list:
-# docs/security.md says when and how to use it.
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 namespace: slearn

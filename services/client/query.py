@@ -12,6 +12,7 @@ import json
 
 import numpy as np
 
+from slearn.services.common.connect import open_session
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from slearn.shared import keys
 from slearn.shared import schemas as S
@@ -52,13 +53,11 @@ def _state_from_world(session, ns: str, wid: str, layout, timeout: float):
 
 
 def main(args) -> int:
-    import zenoh
-
     from slearn.services.client.client import ProtocolClient
     from slearn.shared.channels import ChannelLayout
 
     ns = namespace(args)
-    with zenoh.open(zenoh_config(args)) as session:
+    with open_session(zenoh_config(args)) as session:
         client = ProtocolClient(session, ns, args.engine, args.timeout)
         try:
             stats = client.engine_stats()

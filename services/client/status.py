@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 
+from slearn.services.common.connect import open_session
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 
 
@@ -58,11 +59,9 @@ def render(st: dict) -> str:
 
 
 def main(args) -> int:
-    import zenoh
-
     from slearn.services.client.client import ProtocolClient
 
-    with zenoh.open(zenoh_config(args)) as session:
+    with open_session(zenoh_config(args)) as session:
         st = collect(ProtocolClient(session, namespace(args), args.engine, args.timeout))
     print(json.dumps(st, default=str) if args.json else render(st))
     return 0

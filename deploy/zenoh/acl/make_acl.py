@@ -5,40 +5,50 @@ Zenoh's access control has no templates ("world X may write world/X/state"), so 
 are written out per identity, from the key constants of ``shared/keys.py``, by this
 script. It makes
 
-- ``router-acl.json5`` (TLS + user/password + ACL, one router) and
-  ``router-mtls-acl.json5`` (mTLS + ACL, a router or a network of routers), both committed
-  and both generated: ``make_acl.py write`` rewrites them, ``make_acl.py check`` fails
-  when they differ from what the script makes (the test suite runs it);
+- ``router-acl.json5`` (TLS + user/password + ACL, one router: the default deployment)
+  and ``router-mtls-acl.json5`` (mTLS + ACL, a router or a network of routers), both
+  committed and both generated, and the access matrix that opens docs/security.md
+  (``acl_matrix.py``, from the same rules): ``make_acl.py write`` rewrites all three,
+  ``make_acl.py check`` fails when they differ from what the script makes (the tests run it);
 - the secrets of a deployment, never committed: ``make_acl.py secrets OUT`` writes
-  ``OUT/users.txt`` (the router's user:password dictionary, random passwords) and one
-  client config ``OUT/<user>.json5`` per identity (client-acl.json5 with its credentials);
+  certificates (``OUT/tls``, by make-certs.sh), passwords (``OUT/auth/users.txt`` for the
+  router and one client config ``OUT/auth/<identity>.json5`` per identity) and
+  ``OUT/kubernetes.yaml`` (one Secret per identity); deploy/compose.yaml mounts
+  ``deploy/secrets`` the same way, one file per service;
 - ``make_acl.py print`` prints the ``access_control`` section for other namespaces or
   world ids (``--namespace expA --namespace expB --worlds w0,w1``).
 
 Identities (a username with user/password, the certificate CN with mTLS; the same name
-for both): ``engine-<id>``, ``planner-<id>``, ``world-<id>``, ``client`` (status, query,
-goals) and ``router`` (router-to-router links); outside the ``default`` namespace they are
-prefixed ``<namespace>.``. docs/security.md lists what each may do.
+for both): ``engine-<id>``, ``planner-<id>``, ``world-<id>``, ``client`` (read only:
+`slearn status`, `slearn query`), ``operator`` (sets the planners' goals); outside the
+``default`` namespace they are prefixed ``<namespace>.``. Router links are certificate-only
+identities: ``router-link`` (what a router shows when it connects to another) and
+``router`` (the server certificate, seen by the router that opened the link).
+docs/security.md lists what each may do.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import re
-import secrets as _secrets
 import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parents[2]))
+REPO = HERE.parents[2]
+sys.path.insert(0, str(HERE))
+
+import acl_matrix  # noqa: E402
+from provision import ROUTER_NAMES, client_config, provision, write_secrets  # noqa: E402,F401 (the tests use them)
 
 from slearn.shared import keys as K  # noqa: E402
 
 DEFAULT_WORLDS = tuple(f"w{i}" for i in range(8))
 DEFAULT_PLANNERS = ("p0",)
 DEFAULT_ENGINES = (K.DEFAULT_ENGINE,)
-ROUTER_USER = "router"
+# Router links authenticate by certificate only: no password is ever made for these.
+ROUTER_LINK = "router-link"
+ROUTER_SERVER = "router"
 ALL_MESSAGES = ["put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
 IN, OUT = ["ingress"], ["egress"]
@@ -55,6 +65,7 @@ class _Acl:
     def __init__(self):
         self.rules: list[dict] = []
         self.grants: dict[str, list[str]] = {}
+        self.cert_names: dict[str, list[str]] = {}
 
     def allow(self, who: str, what: str, messages: list[str], flows: list[str], key_exprs: list[str]) -> None:
         rid = f"{who}/{what}"
@@ -62,12 +73,21 @@ class _Acl:
                            "key_exprs": list(dict.fromkeys(key_exprs))})
         self.grants.setdefault(who, []).append(rid)
 
+    def certificate_only(self, who: str, common_names: list[str]) -> None:
+        """``who`` is known by these certificate CNs and by no user name."""
+        self.cert_names[who] = common_names
+
     def section(self) -> dict:
         subjects, policies = [], []
         for who, rules in self.grants.items():
-            subjects.append({"id": f"{who}#user", "usernames": [who]})
-            subjects.append({"id": f"{who}#cert", "cert_common_names": [who]})
-            policies.append({"id": who, "rules": rules, "subjects": [f"{who}#user", f"{who}#cert"]})
+            if who in self.cert_names:
+                ids = [f"{cn}#cert" for cn in self.cert_names[who]]
+                subjects += [{"id": f"{cn}#cert", "cert_common_names": [cn]} for cn in self.cert_names[who]]
+            else:
+                ids = [f"{who}#user", f"{who}#cert"]
+                subjects.append({"id": f"{who}#user", "usernames": [who]})
+                subjects.append({"id": f"{who}#cert", "cert_common_names": [who]})
+            policies.append({"id": who, "rules": rules, "subjects": ids})
         return {"enabled": True, "default_permission": "deny", "rules": self.rules,
                 "subjects": subjects, "policies": policies}
 
@@ -121,7 +141,8 @@ def access_control(namespaces=(K.DEFAULT_NAMESPACE,), engines=DEFAULT_ENGINES, p
             acl.allow(me, "changes-subscribers", ["declare_subscriber"], OUT, [k(K.ENGINE_CHANGES, e), k(K.ENGINE_CHANGES)])
             acl.allow(me, "alive", ["liveliness_token"], IN, [k(K.ENGINE_ALIVE, e)])
         me = username(ns, "client")
-        # Operators' tools read everything but ingest nothing: no engine/<id>/ingest here.
+        # `slearn status` and `slearn query` read everything and change nothing: no
+        # engine/<id>/ingest, no goals, no puts at all.
         asks = [k(K.ENGINE_MATCH), k(K.ENGINE_STATS), k(K.ENGINE_SNAPSHOT), k(K.ENGINE_SINCE),
                 k(K.PLANNER_STATS), k(K.WORLD_INFO)]
         subs = [k(K.PLANNER_PROGRESS), k(K.ENGINE_CHANGES)]
@@ -130,19 +151,29 @@ def access_control(namespaces=(K.DEFAULT_NAMESPACE,), engines=DEFAULT_ENGINES, p
         acl.allow(me, "answers", ["reply", "declare_queryable"], OUT, asks)
         acl.allow(me, "subscribe", ["declare_subscriber"], IN, subs)
         acl.allow(me, "receive", ["put"], OUT, subs)
-        acl.allow(me, "publish-goals", ["put"], IN, [k(K.PLANNER_GOALS)])
-        acl.allow(me, "goals-subscribers", ["declare_subscriber"], OUT, [k(K.PLANNER_GOALS)])
         acl.allow(me, "watch", ["declare_liveliness_subscriber", "liveliness_query"], IN, watches)
         acl.allow(me, "watched", ["liveliness_token"], OUT, watches)
+        # Goals steer what every planner learns next: an identity of their own, nothing else.
+        me = username(ns, "operator")
+        acl.allow(me, "publish-goals", ["put"], IN, [k(K.PLANNER_GOALS)])
+        acl.allow(me, "goals-subscribers", ["declare_subscriber"], OUT, [k(K.PLANNER_GOALS)])
     # Routers of one network forward each other's traffic; each router's ACL has already
-    # checked it where it entered the network.
-    acl.allow(ROUTER_USER, "route", ALL_MESSAGES, ["ingress", "egress"], [f"{K.ROOT}/**"])
+    # checked it where it entered the network. The connecting router shows its link
+    # certificate (client use only); the one it connected to is seen by its server
+    # certificate (server use only), so neither certificate can log in as a process.
+    acl.allow(ROUTER_LINK, "route", ALL_MESSAGES, ["ingress", "egress"], [f"{K.ROOT}/**"])
+    acl.certificate_only(ROUTER_LINK, [ROUTER_LINK, ROUTER_SERVER])
     return acl.section()
 
 
 def identities(namespaces=(K.DEFAULT_NAMESPACE,), engines=DEFAULT_ENGINES, planners=DEFAULT_PLANNERS,
                worlds=DEFAULT_WORLDS) -> list[str]:
-    return [p["id"] for p in access_control(namespaces, engines, planners, worlds)["policies"]]
+    """The identities that log in with a password (every one but the router links)."""
+    return users_of(access_control(namespaces, engines, planners, worlds))
+
+
+def users_of(section: dict) -> list[str]:
+    return [p["id"] for p in section["policies"] if p["id"] != ROUTER_LINK]
 
 
 # -- the committed router configs ---------------------------------------------------------
@@ -180,18 +211,19 @@ _ROUTER_HEAD = {
     "router-acl.json5": """\
 // GENERATED by deploy/zenoh/acl/make_acl.py (`make_acl.py write`); edit the script, not this.
 //
-// The slearn router with TLS, user/password authentication and the ACL: one router that
-// every process reaches over TLS (checking the router's certificate) and logs in to with
-// its identity's password. A process without credentials, with a wrong password or over
-// plain TCP is refused; a logged-in process may only do what the ACL below grants its
-// identity (docs/security.md). Router networks need router-mtls-acl.json5 instead:
-// user/password authenticates only the side that connects.
+// The slearn router of the default deployment (deploy/compose.yaml, deploy/k8s): TLS,
+// user/password authentication and the ACL, one router that every process reaches over
+// TLS (checking the router's certificate) and logs in to with its identity's password. A
+// process without credentials, with a wrong password or over plain TCP is refused; a
+// logged-in process may only do what the ACL below grants its identity (docs/security.md).
+// Router networks need router-mtls-acl.json5 instead: user/password authenticates only
+// the side that connects.
 //
 //     zenohd -c deploy/zenoh/acl/router-acl.json5
 //     slearn router --config deploy/zenoh/acl/router-acl.json5
 //
-// /etc/slearn/tls: from deploy/zenoh/tls/make-certs.sh. /etc/slearn/auth/users.txt: from
-// `make_acl.py secrets`, which also writes each identity's client config.
+// /etc/slearn/tls (ca.pem, router.pem, router-key.pem) and /etc/slearn/auth/users.txt:
+// from `make_acl.py secrets OUT`, which also writes each identity's client config.
 {
   mode: "router",
   listen: { endpoints: ["tls/0.0.0.0:7447"] },
@@ -214,15 +246,18 @@ _ROUTER_HEAD = {
 // GENERATED by deploy/zenoh/acl/make_acl.py (`make_acl.py write`); edit the script, not this.
 //
 // The slearn router with mutual TLS and the ACL: every process shows a certificate signed
-// by the slearn CA, and its common name (CN) is its identity in the ACL below. Routers of
-// a network connect to each other with their own certificate (CN "router"), so each end
-// of a router link knows the other; this is the config for more than one router.
+// by the slearn CA, and its common name (CN) is its identity in the ACL below. mTLS only
+// authenticates (any certificate of the CA gets in); the ACL is what authorises, so never
+// run mTLS without it. Routers of a network connect to each other with their link
+// certificate (CN "router-link", client use only) and are seen by their server
+// certificate (CN "router", server use only), so each end of a router link knows the
+// other; this is the config for more than one router.
 //
 //     zenohd -c deploy/zenoh/acl/router-mtls-acl.json5
 //     slearn router --config deploy/zenoh/acl/router-mtls-acl.json5
 //
-// /etc/slearn/tls: from deploy/zenoh/tls/make-certs.sh (one certificate per identity;
-// each process mounts its own as client.pem, see deploy/zenoh/tls/client-mtls.json5).
+// /etc/slearn/tls: from `make_acl.py secrets OUT` (OUT/tls: one certificate per
+// identity; each process mounts its own as client.pem, see deploy/zenoh/tls/client-mtls.json5).
 {
   mode: "router",
   listen: { endpoints: ["tls/0.0.0.0:7447"] },
@@ -230,8 +265,9 @@ _ROUTER_HEAD = {
   connect: { endpoints: [], timeout_ms: -1, exit_on_failure: false },
   scouting: { multicast: { enabled: false }, gossip: { enabled: true } },
 @COMMON@        enable_mtls: true,
-        connect_certificate: "/etc/slearn/tls/router.pem",
-        connect_private_key: "/etc/slearn/tls/router-key.pem",
+        // What this router shows when it connects to another router.
+        connect_certificate: "/etc/slearn/tls/router-link.pem",
+        connect_private_key: "/etc/slearn/tls/router-link-key.pem",
         verify_name_on_connect: true,
         close_link_on_expiration: true,
       },
@@ -256,33 +292,17 @@ def render_router(name: str, section: dict | None = None) -> str:
             + "  access_control: {\n" + "\n".join(lines) + "\n  },\n}\n")
 
 
-# -- secrets of one deployment ------------------------------------------------------------
+# -- what `write` generates and `check` compares -------------------------------------------
 
-CLIENT_TEMPLATE = HERE / "client-acl.json5"
-
-
-def client_config(user: str, password: str, template: str | None = None) -> str:
-    text = CLIENT_TEMPLATE.read_text() if template is None else template
-    text, n_user = re.subn(r'(\buser:\s*)"[^"]*"', lambda m: m.group(1) + json.dumps(user), text)
-    text, n_pw = re.subn(r'(\bpassword:\s*)"[^"]*"', lambda m: m.group(1) + json.dumps(password), text)
-    if n_user != 1 or n_pw != 1:
-        raise ValueError("the client template must hold exactly one user and one password")
-    return text
+SECURITY_DOC = REPO / "docs" / "security.md"
 
 
-def write_secrets(out: str | Path, users: list[str]) -> dict[str, str]:
-    """users.txt plus one client config per user in ``out`` (mode 0600); returns the passwords."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    out.chmod(0o700)
-    passwords = {u: _secrets.token_urlsafe(24) for u in users}
-    lines = "".join(f"{u}:{p}\n" for u, p in passwords.items())
-    files = {"users.txt": lines, **{f"{u}.json5": client_config(u, p) for u, p in passwords.items()}}
-    for name, text in files.items():
-        path = out / name
-        path.write_text(text)
-        path.chmod(0o600)
-    return passwords
+def generated(section: dict | None = None) -> dict[Path, str]:
+    """Every committed file this script makes, with the text it should hold."""
+    section = access_control() if section is None else section
+    out = {HERE / n: render_router(n, section) for n in ROUTER_FILES}
+    out[SECURITY_DOC] = acl_matrix.with_matrix(SECURITY_DOC.read_text(), access_control())
+    return out
 
 
 def _options(p: argparse.ArgumentParser) -> None:
@@ -301,33 +321,36 @@ def _scope(args) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
-    for name, help_ in (("write", "rewrite the committed router configs"),
-                        ("check", "exit 1 if the committed router configs are not what the script makes"),
+    for name, help_ in (("write", "rewrite the committed router configs and the matrix of docs/security.md"),
+                        ("check", "exit 1 if the committed files are not what the script makes"),
                         ("print", "print the access_control section as JSON"),
-                        ("secrets", "write users.txt and one client config per identity into OUT")):
+                        ("secrets", "write the certificates, passwords and Kubernetes Secrets of a deployment into OUT")):
         p = sub.add_parser(name, help=help_)
         if name == "secrets":
-            p.add_argument("out", help="folder for the secrets (created, mode 0700)")
+            p.add_argument("out", help="folder for the secrets (created, mode 0700), e.g. deploy/secrets")
+            p.add_argument("--router-names", default=",".join(ROUTER_NAMES),
+                           help="DNS names and addresses the router's certificate is valid for "
+                                f"(default: {','.join(ROUTER_NAMES)})")
         if name != "check":
             _options(p)
     args = parser.parse_args(argv)
     if args.cmd == "check":
-        stale = [n for n in ROUTER_FILES if (HERE / n).read_text() != render_router(n)]
-        for n in stale:
-            print(f"{HERE / n} is stale: run make_acl.py write", file=sys.stderr)
+        stale = [path for path, text in generated().items() if path.read_text() != text]
+        for path in stale:
+            print(f"{path} is stale: run make_acl.py write", file=sys.stderr)
         return 1 if stale else 0
     section = access_control(**_scope(args))
     if args.cmd == "print":
         print(json.dumps(section, indent=2))
     elif args.cmd == "write":
-        for n in ROUTER_FILES:
-            (HERE / n).write_text(render_router(n, section))
-            print(f"wrote {HERE / n}")
+        for path, text in generated(section).items():
+            path.write_text(text)
+            print(f"wrote {path}")
     else:
-        # Router links authenticate by certificate (router-mtls-acl.json5), not password.
-        users = [p["id"] for p in section["policies"] if p["id"] != ROUTER_USER]
-        write_secrets(args.out, users)
-        print(f"wrote {args.out}/users.txt and {len(users)} client configs ({', '.join(users)})")
+        users = users_of(section)
+        provision(args.out, users, [n for n in args.router_names.split(",") if n])
+        print(f"wrote {args.out}: tls/ (move tls/ca-key.pem offline), auth/users.txt, {len(users)} client configs "
+              f"in auth/ ({', '.join(users)}) and kubernetes.yaml")
     return 0
 
 
