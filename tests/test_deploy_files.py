@@ -1,8 +1,9 @@
 """deploy/: every file parses, and what it names (commands, flags, ports, paths, hosts)
 matches the CLI and the zenoh configs. No docker engine or cluster runs here, so the
-Dockerfile, the compose file and the Kubernetes manifests are checked by parsing only;
-the zenoh configs are also run: the embedded router starts from deploy/zenoh/router.json5
-and services connect with deploy/zenoh/client.json5, one router or two.
+Dockerfile, the compose file and the Kubernetes manifests are checked by parsing only
+(tests/test_deploy_secrets.py checks who mounts which secret); the zenoh configs are also
+run: the embedded router starts from deploy/zenoh/router-local.json5 and services connect
+with deploy/zenoh/client-local.json5, one router or two.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import zenoh
 
 from _zenoh_harness import DEPLOY, REPO, ZENOH, client_conf, free_port, router, until_received, wait_for
 from slearn.services import cli
+from slearn.services.router import router as router_service
 from slearn.shared import keys
 
 IMAGE_ZENOH = "/etc/slearn/zenoh/"
@@ -256,22 +258,25 @@ def container_argv(entrypoint: list[str] | None, command: list[str] | None, env:
 
 def test_zenoh_configs_parse_and_agree_on_mode_port_and_transport():
     files = sorted(ZENOH.rglob("*.json5"))
-    assert {f.relative_to(ZENOH).as_posix() for f in files} >= {
-        "router.json5", "client.json5", "tls/router-tls.json5", "tls/router-mtls.json5", "tls/client-tls.json5",
-        "tls/client-mtls.json5", "acl/router-acl.json5", "acl/router-mtls-acl.json5", "acl/client-acl.json5"}
+    assert {f.relative_to(ZENOH).as_posix() for f in files} == {
+        "router-local.json5", "client-local.json5", "tls/client-tls.json5", "tls/client-mtls.json5",
+        "acl/router-acl.json5", "acl/router-mtls-acl.json5", "acl/client-acl.json5"}
     for f in files:
         mode = zenoh_json(f, "mode")
         assert zenoh_json(f, "scouting/multicast/enabled") is False, f
         tls = zenoh_json(f, "transport/link/tls")
         secure = f.parent.name in ("tls", "acl")
-        proto = "tls" if secure else "tcp"
+        # The open configs are for one trusted machine: loopback only. Everything that
+        # reaches beyond it is TLS, and its routers authenticate and apply the ACL.
+        endpoint = f"tls/{{}}:{ROUTER_PORT}" if secure else f"tcp/127.0.0.1:{ROUTER_PORT}"
         if mode == "router":
             (listen,) = zenoh_json(f, "listen/endpoints")
-            assert listen == f"{proto}/0.0.0.0:{ROUTER_PORT}", f
+            assert listen == endpoint.format("0.0.0.0"), f
+            assert router_service.exposure(zenoh.Config.from_file(str(f))) is None, f"{f} is open beyond loopback"
         else:
             assert mode == "client", f
             (connect,) = zenoh_json(f, "connect/endpoints")
-            assert connect == f"{proto}/router:{ROUTER_PORT}", f  # `router`: the compose / k8s service
+            assert connect == endpoint.format("router"), f  # `router`: the compose / k8s service
             assert zenoh_json(f, "listen/endpoints") == [], f
         if secure:
             assert zenoh_json(f, "transport/link/protocols") == ["tls"], f"{f} must refuse plain TCP"
@@ -283,7 +288,11 @@ def test_zenoh_configs_parse_and_agree_on_mode_port_and_transport():
             mtls = "mtls" in f.name
             assert bool(tls["enable_mtls"]) is mtls, f
             if mtls:
-                assert tls["connect_certificate"] and tls["connect_private_key"], f
+                # A router connects to other routers with its link certificate, never its
+                # server one (make-certs.sh issues each for one use only).
+                own = "router-link" if mode == "router" else "client"
+                assert (tls["connect_certificate"], tls["connect_private_key"]) == (
+                    f"/etc/slearn/tls/{own}.pem", f"/etc/slearn/tls/{own}-key.pem"), f
         else:
             assert zenoh_json(f, "transport/link/protocols") is None, f
         acl = zenoh_json(f, "access_control")
@@ -311,14 +320,29 @@ def test_acl_router_configs_are_what_make_acl_generates():
     publishers = {r["id"].split("/")[0] for r in section["rules"]
                   if changes in r["key_exprs"] and "put" in r["messages"] and r["flows"] == ["ingress"]}
     assert publishers == {"engine-main"}, "only the engine may publish library changes"
+    goals = keys.key(keys.DEFAULT_NAMESPACE, keys.PLANNER_GOALS)
+    setters = {r["id"].split("/")[0] for r in section["rules"]
+               if goals in r["key_exprs"] and "put" in r["messages"] and r["flows"] == ["ingress"]}
+    assert setters == {"operator"}, "only the operator identity may set the planners' goals"
+    client_sends = {m for r in section["rules"] if r["id"].startswith("client/") and "ingress" in r["flows"]
+                    for m in r["messages"]}
+    assert client_sends <= {"query", "declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"}, \
+        "the client identity (status, query) sends nothing but questions"
+    # Router links: certificate only (no password can log in as a router), both CNs.
+    (route,) = [p for p in section["policies"] if p["id"] == acl.ROUTER_LINK]
+    subjects = {s["id"]: {k: v for k, v in s.items() if v is not None} for s in section["subjects"]}
+    assert [subjects[s] for s in route["subjects"]] == [
+        {"id": "router-link#cert", "cert_common_names": ["router-link"]}, {"id": "router#cert", "cert_common_names": ["router"]}]
+    assert not any(set(s.get("usernames") or []) & {"router", "router-link"} for s in section["subjects"])
 
 
-def test_embedded_router_runs_router_json5_and_services_connect_with_client_json5(tmp_path):
+def test_embedded_router_runs_router_local_and_services_connect_with_client_local(tmp_path):
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    # Exactly the documented command line, the file unchanged: only the address is the test's.
-    with router(tmp_path, ZENOH / "router.json5", ep):
-        client = ZENOH / "client.json5"
+    # Exactly the documented command line, the file unchanged: only the port is the test's.
+    with router(tmp_path, ZENOH / "router-local.json5", ep) as r:
+        assert "WARNING" not in r.output(), "a loopback router warned"
+        client = ZENOH / "client-local.json5"
         with zenoh.open(client_conf(ep, client)) as a, zenoh.open(client_conf(ep, client)) as b:
             assert a.info.routers_zid() and a.info.routers_zid() == b.info.routers_zid()
             got = []
@@ -326,13 +350,14 @@ def test_embedded_router_runs_router_json5_and_services_connect_with_client_json
             until_received(lambda m: a.put("slearn/test/world/w0/state", m), got, b"state")
 
 
-def test_two_routers_from_router_json5_form_one_network(tmp_path):
-    """Beyond one machine: router B connects to router A; a world on A reaches a planner on B."""
+def test_two_routers_from_router_local_form_one_network(tmp_path):
+    """Router B connects to router A; a world on A reaches a planner on B (across machines:
+    the same under mTLS and the ACL, tests/test_security.py)."""
     pa, pb = free_port(), free_port()
     ea, eb = f"tcp/127.0.0.1:{pa}", f"tcp/127.0.0.1:{pb}"
-    with router(tmp_path, ZENOH / "router.json5", ea, "router-a"), \
-            router(tmp_path, ZENOH / "router.json5", eb, "router-b", "--connect", ea):
-        client = ZENOH / "client.json5"
+    with router(tmp_path, ZENOH / "router-local.json5", ea, "router-a"), \
+            router(tmp_path, ZENOH / "router-local.json5", eb, "router-b", "--connect", ea):
+        client = ZENOH / "client-local.json5"
         with zenoh.open(client_conf(ea, client)) as world, zenoh.open(client_conf(eb, client)) as planner:
             assert world.info.routers_zid() != planner.info.routers_zid()
             got = []
@@ -345,18 +370,18 @@ def test_two_routers_from_router_json5_form_one_network(tmp_path):
 
 
 
-def test_a_client_with_client_json5_comes_back_when_its_router_restarts(tmp_path):
+def test_a_client_with_client_local_comes_back_when_its_router_restarts(tmp_path):
     """A router can be restarted (upgraded, moved) without restarting the services on it."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     got = []
-    first = router(tmp_path, ZENOH / "router.json5", ep, "router-1")
+    first = router(tmp_path, ZENOH / "router-local.json5", ep, "router-1")
     try:
-        with zenoh.open(client_conf(ep, ZENOH / "client.json5")) as service:
+        with zenoh.open(client_conf(ep, ZENOH / "client-local.json5")) as service:
             service.declare_subscriber(keys.key("default", keys.WORLD_STATE), lambda s: got.append(s.payload.to_bytes()))
             with zenoh.open(client_conf(ep)) as other:
                 until_received(lambda m: other.put(keys.key("default", keys.WORLD_STATE, "w0"), m), got, b"before")
             first.stop()
-            with router(tmp_path, ZENOH / "router.json5", ep, "router-2"), zenoh.open(client_conf(ep)) as other:
+            with router(tmp_path, ZENOH / "router-local.json5", ep, "router-2"), zenoh.open(client_conf(ep)) as other:
                 until_received(lambda m: other.put(keys.key("default", keys.WORLD_STATE, "w0"), m), got, b"after", 30)
     finally:
         first.stop()
@@ -395,7 +420,8 @@ def test_dockerfile_builds_from_the_repository_and_runs_slearn():
     assert ops.index("USER") > max(i for i, op in enumerate(ops) if op == "RUN")
     # The build context is the repository: only what the image needs, never a key.
     ignore = (DEPLOY / "Dockerfile.dockerignore").read_text().splitlines()
-    assert "**" in ignore and "deploy/zenoh/**/*.pem" in ignore and not any(".venv" in l and l.startswith("!") for l in ignore)
+    assert "**" in ignore and "deploy/zenoh/**/*.pem" in ignore and "deploy/secrets" in ignore
+    assert not any((".venv" in l or "secrets" in l) and l.startswith("!") for l in ignore)
     for op, rest in ins:  # everything the image copies is let into the context
         if op == "COPY" and not rest.startswith("--from"):
             for src in rest.split()[:-1]:
@@ -405,20 +431,34 @@ def test_dockerfile_builds_from_the_repository_and_runs_slearn():
 # -- docker compose ----------------------------------------------------------------------
 
 
-def test_compose_runs_router_engine_planner_and_scalable_worlds():
+def identity_of(args) -> str:
+    """The identity a service logs in as: its config is /etc/slearn/auth/<identity>.json5."""
+    m = re.fullmatch(r"/etc/slearn/auth/(.+)\.json5", args.zenoh_config)
+    assert m, f"{args.zenoh_config}: not an identity's config"
+    return m.group(1)
+
+
+def check_identity(argv: list[str], args) -> None:
+    """A service runs as the identity of its role and id, so the ACL lets it do its job."""
+    role_id = {"engine": getattr(args, "id", None) or keys.DEFAULT_ENGINE}.get(argv[0], getattr(args, "id", None))
+    assert identity_of(args) == make_acl().username(keys.DEFAULT_NAMESPACE, argv[0], role_id), argv
+
+
+def test_compose_runs_router_engine_planner_and_worlds_with_their_identities():
     (compose,) = load_yaml(DEPLOY / "compose.yaml")
     services = compose["services"]
-    assert set(services) == {"router", "engine", "planner", "world"}
+    assert set(services) == {"router", "engine", "planner", "world-w0", "world-w1"}
     for name, svc in services.items():
         assert (DEPLOY / svc["build"]["context"] / svc["build"]["dockerfile"]).resolve() == DEPLOY / "Dockerfile", name
-        argv = container_argv(svc.get("entrypoint"), svc.get("command"), {"$(hostname)": "3f2a9c1b7d4e"})
+        argv = container_argv(svc.get("entrypoint"), svc.get("command"), {})
         args = slearn_args(argv)
-        assert argv[0] == name, f"service {name} runs `slearn {argv[0]}`"
-        if name != "router":  # clients reach the router by its service name
-            assert args.zenoh_config == IMAGE_ZENOH + "client.json5", name
+        assert name.split("-")[0] == argv[0], f"service {name} runs `slearn {argv[0]}`"
+        if name != "router":  # clients reach the router by its service name, over TLS
+            check_identity(argv, args)
             (ep,) = zenoh_json(image_file(args.zenoh_config), "connect/endpoints")
-            assert ep == f"tcp/router:{ROUTER_PORT}" and "router" in services, name
+            assert ep == f"tls/router:{ROUTER_PORT}" and "router" in services, name
     router_args = slearn_args(services["router"]["command"])
+    assert router_args.zenoh_config == IMAGE_ZENOH + "acl/router-acl.json5", "the default router authenticates"
     listen = zenoh_json(image_file(router_args.zenoh_config), "listen/endpoints")
     assert services["router"]["ports"] == [f"{endpoint_port(listen[0])}:{endpoint_port(listen[0])}"]
     engine = services["engine"]
@@ -426,8 +466,6 @@ def test_compose_runs_router_engine_planner_and_scalable_worlds():
     volume, target = engine["volumes"][0].split(":")[:2]
     assert target == data and volume in compose["volumes"], "the library lives on a named volume"
     assert engine["deploy"]["replicas"] == 1, "the engine is the single writer"
-    assert services["world"]["deploy"]["replicas"] >= 1
-    assert "hostname" in services["world"]["entrypoint"][2], "each world replica needs its own id"
 
 
 # -- Kubernetes --------------------------------------------------------------------------
@@ -445,13 +483,7 @@ def k8s_objects() -> dict[tuple[str, str], dict]:
 
 def pod_argv(obj: dict) -> list[tuple[dict, list[str]]]:
     spec = obj["spec"]["template"]["spec"]
-    out = []
-    for c in spec["containers"]:
-        env = {e["name"]: "world-5d8f7c9b6-x2x9k" for e in c.get("env", [])}
-        env |= {"${HOSTNAME##*-}": "3"}
-        argv = container_argv(c.get("command"), c.get("args"), env)
-        out.append((c, argv))
-    return out
+    return [(c, container_argv(c.get("command"), c.get("args"), {})) for c in spec["containers"]]
 
 
 def test_kubernetes_manifests_match_the_cli_and_the_router_port():
@@ -459,20 +491,27 @@ def test_kubernetes_manifests_match_the_cli_and_the_router_port():
     for r in kust["resources"]:
         assert (DEPLOY / "k8s" / r).is_file(), r
     objs = k8s_objects()
-    assert {("Deployment", n) for n in ("router", "engine", "planner", "world")} <= set(objs)
+    workloads = {name for kind, name in objs if kind in ("Deployment", "StatefulSet")}
+    assert workloads == {"router", "engine", "planner", "world-w0", "world-w1"}
     for (kind, name), obj in objs.items():
         if kind in ("Deployment", "StatefulSet"):
             assert obj["spec"]["selector"]["matchLabels"].items() <= obj["spec"]["template"]["metadata"]["labels"].items()
             for container, argv in pod_argv(obj):
                 args = slearn_args(argv)
-                assert container["image"] == "slearn" and argv[0] in ("router", "engine", "planner", "world"), name
+                assert container["image"] == "slearn" and argv[0] == name.split("-")[0], name
                 if argv[0] != "router":
+                    check_identity(argv, args)
                     (ep,) = zenoh_json(image_file(args.zenoh_config), "connect/endpoints")
                     host, port = ep.split("/")[1].rsplit(":", 1)
                     service = objs[("Service", host)]
                     assert int(port) in [p["port"] for p in service["spec"]["ports"]], name
+    # Worlds of one id never overlap: one pod each, replaced by Recreate.
+    for name in ("world-w0", "world-w1"):
+        assert objs[("Deployment", name)]["spec"]["replicas"] == 1
+        assert objs[("Deployment", name)]["spec"]["strategy"]["type"] == "Recreate"
     router_dep, router_svc = objs[("Deployment", "router")], objs[("Service", "router")]
     ((container, argv),) = pod_argv(router_dep)
+    assert slearn_args(argv).zenoh_config == IMAGE_ZENOH + "acl/router-acl.json5", "the default router authenticates"
     (listen,) = zenoh_json(image_file(slearn_args(argv).zenoh_config), "listen/endpoints")
     assert [p["containerPort"] for p in container["ports"]] == [endpoint_port(listen)]
     assert [(p["port"], p["targetPort"]) for p in router_svc["spec"]["ports"]] == [(endpoint_port(listen),) * 2]
@@ -480,23 +519,9 @@ def test_kubernetes_manifests_match_the_cli_and_the_router_port():
     engine = objs[("Deployment", "engine")]
     assert engine["spec"]["replicas"] == 1 and engine["spec"]["strategy"]["type"] == "Recreate"
     ((container, argv),) = pod_argv(engine)
-    (mount,) = container["volumeMounts"]
-    assert mount["mountPath"] == slearn_args(argv).data
+    (mount,) = [m for m in container["volumeMounts"] if m["mountPath"] == slearn_args(argv).data]
     (vol,) = [v for v in engine["spec"]["template"]["spec"]["volumes"] if v["name"] == mount["name"]]
     assert ("PersistentVolumeClaim", vol["persistentVolumeClaim"]["claimName"]) in objs
-    world = objs[("Deployment", "world")]
-    assert world["spec"]["replicas"] >= 1
-    ((container, argv),) = pod_argv(world)
-    (env,) = container["env"]
-    assert env["valueFrom"]["fieldRef"]["fieldPath"] == "metadata.name"
-    assert f"$({env['name']})" in container["args"], "each world pod is named after its pod"
-    # The ACL variant: pod world-acl-<i> logs in as world-w<i>, an identity make_acl.py provisions.
-    acl_world = objs[("StatefulSet", "world-acl")]
-    ((container, argv),) = pod_argv(acl_world)
-    args = slearn_args(argv)
-    assert (args.id, args.zenoh_config) == ("w3", "/etc/slearn/auth/world-w3.json5")
-    mounts = {m["mountPath"] for m in container["volumeMounts"]}
-    assert mounts == {"/etc/slearn/auth", "/etc/slearn/tls"}
 
 
 def test_every_router_enforces_the_message_size_limits_of_shared_schemas():
@@ -516,7 +541,7 @@ def test_every_router_enforces_the_message_size_limits_of_shared_schemas():
         "changes": ({"put"}, {any_key(keys.ENGINE_CHANGES)}, LIMITS["changes"]),
     }
     routers = [f for f in ZENOH.rglob("*.json5") if zenoh_json(f, "mode") == "router"]
-    assert len(routers) == 5
+    assert len(routers) == 3
     for f in routers:
         got = {r["id"]: (set(r["messages"]), set(r["key_exprs"]), r["size_limit"]) for r in zenoh_json(f, "low_pass_filter")}
         assert got == expected, f

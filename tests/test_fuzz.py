@@ -8,7 +8,7 @@ service is still up and still does its job, every query got exactly one answer, 
 bad payload was counted, and the engine's library (version, content, journal files) is
 what it was. tests/test_bad_input.py checks one payload of each kind of error exactly;
 this is the volume. Three crashes it found (now fixed) have a test each; the last test
-checks the size limits that deploy/zenoh/router.json5 enforces at the router, at the byte.
+checks the size limits that deploy/zenoh/router-local.json5 enforces at the router, at the byte.
 """
 
 from __future__ import annotations
@@ -398,7 +398,7 @@ def test_planner_survives_a_state_without_a_move_number(stack, planar):
 
 def test_router_json5_drops_messages_over_the_limits_at_the_byte(tmp_path):
     ep = f"tcp/127.0.0.1:{free_port()}"
-    with router(tmp_path, ZENOH / "router.json5", ep):
+    with router(tmp_path, ZENOH / "router-local.json5", ep):
         with zenoh.open(client_conf(ep)) as tx, zenoh.open(client_conf(ep)) as rx:
             got = []
             rx.declare_subscriber(f"slearn/{NS}/**", lambda x: got.append((str(x.key_expr), len(x.payload.to_bytes()))))

@@ -50,7 +50,7 @@ def matrix_keys(ns: str = K.DEFAULT_NAMESPACE) -> list[str]:
 def rules_of(section: dict, identity: str) -> list[dict]:
     """The allow rules that apply to a session logged in (or with a certificate) as ``identity``."""
     subjects = {s["id"] for s in section["subjects"]
-                if identity in s.get("usernames", []) or identity in s.get("cert_common_names", [])}
+                if identity in (s.get("usernames") or []) or identity in (s.get("cert_common_names") or [])}
     ids = {r for p in section["policies"] if subjects & set(p["subjects"]) for r in p["rules"]}
     return [r for r in section["rules"] if r["id"] in ids and r["permission"] == "allow"]
 
