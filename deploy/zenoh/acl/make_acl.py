@@ -39,7 +39,8 @@ REPO = HERE.parents[2]
 sys.path.insert(0, str(HERE))
 
 import acl_matrix  # noqa: E402
-from provision import ROUTER_NAMES, client_config, provision, write_secrets  # noqa: E402,F401 (the tests use them)
+import provision  # noqa: E402
+from provision import write_secrets  # noqa: E402,F401 (the tests use it)
 
 from slearn.shared import keys as K  # noqa: E402
 
@@ -328,9 +329,9 @@ def main(argv: list[str] | None = None) -> int:
         p = sub.add_parser(name, help=help_)
         if name == "secrets":
             p.add_argument("out", help="folder for the secrets (created, mode 0700), e.g. deploy/secrets")
-            p.add_argument("--router-names", default=",".join(ROUTER_NAMES),
+            p.add_argument("--router-names", default=",".join(provision.ROUTER_NAMES),
                            help="DNS names and addresses the router's certificate is valid for "
-                                f"(default: {','.join(ROUTER_NAMES)})")
+                                f"(default: {','.join(provision.ROUTER_NAMES)})")
         if name != "check":
             _options(p)
     args = parser.parse_args(argv)
@@ -348,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"wrote {path}")
     else:
         users = users_of(section)
-        provision(args.out, users, [n for n in args.router_names.split(",") if n])
+        provision.provision(args.out, users, [n for n in args.router_names.split(",") if n])
         print(f"wrote {args.out}: tls/ (move tls/ca-key.pem offline), auth/users.txt, {len(users)} client configs "
               f"in auth/ ({', '.join(users)}) and kubernetes.yaml")
     return 0
