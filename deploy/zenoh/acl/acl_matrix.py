@@ -13,12 +13,14 @@ from __future__ import annotations
 
 from slearn.shared import keys as K
 
-# operation -> the (flow, message) pairs it needs on its key. A sender (a putter, a
-# querier) only sends once it knows that a subscriber (a queryable) exists, so it needs
-# that declaration passed on to it too.
+# operation -> the (flow, message) pairs it needs on its key. A session's put and get are
+# sent whether or not the session knows of a subscriber or queryable, so the ingress rule
+# (and, for a get, the reply coming back) is what decides; a Publisher also waits to be
+# told of a subscriber (egress declare_subscriber), which the generator grants with every
+# put (``publishers_are_told``).
 OPS: dict[str, tuple[tuple[str, str], ...]] = {
-    "put": (("ingress", "put"), ("egress", "declare_subscriber")),
-    "get": (("ingress", "query"), ("egress", "declare_queryable"), ("egress", "reply")),
+    "put": (("ingress", "put"),),
+    "get": (("ingress", "query"), ("egress", "reply")),
     "subscribe": (("ingress", "declare_subscriber"), ("egress", "put")),
     "answer": (("ingress", "declare_queryable"), ("egress", "query"), ("ingress", "reply")),
     "token": (("ingress", "liveliness_token"),),
@@ -63,6 +65,15 @@ def allowed(section: dict, identity: str, key: str, op: str) -> bool:
     return all(any(flow in r["flows"] and message in r["messages"]
                    and any(zenoh.KeyExpr(e).includes(zenoh.KeyExpr(key)) for e in r["key_exprs"]) for r in rules)
                for flow, message in OPS[op])
+
+
+def publishers_are_told(section: dict, identity: str, key: str) -> bool:
+    """Whether a Publisher of ``identity`` on ``key`` learns of the subscribers there."""
+    import zenoh
+
+    return any("egress" in r["flows"] and "declare_subscriber" in r["messages"]
+               and any(zenoh.KeyExpr(e).includes(zenoh.KeyExpr(key)) for e in r["key_exprs"])
+               for r in rules_of(section, identity))
 
 
 def matrix(section: dict, identities=COLUMNS, keys_=None) -> dict[tuple[str, str], tuple[str, ...]]:
