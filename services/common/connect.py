@@ -44,15 +44,20 @@ def diagnose(conf) -> list[str]:
     return [f"{ep}: {why(ep, conf)}" for ep in endpoints]
 
 
-def why(endpoint: str, conf, timeout: float = 3.0) -> str:
+def split_endpoint(endpoint: str) -> tuple[str, str, str]:
+    """``tls/[::1]:7447?x#y`` -> ("tls", "::1", "7447"); a path endpoint's host is its path."""
     proto, _, address = endpoint.split("#")[0].split("?")[0].partition("/")
+    host, _, port = address.rpartition(":") if ":" in address else (address, "", "")
+    return proto, host.strip("[]"), port
+
+
+def why(endpoint: str, conf, timeout: float = 3.0) -> str:
+    proto, host, port = split_endpoint(endpoint)
     allowed = _get(conf, "transport/link/protocols")
     if allowed and proto not in allowed:
         return f"this config allows only {', '.join(allowed)} links (transport/link/protocols), not {proto}"
     if proto not in ("tcp", "tls"):
         return f"cannot check a {proto} endpoint"
-    host, _, port = address.rpartition(":")
-    host = host.strip("[]")
     try:
         raw = socket.create_connection((host, int(port)), timeout=timeout)
     except (OSError, ValueError) as e:

@@ -20,6 +20,7 @@ import signal
 import sys
 import threading
 
+from slearn.services.common.connect import split_endpoint
 from slearn.services.common.zenoh_config import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
 
 log = logging.getLogger("slearn.router")
@@ -30,10 +31,9 @@ def add_arguments(p) -> None:
 
 
 def _local(endpoint: str) -> bool:
-    proto, _, address = endpoint.split("#")[0].split("?")[0].partition("/")
+    proto, host, _ = split_endpoint(endpoint)
     if proto.startswith("unixsock"):
         return True
-    host = address.rpartition(":")[0].strip("[]")
     try:
         return host == "localhost" or ipaddress.ip_address(host).is_loopback
     except ValueError:  # a host name: reachable from wherever it resolves
@@ -75,10 +75,15 @@ def serve(conf, stop: threading.Event) -> None:
     log.info("router stopped")
 
 
-def main(args) -> int:
+def router_config(args):
+    """The session config of `slearn router ARGS`: loopback unless told otherwise."""
     if not args.listen and not args.zenoh_config:
         args.listen = [DEFAULT_ENDPOINT]
-    conf = zenoh_config(args)
+    return zenoh_config(args)
+
+
+def main(args) -> int:
+    conf = router_config(args)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
