@@ -1,27 +1,23 @@
-"""The Engine without Zenoh: ingest, journal recovery, retries, catch-up and snapshot pages."""
+"""The Engine without Zenoh: ingest, journal recovery, damage, a full disk, catch-up and snapshot pages.
+
+Every recovery is the Engine's own (a new Engine on the folder, or on a copy of it), and
+every test that damages a file checks that nothing acknowledged is lost beyond what the
+damage destroyed, and that nothing damaged is loaded.
+"""
+
+import os
 
 import numpy as np
+import pytest
 
 from slearn.services.engine.engine import Engine, EngineConfig
-from slearn.services.world import describe_world
 from slearn.shared import schemas as S
-from slearn.shared.channels import ChannelLayout
-
-WORLD = describe_world("planar")
-LAYOUT = ChannelLayout.from_list(WORLD["layout"])
-GOAL = LAYOUT.offset("goal")
+from storage_helpers import LAYOUT, WORLD, episode, fill, flip, ingest, offline, record_spans, small_disk
 
 
-def episode(i: int, moves: int = 2, goal: bool = True) -> dict:
-    states = [LAYOUT.sparse([3 + k, 40 + i, 450 + k]) for k in range(moves)]
-    states.append(LAYOUT.sparse([4, 41 + i, 460] + ([GOAL] if goal else [])))
-    return {"t": "episode", "id": f"t:{i}:{moves}", "worker": "w0", "progress": 0.0, "goal": goal,
-            "states": [S.encode_state(LAYOUT, s) for s in states], "commands": bytes([4, 4, 0] * moves), "plans": []}
-
-
-def ingest(engine, *eps):
-    replies, pub = engine.ingest_batch([S.pack({"t": "batch", "episodes": list(eps)})])
-    return S.unpack(replies[0], "query"), pub
+def since(engine, version, epoch=None):
+    msg = {"t": "since", "version": version, **({"epoch": epoch} if epoch else {})}
+    return S.unpack(engine.since(S.pack(msg)), "changes")
 
 
 def test_careless_episodes_up_to_twice_max_moves_are_accepted(tmp_path):
@@ -32,26 +28,165 @@ def test_careless_episodes_up_to_twice_max_moves_are_accepted(tmp_path):
     assert ack["ids"] == [] and ack["rejected"][0][1] == "schema"
 
 
-def test_restart_recovers_every_acknowledged_episode(tmp_path):
+def test_restart_recovers_every_acknowledged_episode_and_keeps_the_epoch_chain(tmp_path):
     cfg = EngineConfig(data_dir=str(tmp_path), snapshot_every=3)
     engine = Engine(WORLD, cfg)
     for i in range(7):  # two snapshots and a journal tail
         ack, pub = ingest(engine, episode(i))
         assert ack["ids"] == [f"t:{i}:2"] and pub is not None
     state = (engine.library.version, engine.library.next_id, len(engine.library), engine.library_id)
-    # No close(): as if killed. The journal holds what the snapshots do not.
+    epoch = engine.epochs.current
+    engine.close(save=False)  # as if killed: the journal holds what the snapshots do not
     again = Engine(WORLD, EngineConfig(data_dir=str(tmp_path), snapshot_every=3))
     assert (again.library.version, again.library.next_id, len(again.library), again.library_id) == state
+    assert again.epochs.current != epoch and again.storage["lost_records"] == 0
+    # A replica of the old epoch holds a prefix of this history: it catches up, it does not reload.
+    reply = since(again, state[0], epoch)
+    assert not reply.get("snapshot_needed") and reply["epoch"] == again.epochs.current
     # A retried episode is a duplicate, not a second copy.
     ack, pub = ingest(again, episode(6))
     assert ack["ids"] == [] and ack["duplicates"] == ["t:6:2"] and pub is None
-    # A torn last record is cut off; everything before it survives.
-    segment = sorted(tmp_path.glob("journal-*.log"))[-1]
-    ingest(again, episode(8))
-    with open(segment, "ab") as f:
-        f.write(b"\x10\x00\x00\x00garbage")
-    third = Engine(WORLD, EngineConfig(data_dir=str(tmp_path)))
+    again.close(save=False)
+    assert Engine(WORLD, EngineConfig(data_dir=str(tmp_path))).library.version == state[0]
+
+
+def test_a_second_engine_on_the_same_folder_refuses(tmp_path):
+    engine = Engine(WORLD, EngineConfig(data_dir=str(tmp_path)))
+    with pytest.raises(SystemExit, match="in use by another engine"):
+        Engine(WORLD, EngineConfig(data_dir=str(tmp_path)))
+    engine.close()
+
+
+def journal_of(tmp_path, n: int):
+    """An engine folder whose newest segment holds ``n`` acknowledged episodes, one record each."""
+    engine = Engine(WORLD, EngineConfig(data_dir=str(tmp_path / "data"), snapshot_every=10**9))
+    versions = []
+    for i in range(n):
+        ack, _ = ingest(engine, episode(i))
+        assert ack["ids"] == [f"t:{i}:2"]
+        versions.append(engine.library.version)
+    epoch = engine.epochs.current
+    engine.close(save=False)
+    segment = sorted((tmp_path / "data").glob("journal-*.wal"))[-1]
+    return segment, versions, epoch
+
+
+def test_an_unfinished_last_record_is_a_torn_tail_not_a_loss(tmp_path):
+    segment, versions, _ = journal_of(tmp_path, 5)
+    start, end, rec = record_spans(segment)[-1]
+    data = segment.read_bytes()
+    segment.write_bytes(data + data[start : start + (end - start) // 2])  # a crash halfway through a write
+    size = segment.stat().st_size
+    again = Engine(WORLD, EngineConfig(data_dir=str(tmp_path / "data")))
+    assert again.library.version == versions[-1] and set(again.seen) == {f"t:{i}:2" for i in range(5)}
+    assert again.storage["unfinished_tails"] == 1 and again.storage["lost_records"] == 0
+    assert not (tmp_path / "data" / "quarantine").exists() and segment.stat().st_size == size  # nothing cut
+    # The next run writes to a new segment, so the torn tail never sits before a record.
+    ack, _ = ingest(again, episode(9))
+    assert ack["ids"] == ["t:9:2"]
+    again.close(save=False)
+    third = offline(tmp_path / "data", tmp_path)
+    assert "t:9:2" in third.seen and third.storage["lost_records"] == 0
+
+
+def test_a_damaged_record_in_the_middle_is_reported_and_every_other_one_recovered(tmp_path):
+    segment, versions, epoch = journal_of(tmp_path, 10)
+    spans = record_spans(segment)
+    episodes = [s for s in spans if s[2]["t"] == "episode"]
+    start, end, rec = episodes[4]
+    assert rec["id"] == "t:4:2"
+    flip(segment, start + (end - start) * 3 // 4)  # inside the body: the CRC catches it
+    size = segment.stat().st_size
+    again = Engine(WORLD, EngineConfig(data_dir=str(tmp_path / "data"), snapshot_every=10**9))
+    assert again.storage["lost_records"] == 1 and again.storage["lost_episode_ids"] == ["t:4:2"]
+    assert again.errors["journal.lost"] == 1
+    assert set(again.seen) == {f"t:{i}:2" for i in range(10)} - {"t:4:2"}  # every intact record is back
+    assert segment.exists() and segment.stat().st_size == size  # not truncated, not deleted
+    (copy,) = (tmp_path / "data" / "quarantine").iterdir()
+    assert copy.read_bytes() == segment.read_bytes()
+    # The new epoch starts before the loss: a replica that saw the lost record reloads, one before it catches up.
+    assert since(again, versions[-1], epoch)["snapshot_needed"]
+    assert since(again, versions[3], epoch).get("snapshot_needed") is None
+    again.close(save=False)
+    # Recovery wrote a snapshot of what it rebuilt, so the damage is not found again.
+    third = offline(tmp_path / "data", tmp_path)
+    assert third.storage["lost_records"] == 0 and set(third.seen) == set(again.seen)
     assert third.library.version == again.library.version
+
+
+def test_damage_at_the_end_of_a_complete_record_is_not_taken_for_a_torn_tail(tmp_path):
+    segment, versions, _ = journal_of(tmp_path, 4)
+    start, end, rec = record_spans(segment)[-1]
+    flip(segment, end - 2)  # the whole last record is there, and its CRC fails: it was acknowledged
+    again = Engine(WORLD, EngineConfig(data_dir=str(tmp_path / "data")))
+    assert again.storage["lost_records"] >= 1 and again.storage["lost_episode_ids"] == [rec["id"]]
+    assert again.library.version == versions[-2]
+    assert any((tmp_path / "data" / "quarantine").iterdir())
+    again.close()
+
+
+def test_a_damaged_snapshot_falls_back_to_the_previous_one_and_the_journal(tmp_path):
+    data = tmp_path / "data"
+    engine = Engine(WORLD, EngineConfig(data_dir=str(data), snapshot_every=4))
+    for i in range(9):
+        ingest(engine, episode(i))
+    before = engine.library.snapshot()
+    engine.close()  # a snapshot at exit
+    snaps = sorted(data.glob("snapshot-*.snap"))
+    assert len(snaps) == 2  # the newest two are kept
+    flip(snaps[-1], snaps[-1].stat().st_size // 2)
+    again = Engine(WORLD, EngineConfig(data_dir=str(data), snapshot_every=4))
+    after = again.library.snapshot()
+    assert after["version"] == before["version"] and len(after["sequences"]) == len(before["sequences"])
+    assert [s["weight"] for s in after["sequences"]] == [s["weight"] for s in before["sequences"]]
+    assert again.storage["lost_records"] == 0 and again.storage["quarantined"]
+    assert not snaps[-1].exists() and set(again.seen) == {f"t:{i}:2" for i in range(9)}
+    again.close()
+
+
+def test_a_full_disk_refuses_episodes_keeps_serving_reads_and_recovers(tmp_path):
+    data = tmp_path / "data"
+    with small_disk(data):
+        engine = Engine(WORLD, EngineConfig(data_dir=str(data), snapshot_every=10**9, storage_retry_s=0.0))
+        ack, _ = ingest(engine, episode(0))
+        assert ack["ids"] == ["t:0:2"]
+        version = engine.library.version
+        fill(data)
+        batch = [episode(i, moves=10) for i in range(1, 41)]  # more than the last page of the segment holds
+        replies, pub = engine.ingest_batch([S.pack({"t": "batch", "episodes": batch})])
+        err = S.unpack(replies[0], "query")
+        assert err["t"] == "error" and err["code"] == "storage" and pub is None
+        assert not engine.storage["ok"] and engine.library.version == version  # memory is the disk's state
+        assert set(engine.seen) == {"t:0:2"}
+        assert since(engine, 0)["to"] == version  # reads go on
+        assert not list(data.glob("*.tmp"))
+        engine.tick()  # still full
+        assert not engine.storage["ok"] and engine.storage["retries"] == 1
+        os.unlink(data / "filler")
+        engine.tick()
+        assert engine.storage["ok"]
+        ack, _ = ingest(engine, *batch)  # the retry is applied, not taken for a duplicate
+        assert ack["ids"] == [e["id"] for e in batch] and not ack["duplicates"]
+        engine.close(save=False)
+        back = offline(data, tmp_path)
+        assert set(back.seen) == {"t:0:2"} | set(ack["ids"]) and back.storage["lost_records"] == 0
+
+
+def test_a_snapshot_that_does_not_fit_leaves_no_temp_file_and_ingest_goes_on(tmp_path):
+    data = tmp_path / "data"
+    with small_disk(data, "256k"):
+        engine = Engine(WORLD, EngineConfig(data_dir=str(data), snapshot_every=3, storage_retry_s=3600))
+        ingest(engine, episode(0))
+        fill(data)
+        os.truncate(data / "filler", os.path.getsize(data / "filler") - 3000)  # room for records, not a snapshot
+        acked = []
+        for i in range(1, 4):
+            ack, _ = ingest(engine, episode(i))
+            acked += ack.get("ids", [])
+        assert engine.storage["snapshot_failures"] == 1 and engine.storage["ok"]  # retried in an hour, not per batch
+        assert acked == ["t:1:2", "t:2:2", "t:3:2"] and not list(data.glob("*.tmp"))
+        engine.close(save=False)
+        assert set(offline(data, tmp_path).seen) == {f"t:{i}:2" for i in range(4)}
 
 
 def test_since_and_snapshot_pages_rebuild_the_library():
@@ -61,7 +196,7 @@ def test_since_and_snapshot_pages_rebuild_the_library():
     for i in range(5):
         ingest(engine, episode(i))
     first = S.unpack(engine.snapshot(S.pack({"t": "snapshot", "page": 0})), "changes")
-    assert first["pages"] == 3
+    assert first["pages"] == 3 and first["epoch"] == engine.epochs.current
     version = first["version"]
     seqs = list(first["sequences"])
     ingest(engine, episode(9))  # the library moves on while a replica pages
@@ -72,16 +207,17 @@ def test_since_and_snapshot_pages_rebuild_the_library():
     for enc in seqs:
         replica.apply(S.decode_change(enc, LAYOUT, 3, WORLD["n_magnitudes"]))
     replica.version = version
-    since = S.unpack(engine.since(S.pack({"t": "since", "version": version})), "changes")
-    assert since["from"] == version and not since["more"]
-    for enc in since["changes"]:
+    reply = since(engine, version, first["epoch"])
+    assert reply["from"] == version and not reply["more"]
+    for enc in reply["changes"]:
         replica.apply(S.decode_change(enc, LAYOUT, 3, WORLD["n_magnitudes"]))
     assert replica.version == engine.library.version and len(replica) == len(engine.library)
     for r in range(engine.library.index.n_rows):
         q = engine.library.state(r)
         assert len(replica.index.query(q)) == len(engine.library.index.query(q))
-    # A version from the future is an error; an old page of a re-frozen copy is stale.
-    assert S.is_error(engine.since(S.pack({"t": "since", "version": 10**6})))
+    # A version from the future, or an epoch the engine never had, needs a snapshot; an old page is stale.
+    assert since(engine, 10**6)["snapshot_needed"]
+    assert since(engine, version, "another")["snapshot_needed"]
     engine.snapshot(S.pack({"t": "snapshot", "page": 0}))
     stale = S.unpack(engine.snapshot(S.pack({"t": "snapshot", "page": 1, "version": version})), "changes")
     assert stale["stale"] is True

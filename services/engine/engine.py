@@ -25,7 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from slearn.services.engine.journal import Journal
+from slearn.services.engine.epochs import Epochs
+from slearn.services.engine.journal import Journal, Stored
+from slearn.services.engine.recovery import Rebuilt, rebuild
 from slearn.shared import schemas as S
 from slearn.shared.channels import ChannelLayout
 from slearn.shared.goals import GoalSet, flag_goal
@@ -56,6 +58,8 @@ class EngineConfig:
     """Sequences per page of a snapshot download."""
     dedup: int = 200_000
     """How many recent episode ids are remembered to drop retries."""
+    storage_retry_s: float = 5.0
+    """Seconds between two tries of a journal or snapshot write that failed (a full disk)."""
     library: LibraryConfig = field(default_factory=LibraryConfig)
 
 
@@ -80,37 +84,125 @@ class Engine:
         self._views: OrderedDict[str, GoalView] = OrderedDict()
         self._frozen: tuple[int, int, list[dict]] | None = None  # version, next_id, encoded adds
         self.default_goals = flag_goal(self.layout.offset("goal")) if "goal" in self.layout else None
+        self.epochs = Epochs()
+        """The library's history: replicas whose (epoch, version) it does not hold reload."""
+        self.storage: dict[str, Any] = {"ok": True, "error": None, "failures": 0, "retries": 0,
+                                        "snapshot_failures": 0, "lost_records": 0, "lost_episode_ids": [],
+                                        "quarantined": [], "unfinished_tails": 0}
+        self._retry_at = self._snapshot_retry_at = 0.0
         self.journal = Journal(cfg.data_dir, cfg.fsync) if cfg.data_dir else None
+        if self.journal:
+            self.journal.lock()
         self.library_id = self.journal.library_id() if self.journal else uuid.uuid4().hex
         """The library's identity, kept with its files: replicas resync when it changes."""
         if self.journal:
             self._recover()
+        else:
+            self.epochs.begin(0)
 
-    # -- persistence --------------------------------------------------------------------
+    # -- persistence (write-ahead: durable, then visible; docs/operations.md) ---------------
+
+    def _load(self, stored: Stored) -> Rebuilt:
+        return rebuild(stored, self.layout, self.n_actuators, self.n_magnitudes, self.config)
+
+    def _install(self, state: Rebuilt) -> None:
+        self.library, self.seen, self.history = state.library, state.seen, state.history
+        self._views.clear()
+        self._frozen = None
 
     def _recover(self) -> None:
-        snap, records = self.journal.load()
-        if snap is not None:
-            if snap.get("layout") != self.layout.to_list():
-                raise SystemExit(f"{self.config.data_dir}: the stored library is for another world layout")
-            for enc in snap["sequences"]:
-                self.library.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
-            self.library.next_id = max(self.library.next_id, int(snap["next_id"]))
-            self.library.version = int(snap["version"])
-            for k, v in snap.get("counters", {}).items():
-                setattr(self.library.counters, k, int(v))
-            for i in snap.get("episode_ids", []):
-                self.seen[i] = None
-        for rec in records:
-            for enc in rec["changes"]:
-                self.library.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
-                self.history.append((self.library.version, enc))
-            self.library.counters.episodes += 1
-            self._remember(rec["id"])
-        self.journal.open_segment(self.library.version)
-        if snap is not None or records:
-            log.info("recovered %d sequences (version %d): snapshot %s + %d journal records",
-                     len(self.library), self.library.version, "yes" if snap else "no", len(records))
+        """Load what the folder holds, report and keep what is damaged, open this run's epoch."""
+        stored = self.journal.read()
+        state = self._load(stored)
+        self._install(state)
+        self.epochs = state.epochs
+        st = self.storage
+        st["unfinished_tails"] = len(stored.unfinished)
+        if stored.unfinished:
+            log.warning("journal %s: an unfinished last record (a crash while writing it; never acknowledged) "
+                        "is ignored", ", ".join(stored.unfinished))
+        self._quarantine_pending = list(stored.damaged)
+        lost = state.lost_records
+        if lost or stored.damaged:
+            st["lost_records"], st["lost_episode_ids"] = lost, state.lost_ids[:100]
+            self.errors["journal.damaged"] = len(stored.damaged)
+            self.errors["journal.lost"] = lost
+            log.error("DATA LOST: %d acknowledged journal record(s) could not be read back%s; damaged files: %s "
+                      "(copies in %s); replicas that saw a lost change will reload the library",
+                      lost, f" (episode ids {', '.join(state.lost_ids)})" if state.lost_ids else " (ids unreadable)",
+                      ", ".join(p.name for p in stored.damaged) or "none", self.journal.dir / "quarantine")
+        start = state.good_version if state.good_version is not None else self.library.version
+        epoch = self.epochs.begin(start)
+        self.journal.start(stored.next_lsn, stored.snapshot_lsn)
+        self._epoch_record = {"t": "epoch", "epoch": epoch, "start": start, "version": self.library.version}
+        self._epoch_lsn = self.journal.append(self._epoch_record)
+        try:
+            self._quarantine()
+            self.journal.commit()
+        except OSError as e:
+            self._storage_failed(e, reload=False)
+        if stored.snapshot is not None or stored.records:
+            log.info("recovered %d sequences (version %d, epoch %s from %d): snapshot %s + %d journal records",
+                     len(self.library), self.library.version, epoch, start, "yes" if stored.snapshot else "no",
+                     len(stored.records))
+        if (lost or stored.damaged) and self.storage["ok"]:
+            self.write_snapshot()  # so the damage is not found, and a new epoch opened, on every start
+
+    def _quarantine(self) -> None:
+        while self._quarantine_pending:
+            path = self._quarantine_pending[0]
+            if path.exists():
+                dest = self.journal.quarantine(path, move=path.suffix == ".snap")
+                self.storage["quarantined"].append(dest.name)
+                log.error("damaged %s: a copy is kept as %s", path.name, dest)
+            self._quarantine_pending.pop(0)
+
+    def _storage_failed(self, err: OSError, reload: bool = True) -> None:
+        """A write failed: forget what it held, refuse ingest, reload memory from disk, retry later."""
+        st = self.storage
+        first = st["ok"]
+        st.update(ok=False, error=f"{type(err).__name__}: {err}", failures=st["failures"] + 1)
+        self._retry_at = time.monotonic() + self.config.storage_retry_s
+        self.journal.discard()
+        if self.journal.committed_lsn <= self._epoch_lsn:  # this run's epoch is not on disk yet
+            self._epoch_lsn = self.journal.append(self._epoch_record)
+        if first:
+            log.error("STORAGE FAILED (%s): refusing episodes (code 'storage'; planners keep them and retry) "
+                      "and serving reads; retrying every %.0f s", st["error"], self.config.storage_retry_s)
+        if reload:
+            self._reload()
+
+    def _reload(self) -> None:
+        """Make memory what is durable again (the failed batch was applied, never acknowledged)."""
+        stored = self.journal.read()
+        if stored.lost or stored.damaged or stored.next_lsn != self.journal.committed_lsn:
+            self.storage["fatal"] = "the data folder no longer holds what this engine wrote: restart the engine"
+            log.error("STORAGE: %s", self.storage["fatal"])
+        self._install(self._load(stored))
+
+    def tick(self) -> None:
+        """Called by the service every few hundred ms: retry failed storage, take a due snapshot."""
+        if not self.journal:
+            return
+        now = time.monotonic()
+        if not self.storage["ok"] and not self.storage.get("fatal") and now >= self._retry_at:
+            try:
+                self.journal.probe()
+                self._quarantine()
+                self.journal.commit()
+            except OSError as e:
+                self.storage["retries"] += 1
+                self.storage["error"] = f"{type(e).__name__}: {e}"
+                self._retry_at = now + self.config.storage_retry_s
+                return
+            self.storage.update(ok=True, error=None)
+            log.warning("storage is writable again: accepting episodes")
+        self._maybe_snapshot()
+
+    def _maybe_snapshot(self) -> None:
+        due = self.journal.records_since_snapshot >= self.config.snapshot_every
+        if due and self.storage["ok"] and time.monotonic() >= self._snapshot_retry_at:
+            self.write_snapshot()
 
     def _snapshot_doc(self) -> dict[str, Any]:
         return {
@@ -121,43 +213,89 @@ class Engine:
             "sequences": self._frozen_copy(),
             "counters": vars(self.library.counters),
             "episode_ids": list(self.seen),
+            "epochs": self.epochs.to_list(),
         }
 
     def write_snapshot(self) -> Path | None:
+        """Snapshot the committed library; a failure is logged and retried later (the journal holds it all)."""
         if not self.journal:
             return None
-        path = self.journal.write_snapshot(self._snapshot_doc(), self.library.version)
+        try:
+            path = self.journal.write_snapshot(self._snapshot_doc())
+        except OSError as e:
+            self.storage["snapshot_failures"] += 1
+            self._snapshot_retry_at = time.monotonic() + self.config.storage_retry_s
+            log.error("snapshot failed (%s: %s); the journal still holds every episode; retrying in %.0f s",
+                      type(e).__name__, e, self.config.storage_retry_s)
+            return None
         log.info("snapshot %s: %d sequences", path.name, len(self.library))
         return path
 
-    def close(self) -> None:
-        if self.journal:
-            if self.journal.records_since_snapshot:
-                self.write_snapshot()
-            self.journal.close()
+    def close(self, save: bool = True) -> bool:
+        """Commit, snapshot (when ``save`` and the disk allows), release the folder; whether all is saved."""
+        if not self.journal:
+            return False
+        saved = False
+        if save and self.storage["ok"]:
+            try:
+                self.journal.commit()
+                saved = not self.journal.records_since_snapshot or self.write_snapshot() is not None
+            except OSError as e:
+                log.error("could not commit at exit (%s)", e)
+        if save and not saved:
+            log.error("library not saved as a snapshot at exit; the journal holds every acknowledged episode")
+        self.journal.close()
+        return saved
 
     def _remember(self, episode_id: str) -> None:
         self.seen[episode_id] = None
         while len(self.seen) > self.config.dedup:
             self.seen.popitem(last=False)
 
-    def _error(self, kind: str, err: S.ProtocolError) -> bytes:
+    def _error(self, kind: str, err: S.ProtocolError, quiet: bool = False) -> bytes:
         key = f"{kind}.{err.code}"
         self.errors[key] = self.errors.get(key, 0) + 1
-        log.warning("rejected %s request: %s", kind, err)
+        (log.debug if quiet else log.warning)("rejected %s request: %s", kind, err)
         return S.error_reply(err)
 
     # -- ingest -------------------------------------------------------------------------
 
     def ingest_batch(self, payloads: list[bytes]) -> tuple[list[bytes], bytes | None]:
-        """Apply a batch of ingest requests; journal and commit; then the replies and the publication.
+        """Apply a batch of ingest requests, commit it to the journal; then the replies and the publication.
 
         A request holds one episode (``"t": "episode"``) or several (``"t": "batch"``); a bad
-        episode inside a batch is rejected alone, the others are applied.
+        episode inside a batch is rejected alone, the others are applied. Nothing of the
+        batch is answered, published or served before its journal records are durable; when
+        the write fails every request gets ``storage`` and memory goes back to the disk's state.
         """
+        if self.journal and not self.storage["ok"]:
+            why = S.ProtocolError("storage", f"the engine cannot write its journal ({self.storage['error']}); retry later")
+            return [self._error("ingest", why, quiet=True) for _ in payloads], None
+        v0 = self.library.version
+        try:
+            replies, published = self._apply_requests(payloads)
+            if self.journal:
+                self.journal.commit()  # durable before any acknowledgement leaves
+        except OSError as e:
+            self._storage_failed(e)
+            return self.ingest_batch(payloads)
+        except Exception:
+            if self.journal:  # a bug mid-batch: drop its half-applied changes with it
+                self.journal.discard()
+                self._reload()
+            raise
+        self.counts["batches"] += 1
+        if self.journal:
+            self._maybe_snapshot()
+        pub = None
+        if published:
+            pub = S.pack({"t": "changes", "library": self.library_id, "epoch": self.epochs.current, "from": v0,
+                          "to": self.library.version, "changes": published})
+        return replies, pub
+
+    def _apply_requests(self, payloads: list[bytes]) -> tuple[list[bytes], list[dict]]:
         replies: list[bytes] = []
         published: list[dict] = []
-        v0 = self.library.version
         for payload in payloads:
             try:
                 msg = S.unpack(payload, "episode")
@@ -190,17 +328,8 @@ class Engine:
                 acked.append(ep_id)
             else:
                 replies.append(S.pack({"t": "ack", "ids": acked, "duplicates": duplicates, "rejected": rejected,
-                                       "version": self.library.version}))
-        if self.journal:
-            self.journal.commit()  # durable before any acknowledgement leaves
-            if self.journal.records_since_snapshot >= self.config.snapshot_every:
-                self.write_snapshot()
-        self.counts["batches"] += 1
-        pub = None
-        if published:
-            pub = S.pack({"t": "changes", "library": self.library_id, "from": v0, "to": self.library.version,
-                          "changes": published})
-        return replies, pub
+                                       "version": self.library.version, "epoch": self.epochs.current}))
+        return replies, published
 
     def _ingest(self, ep_id: str, episode) -> list[dict]:
         changes = [S.encode_change(c, self.layout) for c in self.library.ingest(episode)]
@@ -209,26 +338,26 @@ class Engine:
         self._remember(ep_id)
         self.counts["episodes"] += 1
         if self.journal:
-            self.journal.append({"id": ep_id, "changes": changes, "version": self.library.version})
+            self.journal.append({"t": "episode", "id": ep_id, "changes": changes, "version": self.library.version})
         return changes
 
     # -- queries ------------------------------------------------------------------------
 
     def since(self, payload: bytes) -> bytes:
+        """The changes after a replica's (epoch, version), or ``snapshot_needed`` when it must reload."""
         try:
             msg = S.unpack(payload, "query")
             version = S.integer(msg, "version", 0, 2**62)
+            epoch = S.field(msg, "epoch", str, None)
         except S.ProtocolError as e:
             return self._error("since", e)
         now = self.library.version
-        if version > now:
-            return self._error("since", S.ProtocolError("schema", f"version {version} is ahead of the library ({now})"))
-        if version < now and (not self.history or self.history[0][0] > version + 1):
-            return S.pack({"t": "changes", "library": self.library_id, "from": version, "to": now,
-                           "snapshot_needed": True, "changes": []})
+        head = {"t": "changes", "library": self.library_id, "epoch": self.epochs.current, "from": version}
+        if (version > now or (epoch is not None and not self.epochs.holds(epoch, version, now))
+                or (version < now and (not self.history or self.history[0][0] > version + 1))):
+            return S.pack({**head, "to": now, "snapshot_needed": True, "changes": []})
         changes = [enc for k, enc in self.history if k > version][:MAX_SINCE]
-        return S.pack({"t": "changes", "library": self.library_id, "from": version, "to": version + len(changes),
-                       "changes": changes, "more": version + len(changes) < now})
+        return S.pack({**head, "to": version + len(changes), "changes": changes, "more": version + len(changes) < now})
 
     def _frozen_copy(self) -> list[dict]:
         if self._frozen is None or self._frozen[0] != self.library.version:
@@ -254,7 +383,7 @@ class Engine:
         return S.pack({
             "t": "snapshot", "version": self._frozen[0], "next_id": self._frozen[1],
             "page": page, "pages": pages, "sequences": seqs[page * size : (page + 1) * size],
-            "world": self.world, "library": self.library_id,
+            "world": self.world, "library": self.library_id, "epoch": self.epochs.current,
         })
 
     def _view(self, goals: GoalSet) -> GoalView:
@@ -299,6 +428,8 @@ class Engine:
         return {
             "engine": self.config.id,
             "library_id": self.library_id,
+            "epoch": self.epochs.current,
+            "storage": {**self.storage, "lsn": self.journal.committed_lsn if self.journal else None},
             "uptime_s": round(time.time() - self.started, 1),
             "library": self.library.stats(),
             "requests": dict(self.counts),

@@ -1,35 +1,67 @@
-"""Persistence of the S-Learning Engine's library: an append-only journal plus snapshots.
+"""Persistence of the S-Learning Engine's library: a checksummed journal plus snapshots.
 
-Every ingested episode that changed the library is written as one journal record (its id
-and the encoded library changes) *before* the Engine acknowledges it, and the journal is
-flushed and fsync'ed once per batch (group commit). A snapshot (the whole library as
-changes) is written to a temporary file, fsync'ed and renamed into place every
-``snapshot_every`` records and at shutdown; a new journal segment starts with it and older
-segments and snapshots are deleted. On start the newest snapshot is loaded and the
-journal records after it are replayed, so a killed Engine comes back with every episode
-it acknowledged. A torn record at the end of a segment (a crash mid-write) fails its CRC
-and is cut off.
+The folder (``--data``) holds
 
-Record framing: ``u32 length | u32 crc32 | msgpack`` (little-endian).
+- ``library.id``: the library's identity (made on first use, never changed);
+- ``lock``: held (flock) by the one Engine that writes here;
+- ``journal-<n>.wal``: journal segments, ``<n>`` the sequence number (LSN) of the first
+  record; records are numbered 0, 1, 2 ... across segments with no gap;
+- ``snapshot-<n>.snap``: the library after the first ``<n>`` records;
+- ``quarantine/``: a copy of every file found damaged.
+
+A record is framed ``"SLJ1" | u32 length | u32 crc32(body) | u32 crc32(the 12 bytes
+before) | body (msgpack)``, little-endian, so a reader can tell a record from damage and
+find the next record after damage (resynchronise on the magic and both CRCs). A snapshot
+is ``"SLSNAP01" | u64 length | u32 crc32(body) | body``.
+
+What is durable, and when (docs/operations.md says what an operator sees):
+
+- :meth:`Journal.append` only buffers; :meth:`Journal.commit` writes the buffer and
+  fsyncs it (group commit), and the Engine answers nothing before that returns. A failed
+  write is cut back (``ftruncate``) to the last commit, so a segment only ever holds
+  committed records plus, after a crash, one unfinished last record.
+- Every start writes to a new segment: no file is ever truncated or rewritten once
+  committed.
+- A snapshot is written to a temporary file, fsynced, renamed into place, the folder
+  fsynced, then read back and verified. Only then are files it makes redundant deleted:
+  the newest two snapshots are kept and every segment holding a record the older one
+  lacks, so a snapshot found damaged later falls back to the one before it plus the
+  journal. Temporary files are removed on failure and on start.
+- Reading (:meth:`Journal.read`) changes nothing on disk: it takes the newest snapshot
+  that verifies, then every intact record after it, and reports what it could not read:
+  an unfinished last record of a segment (a crash mid-write: never acknowledged) apart
+  from damage (a bad record with more data after it, or a whole record that fails its
+  CRC), and every LSN missing from the sequence.
 """
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import logging
 import os
 import re
+import shutil
 import struct
 import uuid
 import zlib
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import msgpack
 
 log = logging.getLogger("slearn.engine.journal")
-_HEADER = struct.Struct("<II")
-_SEGMENT = re.compile(r"^journal-(\d{12})\.log$")
-_SNAPSHOT = re.compile(r"^snapshot-(\d{12})\.msgpack$")
+MAGIC = b"SLJ1"
+_HEAD = struct.Struct("<4sIII")
+SNAP_MAGIC = b"SLSNAP01"
+_SNAP_HEAD = struct.Struct("<8sQI")
+_SEGMENT = re.compile(r"^journal-(\d{12})\.wal$")
+_SNAPSHOT = re.compile(r"^snapshot-(\d{12})\.snap$")
+_OLD_FORMAT = re.compile(r"^(journal-\d{12}\.log|snapshot-\d{12}\.msgpack)$")
+KEEP_SNAPSHOTS = 2
+PROBE_BYTES = 256 * 1024
+"""What a storage probe writes: a write this large must succeed before ingest resumes."""
 
 
 def _pack(obj: Any) -> bytes:
@@ -40,6 +72,135 @@ def _unpack(data: bytes) -> Any:
     return msgpack.unpackb(data, raw=False, strict_map_key=False)
 
 
+def frame(record: dict) -> bytes:
+    body = _pack(record)
+    head = MAGIC + struct.pack("<II", len(body), zlib.crc32(body))
+    return head + struct.pack("<I", zlib.crc32(head)) + body
+
+
+def _record_at(data: bytes, pos: int) -> tuple[dict, int] | None:
+    """The intact record framed at ``pos`` and the offset after it, or None."""
+    if data[pos : pos + 4] != MAGIC or pos + _HEAD.size > len(data):
+        return None
+    _, length, crc, head_crc = _HEAD.unpack_from(data, pos)
+    end = pos + _HEAD.size + length
+    if zlib.crc32(data[pos : pos + 12]) != head_crc or end > len(data):
+        return None
+    body = data[pos + _HEAD.size : end]
+    if zlib.crc32(body) != crc:
+        return None
+    try:
+        rec = _unpack(body)
+    except Exception:  # msgpack raises several types; a CRC-valid non-record is damage too
+        return None
+    return (rec, end) if isinstance(rec, dict) and isinstance(rec.get("n"), int) else None
+
+
+def _next_record(data: bytes, pos: int) -> int | None:
+    while (pos := data.find(MAGIC, pos)) >= 0:
+        if _record_at(data, pos):
+            return pos
+        pos += 1
+    return None
+
+
+def _unfinished(rest: bytes) -> bool:
+    """Whether ``rest`` (the bytes after the last intact record) is a record cut short by a crash."""
+    if not rest.strip(b"\0"):
+        return True  # space the file system allocated before the data arrived
+    if len(rest) < _HEAD.size:
+        return rest[:4] == MAGIC[: len(rest)]
+    _, length, _, head_crc = _HEAD.unpack_from(rest)
+    return rest[:4] == MAGIC and zlib.crc32(rest[:12]) == head_crc and _HEAD.size + length > len(rest)
+
+
+def scan(data: bytes) -> tuple[list[dict], list[tuple[int, int]], int]:
+    """The intact records of a segment, its damaged byte ranges, and the length of an unfinished tail."""
+    records, damage, pos = [], [], 0
+    while pos < len(data):
+        got = _record_at(data, pos)
+        if got:
+            records.append(got[0])
+            pos = got[1]
+            continue
+        nxt = _next_record(data, pos + 1)
+        if nxt is None:
+            if _unfinished(data[pos:]):
+                return records, damage, len(data) - pos
+            nxt = len(data)
+        damage.append((pos, nxt))
+        pos = nxt
+    return records, damage, 0
+
+
+def _ids_in(data: bytes, start: int, end: int) -> list[str]:
+    """Episode ids read, unchecked, from what looks like records in a damaged range (for the report).
+
+    A record's map starts ``n, t, id``, so its id is near the start of its body and can be read
+    even when the damage is further on.
+    """
+    ids, pos = [], start
+    while pos >= 0:
+        body = data[pos + _HEAD.size : min(end, pos + _HEAD.size + 64)]
+        at = body.find(b"\xa2id")
+        if at >= 0:
+            unpacker = msgpack.Unpacker(raw=False)
+            unpacker.feed(data[pos + _HEAD.size + at + 3 : min(end, pos + _HEAD.size + at + 3 + 260)])
+            try:
+                ep_id = unpacker.unpack()
+            except Exception:  # garbage or cut short: no id to read there
+                ep_id = None
+            if isinstance(ep_id, str) and ep_id not in ids:
+                ids.append(ep_id)
+        pos = data.find(MAGIC, pos + 1, end)
+    return ids
+
+
+def write_snapshot_file(path: Path, doc: dict) -> None:
+    body = _pack(doc)
+    with open(path, "wb") as f:
+        f.write(_SNAP_HEAD.pack(SNAP_MAGIC, len(body), zlib.crc32(body)))
+        f.write(body)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def read_snapshot_file(path: Path) -> dict | None:
+    """The snapshot in ``path`` if it is whole and its checksum holds, else None."""
+    try:
+        data = path.read_bytes()
+        magic, length, crc = _SNAP_HEAD.unpack_from(data)
+        body = data[_SNAP_HEAD.size :]
+        if magic != SNAP_MAGIC or length != len(body) or zlib.crc32(body) != crc:
+            return None
+        doc = _unpack(body)
+        return doc if isinstance(doc, dict) else None
+    except Exception:  # short file, unreadable, not msgpack: damaged either way
+        return None
+
+
+@dataclass
+class Stored:
+    """What :meth:`Journal.read` found: the base snapshot, the intact records after it, the damage."""
+
+    snapshot: dict | None = None
+    snapshot_lsn: int = 0
+    records: list[dict] = field(default_factory=list)
+    next_lsn: int = 0
+    """One past the highest LSN seen: new records are numbered from here."""
+    lost: list[tuple[int, int | None]] = field(default_factory=list)
+    """Missing LSN ranges [a, b); b None when the damage reaches the end and its size is unknown."""
+    lost_ids: list[str] = field(default_factory=list)
+    """Episode ids read from damaged records (unverified: the CRC failed)."""
+    damaged: list[Path] = field(default_factory=list)
+    unfinished: list[str] = field(default_factory=list)
+    """Segments whose last record was cut short by a crash (never acknowledged: not a loss)."""
+
+    @property
+    def first_lost(self) -> int | None:
+        return self.lost[0][0] if self.lost else None
+
+
 class Journal:
     """The Engine's durable log; ``fsync=False`` trades durability for speed (benchmarks)."""
 
@@ -47,8 +208,23 @@ class Journal:
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.fsync = fsync
-        self._f = None
-        self.records_since_snapshot = 0
+        self._fd: int | None = None
+        self._size = 0  # committed bytes of the open segment
+        self._pending = bytearray()
+        self._lock_fd: int | None = None
+        self.next_lsn = 0
+        self.committed_lsn = 0
+        self.snapshot_lsn = 0
+
+    def lock(self) -> None:
+        """Take the folder for this Engine; SystemExit when another process writes it."""
+        self._lock_fd = os.open(self.dir / "lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self._lock_fd)
+            self._lock_fd = None
+            raise SystemExit(f"{self.dir} is in use by another engine process (its lock file is held)") from None
 
     def library_id(self) -> str:
         """The identity of the library kept in this folder (made on first use)."""
@@ -57,96 +233,194 @@ class Journal:
             tmp = path.with_suffix(".tmp")
             tmp.write_text(uuid.uuid4().hex + "\n")
             os.replace(tmp, path)
+            self._sync_dir()
         return path.read_text().strip()
 
-    # -- reading on start ----------------------------------------------------------------
+    def _sync_dir(self) -> None:
+        if self.fsync:
+            fd = os.open(self.dir, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
 
     def _numbered(self, pattern) -> list[tuple[int, Path]]:
-        out = []
-        for p in self.dir.iterdir():
-            m = pattern.match(p.name)
-            if m:
-                out.append((int(m.group(1)), p))
-        return sorted(out)
+        return sorted((int(m.group(1)), p) for p in self.dir.iterdir() if (m := pattern.match(p.name)))
+
+    # -- reading (changes nothing on disk) -------------------------------------------------
+
+    def read(self) -> Stored:
+        """The newest snapshot that verifies and every intact journal record after it."""
+        old = [p.name for p in self.dir.iterdir() if _OLD_FORMAT.match(p.name)]
+        if old:
+            raise SystemExit(f"{self.dir} holds a library in the format before checksums ({old[0]}); "
+                             "start a new folder (docs/operations.md)")
+        out = Stored()
+        for lsn, path in reversed(self._numbered(_SNAPSHOT)):
+            doc = read_snapshot_file(path)
+            if doc is not None and doc.get("lsn") == lsn:
+                out.snapshot, out.snapshot_lsn = doc, lsn
+                break
+            log.error("snapshot %s fails its checksum: falling back to the one before it and the journal", path.name)
+            out.damaged.append(path)
+        segments = self._numbered(_SEGMENT)
+        expected = out.snapshot_lsn
+        for i, (first, path) in enumerate(segments):
+            if i + 1 < len(segments) and segments[i + 1][0] <= out.snapshot_lsn:
+                continue  # every record in it is in the snapshot
+            data = path.read_bytes()
+            records, damage, unfinished = scan(data)
+            if unfinished:
+                out.unfinished.append(path.name)
+            if damage:
+                out.damaged.append(path)
+                for a, b in damage:
+                    log.error("journal %s: bytes %d-%d are damaged", path.name, a, b)
+                    out.lost_ids += _ids_in(data, a, b)
+            if first > expected:  # records named by the file are not there
+                out.lost.append((expected, first))
+                expected = first
+            for rec in records:
+                n = rec["n"]
+                if n < expected:
+                    continue
+                if n > expected:
+                    out.lost.append((expected, n))
+                out.records.append(rec)
+                expected = n + 1
+            if damage and damage[-1][1] == len(data) and i + 1 == len(segments):
+                out.lost.append((expected, None))  # damage runs to the end of the newest segment
+        out.next_lsn = max(expected, segments[-1][0] if segments else 0)
+        return out
 
     def load(self) -> tuple[dict | None, list[dict]]:
-        """The newest snapshot (or None) and the journal records written after it."""
-        snaps = self._numbered(_SNAPSHOT)
-        snapshot = None
-        if snaps:
-            with open(snaps[-1][1], "rb") as f:
-                snapshot = _unpack(f.read())
-        base = snaps[-1][0] if snaps else -1
-        records = []
-        for start, path in self._numbered(_SEGMENT):
-            if start < base:
-                continue
-            records.extend(self._read_segment(path))
-        self.records_since_snapshot = len(records)
-        return snapshot, records
+        """The newest verified snapshot (or None) and the intact records after it (for tools)."""
+        stored = self.read()
+        return stored.snapshot, [r for r in stored.records if r.get("t") == "episode"]
 
-    def _read_segment(self, path: Path) -> Iterator[dict]:
-        good = 0
-        with open(path, "rb") as f:
-            data = f.read()
-        pos = 0
-        while pos + _HEADER.size <= len(data):
-            length, crc = _HEADER.unpack_from(data, pos)
-            body = data[pos + _HEADER.size : pos + _HEADER.size + length]
-            if len(body) < length or zlib.crc32(body) != crc:
-                break
-            yield _unpack(body)
-            pos += _HEADER.size + length
-            good = pos
-        if good < len(data):
-            log.warning("journal %s: cutting a torn tail of %d bytes", path.name, len(data) - good)
-            with open(path, "r+b") as f:
-                f.truncate(good)
+    def quarantine(self, path: Path, move: bool = False) -> Path:
+        """Keep a copy of a damaged file in ``quarantine/`` (moved when ``move``: a bad snapshot)."""
+        qdir = self.dir / "quarantine"
+        qdir.mkdir(exist_ok=True)
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+        dest = qdir / f"{path.name}.{digest}"
+        if not dest.exists():
+            tmp = dest.with_name(dest.name + ".tmp")
+            shutil.copyfile(path, tmp)
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+            os.replace(tmp, dest)
+        if move:
+            path.unlink()
+        self._sync_dir()
+        return dest
 
-    # -- writing ---------------------------------------------------------------------
+    # -- writing ----------------------------------------------------------------------
 
-    def open_segment(self, version: int) -> None:
-        self.close()
-        path = self.dir / f"journal-{version:012d}.log"
-        self._f = open(path, "ab")
+    def start(self, next_lsn: int, snapshot_lsn: int) -> None:
+        """Number new records from ``next_lsn``; they go to a new segment; drop stale temp files."""
+        for p in self.dir.glob("*.tmp"):
+            p.unlink(missing_ok=True)
+        self.next_lsn = self.committed_lsn = next_lsn
+        self.snapshot_lsn = snapshot_lsn
 
-    def append(self, record: dict) -> None:
-        if self._f is None:
-            raise RuntimeError("journal segment not open")
-        body = _pack(record)
-        self._f.write(_HEADER.pack(len(body), zlib.crc32(body)) + body)
-        self.records_since_snapshot += 1
+    def append(self, record: dict) -> int:
+        """Buffer one record (numbered here); nothing is durable before :meth:`commit`."""
+        n = self.next_lsn
+        self._pending += frame({"n": n, **record})
+        self.next_lsn += 1
+        return n
+
+    @property
+    def records_since_snapshot(self) -> int:
+        return self.committed_lsn - self.snapshot_lsn
 
     def commit(self) -> None:
-        """Make every appended record durable (one fsync per batch)."""
-        if self._f is None:
+        """Write every buffered record and fsync; on OSError the segment is cut back and it raises."""
+        if not self._pending:
             return
-        self._f.flush()
-        if self.fsync:
-            os.fsync(self._f.fileno())
+        if self._fd is None:
+            path = self.dir / f"journal-{self.committed_lsn:012d}.wal"
+            if path.exists() and path.stat().st_size:
+                # Left by a crash before its first record was whole (read() numbered past every
+                # intact record): it holds nothing, but appending after it would read as damage.
+                log.warning("%s holds only an unfinished record: moved to quarantine/", path.name)
+                self.quarantine(path, move=True)
+            self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+            self._size = os.fstat(self._fd).st_size
+            self._sync_dir()
+        try:
+            view = memoryview(bytes(self._pending))
+            while view:
+                view = view[os.write(self._fd, view) :]
+            if self.fsync:
+                os.fsync(self._fd)
+        except OSError:
+            self._cut_back()
+            raise
+        self._size += len(self._pending)
+        self._pending.clear()
+        self.committed_lsn = self.next_lsn
 
-    def write_snapshot(self, snapshot: dict, version: int) -> Path:
-        """Write a snapshot atomically, start a new segment, drop what it supersedes."""
-        path = self.dir / f"snapshot-{version:012d}.msgpack"
-        tmp = path.with_suffix(".tmp")
-        with open(tmp, "wb") as f:
-            f.write(_pack(snapshot))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        self.commit()
-        self.open_segment(version)
-        for v, p in self._numbered(_SNAPSHOT):
-            if v < version:
+    def _cut_back(self) -> None:
+        try:
+            os.ftruncate(self._fd, self._size)
+            if self.fsync:
+                os.fsync(self._fd)
+        except OSError:  # the segment may hold a partial record: never write to it again
+            log.error("could not cut the journal back after a failed write; continuing in a new segment")
+            self._close_segment()
+
+    def discard(self) -> None:
+        """Forget the buffered records (after a failed commit: none of them was acknowledged)."""
+        self._pending.clear()
+        self.next_lsn = self.committed_lsn
+
+    def probe(self) -> None:
+        """Raise OSError unless a write of PROBE_BYTES and an fsync succeed in the folder."""
+        path = self.dir / "probe.tmp"
+        try:
+            with open(path, "wb") as f:
+                f.write(b"\0" * PROBE_BYTES)
+                f.flush()
+                os.fsync(f.fileno())
+        finally:
+            path.unlink(missing_ok=True)
+
+    def write_snapshot(self, doc: dict) -> Path:
+        """Write the committed library as a snapshot, verify it, then delete what it makes redundant."""
+        lsn = self.committed_lsn
+        path = self.dir / f"snapshot-{lsn:012d}.snap"
+        tmp = path.with_name(path.name + ".tmp")
+        try:
+            write_snapshot_file(tmp, {**doc, "lsn": lsn})
+            os.replace(tmp, path)
+            self._sync_dir()
+        finally:
+            tmp.unlink(missing_ok=True)
+        if read_snapshot_file(path) is None:
+            raise OSError(f"snapshot {path.name} does not verify after writing it")
+        self._close_segment()  # the next record starts a segment of its own
+        self.snapshot_lsn = lsn
+        snaps = self._numbered(_SNAPSHOT)
+        keep_from = snaps[-KEEP_SNAPSHOTS][0] if len(snaps) >= KEEP_SNAPSHOTS else 0
+        segments = self._numbered(_SEGMENT)
+        for v, p in snaps[:-KEEP_SNAPSHOTS]:
+            p.unlink(missing_ok=True)
+        for i, (first, p) in enumerate(segments[:-1]):
+            if segments[i + 1][0] <= keep_from:  # every record in it is in both kept snapshots
                 p.unlink(missing_ok=True)
-        for v, p in self._numbered(_SEGMENT):
-            if v < version:
-                p.unlink(missing_ok=True)
-        self.records_since_snapshot = 0
+        self._sync_dir()
         return path
 
+    def _close_segment(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
     def close(self) -> None:
-        if self._f is not None:
-            self.commit()
-            self._f.close()
-            self._f = None
+        """Close the files (commit first: the Engine's clean shutdown does)."""
+        self._close_segment()
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None

@@ -59,6 +59,7 @@ class EngineService:
 
     def serve(self, stop: threading.Event) -> None:
         while not stop.is_set():
+            self.engine.tick()  # storage retries and due snapshots run on this thread too: one writer
             try:
                 first = self.inbox.get(timeout=0.2)
             except queue.Empty:
@@ -158,10 +159,23 @@ def config_from_args(args) -> EngineConfig:
     return cfg
 
 
-def run(engine: Engine, conf, ns: str, stop: threading.Event) -> None:
+def twin_alive(session, ns: str, engine_id: str, timeout: float = 3.0) -> bool:
+    """Whether an Engine with this id already holds its liveliness token on the router."""
+    key = keys.key(ns, keys.ENGINE_ALIVE, engine_id)
+    return any(r.ok is not None for r in session.liveliness().get(key, timeout=timeout))
+
+
+def run(engine: Engine, conf, ns: str, stop: threading.Event) -> int:
     import zenoh
 
     with zenoh.open(conf) as session:
+        # Two Engines with one id would both apply every episode; the check and the token's
+        # declaration below are not atomic, so two started within this window both run.
+        if twin_alive(session, ns, engine.config.id):
+            print(f"engine {engine.config.id}: another engine with this id is already alive in namespace {ns!r} "
+                  "(its liveliness token is on the router); refusing to start a second writer", flush=True)
+            engine.close(save=False)
+            return 3
         service = EngineService(engine, session, ns)
         print(f"engine {engine.config.id} up: {len(engine.library)} sequences, version {engine.library.version}",
               flush=True)
@@ -179,8 +193,10 @@ def run(engine: Engine, conf, ns: str, stop: threading.Event) -> None:
             stop.set()
             worker.join()
             service.close()
-            engine.close()
-    print(f"engine {engine.config.id} stopped: library saved at version {engine.library.version}", flush=True)
+            saved = engine.close()
+    state = "library saved" if saved else "journal kept (no snapshot: see the log)"
+    print(f"engine {engine.config.id} stopped: {state} at version {engine.library.version}", flush=True)
+    return 0
 
 
 def main(args) -> int:
@@ -191,5 +207,4 @@ def main(args) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    run(engine, zenoh_config(args), namespace(args), stop)
-    return 0
+    return run(engine, zenoh_config(args), namespace(args), stop)
