@@ -39,8 +39,15 @@ LIMITS = {
 }
 
 
+VERDICTS = frozenset({"size", "msgpack", "schema"})
+"""Error codes that judge the request itself: sent again unchanged it gets the same answer. Any
+other error (``version``, ``internal``, ``storage``: the Engine cannot write its journal now,
+or one from Zenoh such as a timeout) says nothing about the request: send it again later."""
+
+
 class ProtocolError(ValueError):
-    """A payload that breaks the protocol; ``code`` is one of size, msgpack, version, schema."""
+    """A payload that breaks the protocol; ``code`` is one of size, msgpack, version, schema (or
+    internal, storage: a service's own trouble, see VERDICTS)."""
 
     def __init__(self, code: str, message: str):
         super().__init__(f"{code}: {message}")

@@ -7,7 +7,11 @@ publishes every change with the library version before and after it. The replica
   arrive meanwhile and applying those newer than the snapshot;
 - applies each published batch whose ``from`` equals its version, skips what it has, and
   on a gap asks for the missing changes (``engine/<id>/since``), falling back to a fresh
-  snapshot when the Engine no longer holds them or its version went backwards.
+  snapshot when the Engine no longer holds them or its version went backwards;
+- on a batch of another epoch (the Engine restarted, lost data, or was restored from an
+  older copy: services/engine/epochs.py) asks ``since`` with its own epoch and version: the
+  Engine answers the changes when the replica's history is a prefix of its own (the replica
+  then takes on the new epoch), else ``snapshot_needed`` and the replica reloads.
 
 It is driven from the Planner's main thread: Zenoh callbacks only enqueue the payloads.
 """
@@ -44,10 +48,12 @@ class LibraryReplica:
         self.synced = False
         self.library_id: str | None = None
         """The Engine's library identity: a new one (data lost, another engine) forces a resync."""
+        self.epoch: str | None = None
+        """The Engine's epoch this replica's history belongs to (docs/protocol.md)."""
         self.generation = 0
         """Bumped on every snapshot load: holders of ``library`` must pick up the new object."""
         self.buffer: list[dict] = []
-        self.counts = {"snapshots": 0, "batches": 0, "changes": 0, "gaps": 0, "resyncs": 0, "bad": 0}
+        self.counts = {"snapshots": 0, "batches": 0, "changes": 0, "gaps": 0, "resyncs": 0, "bad": 0, "epochs": 0}
 
     # -- requests to the engine (blocking; never from a Zenoh callback) ------------------
 
@@ -81,6 +87,7 @@ class LibraryReplica:
         lib.version = version
         self.library = lib
         self.library_id = first.get("library")
+        self.epoch = first.get("epoch")
         self.generation += 1
         self.synced = True
         self.counts["snapshots"] += 1
@@ -126,6 +133,10 @@ class LibraryReplica:
         if msg.get("library") != self.library_id:
             self._resync("the engine serves another library now")
             return
+        if msg.get("epoch") != self.epoch:
+            self.counts["epochs"] += 1
+            if not self.catch_up() or msg.get("epoch") != self.epoch:
+                return  # no engine to ask, or another epoch again: the next batch or question settles it
         if v1 <= self.library.version:
             return  # already have it
         if v0 > self.library.version:
@@ -149,7 +160,7 @@ class LibraryReplica:
                 return step == "done"
 
     def since_request(self) -> dict:
-        return {"t": "since", "version": self.library.version}
+        return {"t": "since", "version": self.library.version, **({"epoch": self.epoch} if self.epoch else {})}
 
     def apply_since_async(self, reply: dict) -> bool:
         """Apply a catch-up reply that may be older than our version; False when it resynced."""
@@ -170,6 +181,7 @@ class LibraryReplica:
             return "failed"
         if reply.get("library") != self.library_id or reply.get("from") != self.library.version:
             return "resynced" if self._resync("catch-up answered from another version") else "failed"
+        self.epoch = reply.get("epoch")  # asked with our epoch: the engine holds our history in its own
         for enc in reply["changes"]:
             self.library.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
             self.counts["changes"] += 1
