@@ -39,7 +39,7 @@ def test_restart_recovers_every_acknowledged_episode_and_keeps_the_epoch_chain(t
     engine.close(save=False)  # as if killed: the journal holds what the snapshots do not
     again = Engine(WORLD, EngineConfig(data_dir=str(tmp_path), snapshot_every=3))
     assert (again.library.version, again.library.next_id, len(again.library), again.library_id) == state
-    assert again.epochs.current != epoch and again.storage["lost_records"] == 0
+    assert again.epochs.current != epoch and again.storage.status["lost_records"] == 0
     # A replica of the old epoch holds a prefix of this history: it catches up, it does not reload.
     reply = since(again, state[0], epoch)
     assert not reply.get("snapshot_needed") and reply["epoch"] == again.epochs.current
@@ -79,14 +79,14 @@ def test_an_unfinished_last_record_is_a_torn_tail_not_a_loss(tmp_path):
     size = segment.stat().st_size
     again = Engine(WORLD, EngineConfig(data_dir=str(tmp_path / "data")))
     assert again.library.version == versions[-1] and set(again.seen) == {f"t:{i}:2" for i in range(5)}
-    assert again.storage["unfinished_tails"] == 1 and again.storage["lost_records"] == 0
+    assert again.storage.status["unfinished_tails"] == 1 and again.storage.status["lost_records"] == 0
     assert not (tmp_path / "data" / "quarantine").exists() and segment.stat().st_size == size  # nothing cut
     # The next run writes to a new segment, so the torn tail never sits before a record.
     ack, _ = ingest(again, episode(9))
     assert ack["ids"] == ["t:9:2"]
     again.close(save=False)
     third = offline(tmp_path / "data", tmp_path)
-    assert "t:9:2" in third.seen and third.storage["lost_records"] == 0
+    assert "t:9:2" in third.seen and third.storage.status["lost_records"] == 0
 
 
 def test_a_damaged_record_in_the_middle_is_reported_and_every_other_one_recovered(tmp_path):
@@ -98,7 +98,7 @@ def test_a_damaged_record_in_the_middle_is_reported_and_every_other_one_recovere
     flip(segment, start + (end - start) * 3 // 4)  # inside the body: the CRC catches it
     size = segment.stat().st_size
     again = Engine(WORLD, EngineConfig(data_dir=str(tmp_path / "data"), snapshot_every=10**9))
-    assert again.storage["lost_records"] == 1 and again.storage["lost_episode_ids"] == ["t:4:2"]
+    assert again.storage.status["lost_records"] == 1 and again.storage.status["lost_episode_ids"] == ["t:4:2"]
     assert again.errors["journal.lost"] == 1
     assert set(again.seen) == {f"t:{i}:2" for i in range(10)} - {"t:4:2"}  # every intact record is back
     assert segment.exists() and segment.stat().st_size == size  # not truncated, not deleted
@@ -110,7 +110,7 @@ def test_a_damaged_record_in_the_middle_is_reported_and_every_other_one_recovere
     again.close(save=False)
     # Recovery wrote a snapshot of what it rebuilt, so the damage is not found again.
     third = offline(tmp_path / "data", tmp_path)
-    assert third.storage["lost_records"] == 0 and set(third.seen) == set(again.seen)
+    assert third.storage.status["lost_records"] == 0 and set(third.seen) == set(again.seen)
     assert third.library.version == again.library.version
 
 
@@ -119,7 +119,7 @@ def test_damage_at_the_end_of_a_complete_record_is_not_taken_for_a_torn_tail(tmp
     start, end, rec = record_spans(segment)[-1]
     flip(segment, end - 2)  # the whole last record is there, and its CRC fails: it was acknowledged
     again = Engine(WORLD, EngineConfig(data_dir=str(tmp_path / "data")))
-    assert again.storage["lost_records"] >= 1 and again.storage["lost_episode_ids"] == [rec["id"]]
+    assert again.storage.status["lost_records"] >= 1 and again.storage.status["lost_episode_ids"] == [rec["id"]]
     assert again.library.version == versions[-2]
     assert any((tmp_path / "data" / "quarantine").iterdir())
     again.close()
@@ -139,7 +139,7 @@ def test_a_damaged_snapshot_falls_back_to_the_previous_one_and_the_journal(tmp_p
     after = again.library.snapshot()
     assert after["version"] == before["version"] and len(after["sequences"]) == len(before["sequences"])
     assert [s["weight"] for s in after["sequences"]] == [s["weight"] for s in before["sequences"]]
-    assert again.storage["lost_records"] == 0 and again.storage["quarantined"]
+    assert again.storage.status["lost_records"] == 0 and again.storage.status["quarantined"]
     assert not snaps[-1].exists() and set(again.seen) == {f"t:{i}:2" for i in range(9)}
     again.close()
 
@@ -156,20 +156,20 @@ def test_a_full_disk_refuses_episodes_keeps_serving_reads_and_recovers(tmp_path)
         replies, pub = engine.ingest_batch([S.pack({"t": "batch", "episodes": batch})])
         err = S.unpack(replies[0], "query")
         assert err["t"] == "error" and err["code"] == "storage" and pub is None
-        assert not engine.storage["ok"] and engine.library.version == version  # memory is the disk's state
+        assert not engine.storage.status["ok"] and engine.library.version == version  # memory is the disk's state
         assert set(engine.seen) == {"t:0:2"}
         assert since(engine, 0)["to"] == version  # reads go on
         assert not list(data.glob("*.tmp"))
         engine.tick()  # still full
-        assert not engine.storage["ok"] and engine.storage["retries"] == 1
+        assert not engine.storage.status["ok"] and engine.storage.status["retries"] == 1
         os.unlink(data / "filler")
         engine.tick()
-        assert engine.storage["ok"]
+        assert engine.storage.status["ok"]
         ack, _ = ingest(engine, *batch)  # the retry is applied, not taken for a duplicate
         assert ack["ids"] == [e["id"] for e in batch] and not ack["duplicates"]
         engine.close(save=False)
         back = offline(data, tmp_path)
-        assert set(back.seen) == {"t:0:2"} | set(ack["ids"]) and back.storage["lost_records"] == 0
+        assert set(back.seen) == {"t:0:2"} | set(ack["ids"]) and back.storage.status["lost_records"] == 0
 
 
 def test_a_snapshot_that_does_not_fit_leaves_no_temp_file_and_ingest_goes_on(tmp_path):
@@ -183,7 +183,7 @@ def test_a_snapshot_that_does_not_fit_leaves_no_temp_file_and_ingest_goes_on(tmp
         for i in range(1, 4):
             ack, _ = ingest(engine, episode(i))
             acked += ack.get("ids", [])
-        assert engine.storage["snapshot_failures"] == 1 and engine.storage["ok"]  # retried in an hour, not per batch
+        assert engine.storage.status["snapshot_failures"] == 1 and engine.storage.status["ok"]  # retried in an hour, not per batch
         assert acked == ["t:1:2", "t:2:2", "t:3:2"] and not list(data.glob("*.tmp"))
         engine.close(save=False)
         assert set(offline(data, tmp_path).seen) == {f"t:{i}:2" for i in range(4)}

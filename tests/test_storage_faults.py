@@ -79,7 +79,7 @@ def test_a_full_disk_refuses_episodes_keeps_reads_and_loses_nothing(services, tm
             sender.stop(drain_s=0)
         services.kill("engine")
         back = offline(data, tmp_path)
-        assert set(ids) <= set(back.seen) and back.storage["lost_records"] == 0
+        assert set(ids) <= set(back.seen) and back.storage.status["lost_records"] == 0
 
 
 def test_a_stalled_engine_is_retried_not_rejected(services, tmp_path):

@@ -26,8 +26,7 @@ from typing import Any
 import numpy as np
 
 from slearn.services.engine.epochs import Epochs
-from slearn.services.engine.journal import Journal, Stored
-from slearn.services.engine.recovery import Rebuilt, rebuild
+from slearn.services.engine.storage import Storage
 from slearn.shared import schemas as S
 from slearn.shared.channels import ChannelLayout
 from slearn.shared.goals import GoalSet, flag_goal
@@ -86,123 +85,35 @@ class Engine:
         self.default_goals = flag_goal(self.layout.offset("goal")) if "goal" in self.layout else None
         self.epochs = Epochs()
         """The library's history: replicas whose (epoch, version) it does not hold reload."""
-        self.storage: dict[str, Any] = {"ok": True, "error": None, "failures": 0, "retries": 0,
-                                        "snapshot_failures": 0, "lost_records": 0, "lost_episode_ids": [],
-                                        "quarantined": [], "unfinished_tails": 0}
-        self._retry_at = self._snapshot_retry_at = 0.0
-        self.journal = Journal(cfg.data_dir, cfg.fsync) if cfg.data_dir else None
-        if self.journal:
-            self.journal.lock()
-        self.library_id = self.journal.library_id() if self.journal else uuid.uuid4().hex
+        self.storage = Storage(cfg, self.layout, self.n_actuators, self.n_magnitudes) if cfg.data_dir else None
+        self.library_id = self.storage.library_id if self.storage else uuid.uuid4().hex
         """The library's identity, kept with its files: replicas resync when it changes."""
-        if self.journal:
-            self._recover()
+        if self.storage:
+            state, snapshot_now = self.storage.recover()
+            self._install(state)
+            self.epochs = self.storage.epochs
+            for key, found in (("journal.lost", state.lost_records),
+                               ("journal.damaged", len(self.storage.status["damaged_files"]))):
+                if found:
+                    self.errors[key] = found
+            if snapshot_now:
+                self.write_snapshot()  # so the damage is not found, and a new epoch opened, on every start
         else:
             self.epochs.begin(0)
 
-    # -- persistence (write-ahead: durable, then visible; docs/operations.md) ---------------
+    # -- persistence (services/engine/storage.py: durable, then visible) -------------------
 
-    def _load(self, stored: Stored) -> Rebuilt:
-        return rebuild(stored, self.layout, self.n_actuators, self.n_magnitudes, self.config)
-
-    def _install(self, state: Rebuilt) -> None:
+    def _install(self, state) -> None:
         self.library, self.seen, self.history = state.library, state.seen, state.history
         self._views.clear()
         self._frozen = None
 
-    def _recover(self) -> None:
-        """Load what the folder holds, report and keep what is damaged, open this run's epoch."""
-        stored = self.journal.read()
-        state = self._load(stored)
-        self._install(state)
-        self.epochs = state.epochs
-        st = self.storage
-        st["unfinished_tails"] = len(stored.unfinished)
-        if stored.unfinished:
-            log.warning("journal %s: an unfinished last record (a crash while writing it; never acknowledged) "
-                        "is ignored", ", ".join(stored.unfinished))
-        self._quarantine_pending = list(stored.damaged)
-        lost = state.lost_records
-        if lost or stored.damaged:
-            st["lost_records"], st["lost_episode_ids"] = lost, state.lost_ids[:100]
-            self.errors["journal.damaged"] = len(stored.damaged)
-            self.errors["journal.lost"] = lost
-            log.error("DATA LOST: %d acknowledged journal record(s) could not be read back%s; damaged files: %s "
-                      "(copies in %s); replicas that saw a lost change will reload the library",
-                      lost, f" (episode ids {', '.join(state.lost_ids)})" if state.lost_ids else " (ids unreadable)",
-                      ", ".join(p.name for p in stored.damaged) or "none", self.journal.dir / "quarantine")
-        start = state.good_version if state.good_version is not None else self.library.version
-        epoch = self.epochs.begin(start)
-        self.journal.start(stored.next_lsn, stored.snapshot_lsn)
-        self._epoch_record = {"t": "epoch", "epoch": epoch, "start": start, "version": self.library.version}
-        self._epoch_lsn = self.journal.append(self._epoch_record)
-        try:
-            self._quarantine()
-            self.journal.commit()
-        except OSError as e:
-            self._storage_failed(e, reload=False)
-        if stored.snapshot is not None or stored.records:
-            log.info("recovered %d sequences (version %d, epoch %s from %d): snapshot %s + %d journal records",
-                     len(self.library), self.library.version, epoch, start, "yes" if stored.snapshot else "no",
-                     len(stored.records))
-        if (lost or stored.damaged) and self.storage["ok"]:
-            self.write_snapshot()  # so the damage is not found, and a new epoch opened, on every start
-
-    def _quarantine(self) -> None:
-        while self._quarantine_pending:
-            path = self._quarantine_pending[0]
-            if path.exists():
-                dest = self.journal.quarantine(path, move=path.suffix == ".snap")
-                self.storage["quarantined"].append(dest.name)
-                log.error("damaged %s: a copy is kept as %s", path.name, dest)
-            self._quarantine_pending.pop(0)
-
-    def _storage_failed(self, err: OSError, reload: bool = True) -> None:
-        """A write failed: forget what it held, refuse ingest, reload memory from disk, retry later."""
-        st = self.storage
-        first = st["ok"]
-        st.update(ok=False, error=f"{type(err).__name__}: {err}", failures=st["failures"] + 1)
-        self._retry_at = time.monotonic() + self.config.storage_retry_s
-        self.journal.discard()
-        if self.journal.committed_lsn <= self._epoch_lsn:  # this run's epoch is not on disk yet
-            self._epoch_lsn = self.journal.append(self._epoch_record)
-        if first:
-            log.error("STORAGE FAILED (%s): refusing episodes (code 'storage'; planners keep them and retry) "
-                      "and serving reads; retrying every %.0f s", st["error"], self.config.storage_retry_s)
-        if reload:
-            self._reload()
-
-    def _reload(self) -> None:
-        """Make memory what is durable again (the failed batch was applied, never acknowledged)."""
-        stored = self.journal.read()
-        if stored.lost or stored.damaged or stored.next_lsn != self.journal.committed_lsn:
-            self.storage["fatal"] = "the data folder no longer holds what this engine wrote: restart the engine"
-            log.error("STORAGE: %s", self.storage["fatal"])
-        self._install(self._load(stored))
-
     def tick(self) -> None:
         """Called by the service every few hundred ms: retry failed storage, take a due snapshot."""
-        if not self.journal:
-            return
-        now = time.monotonic()
-        if not self.storage["ok"] and not self.storage.get("fatal") and now >= self._retry_at:
-            try:
-                self.journal.probe()
-                self._quarantine()
-                self.journal.commit()
-            except OSError as e:
-                self.storage["retries"] += 1
-                self.storage["error"] = f"{type(e).__name__}: {e}"
-                self._retry_at = now + self.config.storage_retry_s
-                return
-            self.storage.update(ok=True, error=None)
-            log.warning("storage is writable again: accepting episodes")
-        self._maybe_snapshot()
-
-    def _maybe_snapshot(self) -> None:
-        due = self.journal.records_since_snapshot >= self.config.snapshot_every
-        if due and self.storage["ok"] and time.monotonic() >= self._snapshot_retry_at:
-            self.write_snapshot()
+        if self.storage:
+            self.storage.retry()
+            if self.storage.snapshot_due():
+                self.write_snapshot()
 
     def _snapshot_doc(self) -> dict[str, Any]:
         return {
@@ -213,39 +124,20 @@ class Engine:
             "sequences": self._frozen_copy(),
             "counters": vars(self.library.counters),
             "episode_ids": list(self.seen),
-            "epochs": self.epochs.to_list(),
         }
 
     def write_snapshot(self) -> Path | None:
-        """Snapshot the committed library; a failure is logged and retried later (the journal holds it all)."""
-        if not self.journal:
+        """Snapshot the committed library (None when there is no folder or the write failed)."""
+        if not self.storage:
             return None
-        try:
-            path = self.journal.write_snapshot(self._snapshot_doc())
-        except OSError as e:
-            self.storage["snapshot_failures"] += 1
-            self._snapshot_retry_at = time.monotonic() + self.config.storage_retry_s
-            log.error("snapshot failed (%s: %s); the journal still holds every episode; retrying in %.0f s",
-                      type(e).__name__, e, self.config.storage_retry_s)
-            return None
-        log.info("snapshot %s: %d sequences", path.name, len(self.library))
+        path = self.storage.snapshot(self._snapshot_doc())
+        if path is not None:
+            log.info("snapshot %s: %d sequences", path.name, len(self.library))
         return path
 
     def close(self, save: bool = True) -> bool:
         """Commit, snapshot (when ``save`` and the disk allows), release the folder; whether all is saved."""
-        if not self.journal:
-            return False
-        saved = False
-        if save and self.storage["ok"]:
-            try:
-                self.journal.commit()
-                saved = not self.journal.records_since_snapshot or self.write_snapshot() is not None
-            except OSError as e:
-                log.error("could not commit at exit (%s)", e)
-        if save and not saved:
-            log.error("library not saved as a snapshot at exit; the journal holds every acknowledged episode")
-        self.journal.close()
-        return saved
+        return self.storage.close(self._snapshot_doc if save else None) if self.storage else False
 
     def _remember(self, episode_id: str) -> None:
         self.seen[episode_id] = None
@@ -268,25 +160,25 @@ class Engine:
         batch is answered, published or served before its journal records are durable; when
         the write fails every request gets ``storage`` and memory goes back to the disk's state.
         """
-        if self.journal and not self.storage["ok"]:
-            why = S.ProtocolError("storage", f"the engine cannot write its journal ({self.storage['error']}); retry later")
+        if self.storage and not self.storage.ok:
+            why = S.ProtocolError("storage", f"the engine cannot write its journal ({self.storage.status['error']}); "
+                                  "send it again later")
             return [self._error("ingest", why, quiet=True) for _ in payloads], None
         v0 = self.library.version
         try:
             replies, published = self._apply_requests(payloads)
-            if self.journal:
-                self.journal.commit()  # durable before any acknowledgement leaves
+            if self.storage:
+                self.storage.commit()  # durable before any acknowledgement leaves
         except OSError as e:
-            self._storage_failed(e)
+            self._install(self.storage.failed(e))
             return self.ingest_batch(payloads)
         except Exception:
-            if self.journal:  # a bug mid-batch: drop its half-applied changes with it
-                self.journal.discard()
-                self._reload()
+            if self.storage:  # a bug mid-batch: its half-applied changes go with it
+                self._install(self.storage.rolled_back())
             raise
         self.counts["batches"] += 1
-        if self.journal:
-            self._maybe_snapshot()
+        if self.storage and self.storage.snapshot_due():
+            self.write_snapshot()
         pub = None
         if published:
             pub = S.pack({"t": "changes", "library": self.library_id, "epoch": self.epochs.current, "from": v0,
@@ -337,8 +229,8 @@ class Engine:
             self.history.append((self.library.version - len(changes) + 1 + i, enc))
         self._remember(ep_id)
         self.counts["episodes"] += 1
-        if self.journal:
-            self.journal.append({"t": "episode", "id": ep_id, "changes": changes, "version": self.library.version})
+        if self.storage:
+            self.storage.append({"t": "episode", "id": ep_id, "changes": changes, "version": self.library.version})
         return changes
 
     # -- queries ------------------------------------------------------------------------
@@ -429,7 +321,7 @@ class Engine:
             "engine": self.config.id,
             "library_id": self.library_id,
             "epoch": self.epochs.current,
-            "storage": {**self.storage, "lsn": self.journal.committed_lsn if self.journal else None},
+            "storage": self.storage.stats() if self.storage else None,
             "uptime_s": round(time.time() - self.started, 1),
             "library": self.library.stats(),
             "requests": dict(self.counts),

@@ -165,18 +165,25 @@ def write_snapshot_file(path: Path, doc: dict) -> None:
         os.fsync(f.fileno())
 
 
-def read_snapshot_file(path: Path) -> dict | None:
-    """The snapshot in ``path`` if it is whole and its checksum holds, else None."""
+def _snapshot_body(path: Path) -> bytes | None:
+    """The body of the snapshot in ``path`` if it is whole and its checksum holds, else None."""
     try:
         data = path.read_bytes()
         magic, length, crc = _SNAP_HEAD.unpack_from(data)
-        body = data[_SNAP_HEAD.size :]
-        if magic != SNAP_MAGIC or length != len(body) or zlib.crc32(body) != crc:
-            return None
-        doc = _unpack(body)
-        return doc if isinstance(doc, dict) else None
-    except Exception:  # short file, unreadable, not msgpack: damaged either way
+    except (OSError, struct.error):
         return None
+    body = data[_SNAP_HEAD.size :]
+    return body if magic == SNAP_MAGIC and length == len(body) and zlib.crc32(body) == crc else None
+
+
+def read_snapshot_file(path: Path) -> dict | None:
+    """The snapshot in ``path`` if it verifies, else None."""
+    body = _snapshot_body(path)
+    try:
+        doc = _unpack(body) if body is not None else None
+    except Exception:  # msgpack raises several types; a checksummed non-snapshot is damage too
+        return None
+    return doc if isinstance(doc, dict) else None
 
 
 @dataclass
@@ -398,7 +405,7 @@ class Journal:
             self._sync_dir()
         finally:
             tmp.unlink(missing_ok=True)
-        if read_snapshot_file(path) is None:
+        if _snapshot_body(path) is None:
             raise OSError(f"snapshot {path.name} does not verify after writing it")
         self._close_segment()  # the next record starts a segment of its own
         self.snapshot_lsn = lsn
