@@ -14,7 +14,7 @@ import subprocess
 import pytest
 
 from slearn.services.engine.engine import Engine, EngineConfig
-from slearn.services.engine.journal import _record_at
+from slearn.services.engine.frames import record_at
 from slearn.services.world import describe_world
 from slearn.shared import schemas as S
 from slearn.shared.channels import ChannelLayout
@@ -40,7 +40,7 @@ def ingest(engine: Engine, *eps) -> tuple[dict, bytes | None]:
 def record_spans(path) -> list[tuple[int, int, dict]]:
     """(start, end, record) of every intact record of a journal segment, in order."""
     data, pos, out = path.read_bytes(), 0, []
-    while (got := _record_at(data, pos)) is not None:
+    while (got := record_at(data, pos)) is not None:
         out.append((pos, got[1], got[0]))
         pos = got[1]
     return out

@@ -52,6 +52,12 @@ def settled(sender, n: int) -> bool:
     return sender.pending() == 0 and sender.counts["acked"] + sender.counts["duplicates"] >= n
 
 
+def deliver(services, sender, ids: list[str], episodes) -> None:
+    """Send ``episodes`` and wait until the engine settled every episode sent so far."""
+    send(sender, ids, episodes)
+    services.wait(lambda: settled(sender, len(ids)), 60, "episodes acknowledged")
+
+
 def test_a_full_disk_refuses_episodes_keeps_reads_and_loses_nothing(services, tmp_path):
     data = tmp_path / "engine"
     with small_disk(data, "1m"):
@@ -59,8 +65,7 @@ def test_a_full_disk_refuses_episodes_keeps_reads_and_loses_nothing(services, tm
         client = services.client()
         sender, ids = sender_for(services), []
         try:
-            send(sender, ids, [episode(i) for i in range(20)])
-            services.wait(lambda: settled(sender, 20), 60, "the first episodes acknowledged")
+            deliver(services, sender, ids, [episode(i) for i in range(20)])
             fill(data)
             send(sender, ids, [episode(i, moves=10) for i in range(20, 120)])
             st = services.wait(lambda: (s := client.engine_stats())["storage"]["error"] and s, 60, "a storage error")
@@ -86,8 +91,7 @@ def test_a_stalled_engine_is_retried_not_rejected(services, tmp_path):
     start_engine(services)
     sender, ids = sender_for(services, timeout=1.0), []
     try:
-        send(sender, ids, [episode(i) for i in range(10)])
-        services.wait(lambda: settled(sender, 10), 60, "episodes acknowledged")
+        deliver(services, sender, ids, [episode(i) for i in range(10)])
         pid = services.procs["engine"].pid
         os.kill(pid, signal.SIGSTOP)
         try:
@@ -109,8 +113,7 @@ def test_a_damaged_snapshot_is_quarantined_and_the_library_comes_back_whole(serv
     client = services.client()
     sender, ids = sender_for(services), []
     try:
-        send(sender, ids, [episode(i) for i in range(30)])
-        services.wait(lambda: settled(sender, 30), 60, "episodes acknowledged")
+        deliver(services, sender, ids, [episode(i) for i in range(30)])
     finally:
         sender.stop(drain_s=0)
     before = client.snapshot()

@@ -9,10 +9,8 @@ The folder (``--data``) holds
 - ``snapshot-<n>.snap``: the library after the first ``<n>`` records;
 - ``quarantine/``: a copy of every file found damaged.
 
-A record is framed ``"SLJ1" | u32 length | u32 crc32(body) | u32 crc32(the 12 bytes
-before) | body (msgpack)``, little-endian, so a reader can tell a record from damage and
-find the next record after damage (resynchronise on the magic and both CRCs). A snapshot
-is ``"SLSNAP01" | u64 length | u32 crc32(body) | body``.
+Records and snapshots carry checksums (services/engine/frames.py), so a reader can tell a
+record from damage and find the next record after damage.
 
 What is durable, and when (docs/operations.md says what an operator sees):
 
@@ -42,148 +40,19 @@ import logging
 import os
 import re
 import shutil
-import struct
 import uuid
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
-import msgpack
+from slearn.services.engine.frames import frame, ids_in, read_snapshot_file, scan, snapshot_verifies, write_snapshot_file
 
 log = logging.getLogger("slearn.engine.journal")
-MAGIC = b"SLJ1"
-_HEAD = struct.Struct("<4sIII")
-SNAP_MAGIC = b"SLSNAP01"
-_SNAP_HEAD = struct.Struct("<8sQI")
 _SEGMENT = re.compile(r"^journal-(\d{12})\.wal$")
 _SNAPSHOT = re.compile(r"^snapshot-(\d{12})\.snap$")
 _OLD_FORMAT = re.compile(r"^(journal-\d{12}\.log|snapshot-\d{12}\.msgpack)$")
 KEEP_SNAPSHOTS = 2
 PROBE_BYTES = 256 * 1024
 """What a storage probe writes: a write this large must succeed before ingest resumes."""
-
-
-def _pack(obj: Any) -> bytes:
-    return msgpack.packb(obj, use_bin_type=True)
-
-
-def _unpack(data: bytes) -> Any:
-    return msgpack.unpackb(data, raw=False, strict_map_key=False)
-
-
-def frame(record: dict) -> bytes:
-    body = _pack(record)
-    head = MAGIC + struct.pack("<II", len(body), zlib.crc32(body))
-    return head + struct.pack("<I", zlib.crc32(head)) + body
-
-
-def _record_at(data: bytes, pos: int) -> tuple[dict, int] | None:
-    """The intact record framed at ``pos`` and the offset after it, or None."""
-    if data[pos : pos + 4] != MAGIC or pos + _HEAD.size > len(data):
-        return None
-    _, length, crc, head_crc = _HEAD.unpack_from(data, pos)
-    end = pos + _HEAD.size + length
-    if zlib.crc32(data[pos : pos + 12]) != head_crc or end > len(data):
-        return None
-    body = data[pos + _HEAD.size : end]
-    if zlib.crc32(body) != crc:
-        return None
-    try:
-        rec = _unpack(body)
-    except Exception:  # msgpack raises several types; a CRC-valid non-record is damage too
-        return None
-    return (rec, end) if isinstance(rec, dict) and isinstance(rec.get("n"), int) else None
-
-
-def _next_record(data: bytes, pos: int) -> int | None:
-    while (pos := data.find(MAGIC, pos)) >= 0:
-        if _record_at(data, pos):
-            return pos
-        pos += 1
-    return None
-
-
-def _unfinished(rest: bytes) -> bool:
-    """Whether ``rest`` (the bytes after the last intact record) is a record cut short by a crash."""
-    if not rest.strip(b"\0"):
-        return True  # space the file system allocated before the data arrived
-    if len(rest) < _HEAD.size:
-        return rest[:4] == MAGIC[: len(rest)]
-    _, length, _, head_crc = _HEAD.unpack_from(rest)
-    return rest[:4] == MAGIC and zlib.crc32(rest[:12]) == head_crc and _HEAD.size + length > len(rest)
-
-
-def scan(data: bytes) -> tuple[list[dict], list[tuple[int, int]], int]:
-    """The intact records of a segment, its damaged byte ranges, and the length of an unfinished tail."""
-    records, damage, pos = [], [], 0
-    while pos < len(data):
-        got = _record_at(data, pos)
-        if got:
-            records.append(got[0])
-            pos = got[1]
-            continue
-        nxt = _next_record(data, pos + 1)
-        if nxt is None:
-            if _unfinished(data[pos:]):
-                return records, damage, len(data) - pos
-            nxt = len(data)
-        damage.append((pos, nxt))
-        pos = nxt
-    return records, damage, 0
-
-
-def _ids_in(data: bytes, start: int, end: int) -> list[str]:
-    """Episode ids read, unchecked, from what looks like records in a damaged range (for the report).
-
-    A record's map starts ``n, t, id``, so its id is near the start of its body and can be read
-    even when the damage is further on.
-    """
-    ids, pos = [], start
-    while pos >= 0:
-        body = data[pos + _HEAD.size : min(end, pos + _HEAD.size + 64)]
-        at = body.find(b"\xa2id")
-        if at >= 0:
-            unpacker = msgpack.Unpacker(raw=False)
-            unpacker.feed(data[pos + _HEAD.size + at + 3 : min(end, pos + _HEAD.size + at + 3 + 260)])
-            try:
-                ep_id = unpacker.unpack()
-            except Exception:  # garbage or cut short: no id to read there
-                ep_id = None
-            if isinstance(ep_id, str) and ep_id not in ids:
-                ids.append(ep_id)
-        pos = data.find(MAGIC, pos + 1, end)
-    return ids
-
-
-def write_snapshot_file(path: Path, doc: dict) -> None:
-    body = _pack(doc)
-    with open(path, "wb") as f:
-        f.write(_SNAP_HEAD.pack(SNAP_MAGIC, len(body), zlib.crc32(body)))
-        f.write(body)
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _snapshot_body(path: Path) -> bytes | None:
-    """The body of the snapshot in ``path`` if it is whole and its checksum holds, else None."""
-    try:
-        data = path.read_bytes()
-        magic, length, crc = _SNAP_HEAD.unpack_from(data)
-    except (OSError, struct.error):
-        return None
-    body = data[_SNAP_HEAD.size :]
-    return body if magic == SNAP_MAGIC and length == len(body) and zlib.crc32(body) == crc else None
-
-
-def read_snapshot_file(path: Path) -> dict | None:
-    """The snapshot in ``path`` if it verifies, else None."""
-    body = _snapshot_body(path)
-    try:
-        doc = _unpack(body) if body is not None else None
-    except Exception:  # msgpack raises several types; a checksummed non-snapshot is damage too
-        return None
-    return doc if isinstance(doc, dict) else None
 
 
 @dataclass
@@ -222,6 +91,7 @@ class Journal:
         self.next_lsn = 0
         self.committed_lsn = 0
         self.snapshot_lsn = 0
+        self.broken: str | None = None
 
     def lock(self) -> None:
         """Take the folder for this Engine; SystemExit when another process writes it."""
@@ -283,7 +153,7 @@ class Journal:
                 out.damaged.append(path)
                 for a, b in damage:
                     log.error("journal %s: bytes %d-%d are damaged", path.name, a, b)
-                    out.lost_ids += _ids_in(data, a, b)
+                    out.lost_ids += ids_in(data, a, b)
             if first > expected:  # records named by the file are not there
                 out.lost.append((expected, first))
                 expected = first
@@ -346,6 +216,8 @@ class Journal:
         """Write every buffered record and fsync; on OSError the segment is cut back and it raises."""
         if not self._pending:
             return
+        if self.broken:
+            raise OSError(self.broken)
         if self._fd is None:
             path = self.dir / f"journal-{self.committed_lsn:012d}.wal"
             if path.exists() and path.stat().st_size:
@@ -374,9 +246,11 @@ class Journal:
             os.ftruncate(self._fd, self._size)
             if self.fsync:
                 os.fsync(self._fd)
-        except OSError:  # the segment may hold a partial record: never write to it again
-            log.error("could not cut the journal back after a failed write; continuing in a new segment")
-            self._close_segment()
+        except OSError as e:
+            # Whole records of the failed batch may stay on disk, numbered like the next ones:
+            # writing on would give two records one LSN. Stop; a restart reads what is there.
+            self.broken = f"the journal could not be cut back after a failed write ({e}): restart the engine"
+            log.error("%s", self.broken)
 
     def discard(self) -> None:
         """Forget the buffered records (after a failed commit: none of them was acknowledged)."""
@@ -405,7 +279,7 @@ class Journal:
             self._sync_dir()
         finally:
             tmp.unlink(missing_ok=True)
-        if _snapshot_body(path) is None:
+        if not snapshot_verifies(path):
             raise OSError(f"snapshot {path.name} does not verify after writing it")
         self._close_segment()  # the next record starts a segment of its own
         self.snapshot_lsn = lsn

@@ -159,10 +159,27 @@ def config_from_args(args) -> EngineConfig:
     return cfg
 
 
-def twin_alive(session, ns: str, engine_id: str, timeout: float = 3.0) -> bool:
-    """Whether an Engine with this id already holds its liveliness token on the router."""
+TWIN_WAIT_S = 12.0
+"""How long a token of this id may take to go: a session that died without closing (a host
+that crashed) keeps its tokens until its lease ends (10 s by default in Zenoh)."""
+
+
+def twin_alive(session, ns: str, engine_id: str, wait: float = TWIN_WAIT_S) -> bool:
+    """Whether an Engine with this id holds its liveliness token on the router, and keeps it ``wait`` s."""
     key = keys.key(ns, keys.ENGINE_ALIVE, engine_id)
-    return any(r.ok is not None for r in session.liveliness().get(key, timeout=timeout))
+
+    def alive() -> bool:
+        return any(r.ok is not None for r in session.liveliness().get(key, timeout=3.0))
+
+    if not alive():
+        return False
+    log.warning("engine %s: a token of this id is alive; waiting up to %.0f s for it to go", engine_id, wait)
+    deadline = time.monotonic() + wait
+    while time.monotonic() < deadline:
+        time.sleep(1.0)
+        if not alive():
+            return False
+    return True
 
 
 def run(engine: Engine, conf, ns: str, stop: threading.Event) -> int:
