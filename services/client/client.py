@@ -60,9 +60,10 @@ class ProtocolClient:
             msg["goals"] = goals
         return self.get(self._engine_key(keys.ENGINE_MATCH), msg, S.Limit.PLAN)
 
-    def since(self, version: int) -> dict[str, Any]:
-        """The library changes after ``version`` (some of them while ``more``)."""
-        return self.get(self._engine_key(keys.ENGINE_SINCE), {"t": "since", "version": version}, S.Limit.CHANGES)
+    def since(self, version: int, epoch: str | None = None) -> dict[str, Any]:
+        """The library changes after ``version`` of ``epoch`` (some of them while ``more``)."""
+        msg = {"t": "since", "version": version, **({"epoch": epoch} if epoch else {})}
+        return self.get(self._engine_key(keys.ENGINE_SINCE), msg, S.Limit.CHANGES)
 
     def snapshot(self, tries: int = 5) -> dict[str, Any]:
         """The whole library: every page of one frozen version, joined into one page.

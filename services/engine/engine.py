@@ -23,7 +23,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from slearn.services.engine.journal import Journal
+import numpy as np
+
+from slearn.services.engine.epochs import Epochs
+from slearn.services.engine.storage import Storage
 from slearn.shared import schemas as S
 from slearn.shared.channels import ChannelLayout
 from slearn.shared.goals import GoalSet, flag_goal
@@ -54,6 +57,8 @@ class EngineConfig:
     """Sequences per page of a snapshot download."""
     dedup: int = 200_000
     """How many recent episode ids are remembered to drop retries."""
+    storage_retry_s: float = 5.0
+    """Seconds between two tries of a journal or snapshot write that failed (a full disk)."""
     library: LibraryConfig = field(default_factory=LibraryConfig)
 
 
@@ -78,37 +83,37 @@ class Engine:
         self._views: OrderedDict[str, GoalView] = OrderedDict()
         self._frozen: tuple[int, int, list[dict]] | None = None  # version, next_id, encoded adds
         self.default_goals = flag_goal(self.layout.offset("goal")) if "goal" in self.layout else None
-        self.journal = Journal(cfg.data_dir, cfg.fsync) if cfg.data_dir else None
-        self.library_id = self.journal.library_id() if self.journal else uuid.uuid4().hex
+        self.epochs = Epochs()
+        """The library's history: replicas whose (epoch, version) it does not hold reload."""
+        self.storage = Storage(cfg, self.layout, self.n_actuators, self.n_magnitudes) if cfg.data_dir else None
+        self.library_id = self.storage.library_id if self.storage else uuid.uuid4().hex
         """The library's identity, kept with its files: replicas resync when it changes."""
-        if self.journal:
-            self._recover()
+        if self.storage:
+            state, snapshot_now = self.storage.recover()
+            self._install(state)
+            self.epochs = self.storage.epochs
+            for key, found in (("journal.lost", state.lost_records),
+                               ("journal.damaged", len(self.storage.status["damaged_files"]))):
+                if found:
+                    self.errors[key] = found
+            if snapshot_now:
+                self.write_snapshot()  # so the damage is not found, and a new epoch opened, on every start
+        else:
+            self.epochs.begin(0)
 
-    # -- persistence --------------------------------------------------------------------
+    # -- persistence (services/engine/storage.py: durable, then visible) -------------------
 
-    def _recover(self) -> None:
-        snap, records = self.journal.load()
-        if snap is not None:
-            if snap.get("layout") != self.layout.to_list():
-                raise SystemExit(f"{self.config.data_dir}: the stored library is for another world layout")
-            for enc in snap["sequences"]:
-                self.library.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
-            self.library.next_id = max(self.library.next_id, int(snap["next_id"]))
-            self.library.version = int(snap["version"])
-            for k, v in snap.get("counters", {}).items():
-                setattr(self.library.counters, k, int(v))
-            for i in snap.get("episode_ids", []):
-                self.seen[i] = None
-        for rec in records:
-            for enc in rec["changes"]:
-                self.library.apply(S.decode_change(enc, self.layout, self.n_actuators, self.n_magnitudes))
-                self.history.append((self.library.version, enc))
-            self.library.counters.episodes += 1
-            self._remember(rec["id"])
-        self.journal.open_segment(self.library.version)
-        if snap is not None or records:
-            log.info("recovered %d sequences (version %d): snapshot %s + %d journal records",
-                     len(self.library), self.library.version, "yes" if snap else "no", len(records))
+    def _install(self, state) -> None:
+        self.library, self.seen, self.history = state.library, state.seen, state.history
+        self._views.clear()
+        self._frozen = None
+
+    def tick(self) -> None:
+        """Called by the service every few hundred ms: retry failed storage, take a due snapshot."""
+        if self.storage:
+            self.storage.retry()
+            if self.storage.snapshot_due():
+                self.write_snapshot()
 
     def _snapshot_doc(self) -> dict[str, Any]:
         return {
@@ -122,40 +127,67 @@ class Engine:
         }
 
     def write_snapshot(self) -> Path | None:
-        if not self.journal:
+        """Snapshot the committed library (None when there is no folder or the write failed)."""
+        if not self.storage:
             return None
-        path = self.journal.write_snapshot(self._snapshot_doc(), self.library.version)
-        log.info("snapshot %s: %d sequences", path.name, len(self.library))
+        path = self.storage.snapshot(self._snapshot_doc())
+        if path is not None:
+            log.info("snapshot %s: %d sequences", path.name, len(self.library))
         return path
 
-    def close(self) -> None:
-        if self.journal:
-            if self.journal.records_since_snapshot:
-                self.write_snapshot()
-            self.journal.close()
+    def close(self, save: bool = True) -> bool:
+        """Commit, snapshot (when ``save`` and the disk allows), release the folder; whether all is saved."""
+        return self.storage.close(self._snapshot_doc if save else None) if self.storage else False
 
     def _remember(self, episode_id: str) -> None:
         self.seen[episode_id] = None
         while len(self.seen) > self.config.dedup:
             self.seen.popitem(last=False)
 
-    def _error(self, kind: str, err: S.ProtocolError) -> bytes:
+    def _error(self, kind: str, err: S.ProtocolError, quiet: bool = False) -> bytes:
         key = f"{kind}.{err.code}"
         self.errors[key] = self.errors.get(key, 0) + 1
-        log.warning("rejected %s request: %s", kind, err)
+        (log.debug if quiet else log.warning)("rejected %s request: %s", kind, err)
         return S.error_reply(err)
 
     # -- ingest -------------------------------------------------------------------------
 
     def ingest_batch(self, payloads: list[bytes]) -> tuple[list[bytes], bytes | None]:
-        """Apply a batch of ingest requests; journal and commit; then the replies and the publication.
+        """Apply a batch of ingest requests, commit it to the journal; then the replies and the publication.
 
         A request holds one episode (``"t": "episode"``) or several (``"t": "batch"``); a bad
-        episode inside a batch is rejected alone, the others are applied.
+        episode inside a batch is rejected alone, the others are applied. Nothing of the
+        batch is answered, published or served before its journal records are durable; when
+        the write fails every request gets ``storage`` and memory goes back to the disk's state.
         """
+        if self.storage and not self.storage.ok:
+            why = S.ProtocolError("storage", f"the engine cannot write its journal ({self.storage.status['error']}); "
+                                  "send it again later")
+            return [self._error("ingest", why, quiet=True) for _ in payloads], None
+        v0 = self.library.version
+        try:
+            replies, published = self._apply_requests(payloads)
+            if self.storage:
+                self.storage.commit()  # durable before any acknowledgement leaves
+        except OSError as e:
+            self._install(self.storage.failed(e))
+            return self.ingest_batch(payloads)
+        except Exception:
+            if self.storage:  # a bug mid-batch: its half-applied changes go with it
+                self._install(self.storage.rolled_back())
+            raise
+        self.counts["batches"] += 1
+        if self.storage and self.storage.snapshot_due():
+            self.write_snapshot()
+        pub = None
+        if published:
+            pub = S.pack({"t": "changes", "library": self.library_id, "epoch": self.epochs.current, "from": v0,
+                          "to": self.library.version, "changes": published})
+        return replies, pub
+
+    def _apply_requests(self, payloads: list[bytes]) -> tuple[list[bytes], list[dict]]:
         replies: list[bytes] = []
         published: list[dict] = []
-        v0 = self.library.version
         for payload in payloads:
             try:
                 msg = S.unpack(payload, S.Limit.EPISODE)
@@ -188,17 +220,8 @@ class Engine:
                 acked.append(ep_id)
             else:
                 replies.append(S.pack({"t": "ack", "ids": acked, "duplicates": duplicates, "rejected": rejected,
-                                       "version": self.library.version}))
-        if self.journal:
-            self.journal.commit()  # durable before any acknowledgement leaves
-            if self.journal.records_since_snapshot >= self.config.snapshot_every:
-                self.write_snapshot()
-        self.counts["batches"] += 1
-        pub = None
-        if published:
-            pub = S.pack({"t": "changes", "library": self.library_id, "from": v0, "to": self.library.version,
-                          "changes": published})
-        return replies, pub
+                                       "version": self.library.version, "epoch": self.epochs.current}))
+        return replies, published
 
     def _ingest(self, ep_id: str, episode) -> list[dict]:
         changes = [S.encode_change(c, self.layout) for c in self.library.ingest(episode)]
@@ -206,27 +229,27 @@ class Engine:
             self.history.append((self.library.version - len(changes) + 1 + i, enc))
         self._remember(ep_id)
         self.counts["episodes"] += 1
-        if self.journal:
-            self.journal.append({"id": ep_id, "changes": changes, "version": self.library.version})
+        if self.storage:
+            self.storage.append({"t": "episode", "id": ep_id, "changes": changes, "version": self.library.version})
         return changes
 
     # -- queries ------------------------------------------------------------------------
 
     def since(self, payload: bytes) -> bytes:
+        """The changes after a replica's (epoch, version), or ``snapshot_needed`` when it must reload."""
         try:
             msg = S.unpack(payload, S.Limit.REQUEST)
             version = S.integer(msg, "version", 0, 2**62)
+            epoch = S.field(msg, "epoch", str, None)
         except S.ProtocolError as e:
             return self._error("since", e)
         now = self.library.version
-        if version > now:
-            return self._error("since", S.ProtocolError("schema", f"version {version} is ahead of the library ({now})"))
-        if version < now and (not self.history or self.history[0][0] > version + 1):
-            return S.pack({"t": "changes", "library": self.library_id, "from": version, "to": now,
-                           "snapshot_needed": True, "changes": []})
+        head = {"t": "changes", "library": self.library_id, "epoch": self.epochs.current, "from": version}
+        if (version > now or (epoch is not None and not self.epochs.holds(epoch, version, now))
+                or (version < now and (not self.history or self.history[0][0] > version + 1))):
+            return S.pack({**head, "to": now, "snapshot_needed": True, "changes": []})
         changes = [enc for k, enc in self.history if k > version][:MAX_SINCE]
-        return S.pack({"t": "changes", "library": self.library_id, "from": version, "to": version + len(changes),
-                       "changes": changes, "more": version + len(changes) < now})
+        return S.pack({**head, "to": version + len(changes), "changes": changes, "more": version + len(changes) < now})
 
     def _frozen_copy(self) -> list[dict]:
         if self._frozen is None or self._frozen[0] != self.library.version:
@@ -252,7 +275,7 @@ class Engine:
         return S.pack({
             "t": "snapshot", "version": self._frozen[0], "next_id": self._frozen[1],
             "page": page, "pages": pages, "sequences": seqs[page * size : (page + 1) * size],
-            "world": self.world, "library": self.library_id,
+            "world": self.world, "library": self.library_id, "epoch": self.epochs.current,
         })
 
     def _view(self, goals: GoalSet) -> GoalView:
@@ -297,6 +320,8 @@ class Engine:
         return {
             "engine": self.config.id,
             "library_id": self.library_id,
+            "epoch": self.epochs.current,
+            "storage": self.storage.stats() if self.storage else None,
             "uptime_s": round(time.time() - self.started, 1),
             "library": self.library.stats(),
             "requests": dict(self.counts),
