@@ -3,27 +3,35 @@
 The parallel runner of the system (Sample Factory's ``runner_parallel``): the same services
 a user starts by hand on several machines, started here on one, talking over a local Zenoh
 router on loopback with multicast scouting off. It shows one live progress line (moves,
-moves/s, p per world and overall, success rate over the last 100 moves, library size),
-stops cleanly after ``--moves`` or ``--minutes`` or on Ctrl-C (the engine saves the
-library), and writes into the run folder ``metrics.jsonl``, ``progress.png`` (the paper's
-Fig. 4: progress p against moves, overall and per world), ``summary.json`` and the logs of
-every process (``logs/``). The library stays in ``engine/`` for the next run or for
-`slearn engine --data`.
+moves/s, p per world and overall, success rate over the last 100 moves, library size,
+restarts), stops cleanly after ``--moves`` or ``--minutes`` or on Ctrl-C / SIGTERM (the
+engine saves the library), and writes into the run folder ``metrics.jsonl``,
+``progress.png`` (the paper's Fig. 4: progress p against moves, overall and per world),
+``summary.json`` and the logs of every process (``logs/``). The library stays in
+``engine/`` for the next run or for `slearn engine --data`.
+
+It supervises what it started (services.common.cluster.Supervisor): a service that dies is
+started again after a backoff and counted; a service that keeps failing stops the run, and
+the summary and Fig. 4 are still written, with the reason. A run folder that holds a run
+is continued only with ``--resume`` (moves and the library go on where they were).
 
     slearn up --workers 2 --moves 20000
     slearn up --world planar --workers 4 --planners 2 --minutes 5
+    slearn up --out runs/long --resume --minutes 60
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
 
-from slearn.services.common.cluster import Cluster, answered
+from slearn.services.common.cluster import Cluster, RestartPolicy, ServiceDied, Supervisor, answered
 from slearn.shared import keys
 from slearn.shared import schemas as S
 from slearn.shared.metrics import MetricsLog, ProgressPrinter, plot_progress
@@ -35,7 +43,8 @@ def add_arguments(p) -> None:
     p.add_argument("--workers", type=int, default=2, help="World workers (default: 2)")
     p.add_argument("--planners", type=int, default=1, help="Planner processes; worlds are dealt out (default: 1)")
     p.add_argument("--world", default="arm", help="World kind: arm (PyBullet) or planar (default: arm)")
-    p.add_argument("--moves", type=int, default=None, help="stop after this many moves in all (default: 20000)")
+    p.add_argument("--moves", type=int, default=None,
+                   help="stop after this many moves, counted from where a resumed run was (default: 20000)")
     p.add_argument("--minutes", type=float, default=None, help="stop after this many minutes")
     p.add_argument("--port", type=int, default=0, help="router port on 127.0.0.1 (default: a free one)")
     p.add_argument("--namespace", default=keys.DEFAULT_NAMESPACE, help="experiment namespace (default: default)")
@@ -43,7 +52,28 @@ def add_arguments(p) -> None:
     p.add_argument("--settings", help="TOML settings passed to every service (see deploy/slearn.toml)")
     p.add_argument("--rematch", action="store_true", help="planners re-match at every move")
     p.add_argument("--out", help="run folder (default: runs/up-<world>-<time>)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out: its library, its moves, its metrics (without it a folder "
+                        "that holds a run is refused)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
+    d = RestartPolicy()
+    g = p.add_argument_group("supervision (a crashed service is started again)")
+    g.add_argument("--restart-backoff", type=float, default=d.backoff_s, metavar="S",
+                   help=f"wait before the first restart of a service, doubling with each (default: {d.backoff_s:g})")
+    g.add_argument("--restart-backoff-max", type=float, default=d.backoff_max_s, metavar="S",
+                   help=f"longest wait before a restart (default: {d.backoff_max_s:g})")
+    g.add_argument("--max-restarts", type=int, default=d.max_restarts, metavar="N",
+                   help=f"restarts of one service within --restart-window before the run stops "
+                        f"(default: {d.max_restarts})")
+    g.add_argument("--restart-window", type=float, default=d.window_s, metavar="S",
+                   help=f"seconds over which restarts are counted (default: {d.window_s:g})")
+
+
+def with_defaults(args) -> argparse.Namespace:
+    """``args`` with every flag it lacks at its default (callers such as experiments give a few)."""
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    return argparse.Namespace(**{**vars(parser.parse_args([])), **vars(args)})
 
 
 class UpCluster(Cluster):
@@ -82,9 +112,13 @@ class UpCluster(Cluster):
 
 
 class Monitor:
-    """Listens to the planners' progress and the engine's stats: the live figures of the run."""
+    """Listens to the planners' progress and the engine's stats: the live figures of the run.
 
-    def __init__(self, session, namespace: str):
+    Moves never go back: a Planner started again counts from 0, so what its previous run
+    reported stays counted; ``moves_before`` and ``seconds_before`` carry a resumed run on.
+    """
+
+    def __init__(self, session, namespace: str, moves_before: int = 0, seconds_before: float = 0.0):
         import zenoh
 
         self.session = session
@@ -92,6 +126,9 @@ class Monitor:
         self.sub = session.declare_subscriber(keys.key(namespace, keys.PLANNER_PROGRESS),
                                               zenoh.handlers.RingChannel(256))
         self.latest: dict[str, dict] = {}
+        self.carried: dict[str, int] = {}  # planner -> moves of its earlier runs
+        self.moves_before, self.seconds_before = moves_before, seconds_before
+        self.rejected = 0
         self.library = 0
 
     def poll(self) -> None:
@@ -101,14 +138,26 @@ class Monitor:
                 break
             try:
                 msg = S.unpack(sample.payload.to_bytes(), "progress")
-                self.latest[str(msg["planner"])] = msg
-            except (S.ProtocolError, KeyError):
+                pid, moves = S.field(msg, "planner", str), S.integer(msg, "moves", 0, 2**62)
+                for w in S.field(msg, "worlds", dict).values():
+                    S.number(w, "p", 0, 100), S.number(w, "success_rate", 0, 1)
+            except (S.ProtocolError, AttributeError, TypeError) as e:
+                self.rejected += 1
+                log.warning("a progress message rejected: %s", e)
                 continue
+            last = self.latest.get(pid)
+            if last is not None and moves < last["moves"]:
+                self.carried[pid] = self.carried.get(pid, 0) + last["moves"]
+            self.latest[pid] = msg
 
     def engine_stats(self) -> dict | None:
         from slearn.services.client.client import ProtocolClient
 
         return answered(ProtocolClient(self.session, self.ns, timeout=2.0).engine_stats)
+
+    def moves(self) -> int:
+        """Moves of this run so far, over every Planner and its restarts."""
+        return sum(int(m["moves"]) for m in self.latest.values()) + sum(self.carried.values())
 
     def row(self, t0: float, world_ids: list[str]) -> dict:
         """The run's figures now; worlds are the ones started plus any that joined by hand."""
@@ -118,10 +167,11 @@ class Monitor:
         ids = [*world_ids, *sorted(set(worlds) - set(world_ids))]
         ps = [worlds[w]["p"] if w in worlds else 0.0 for w in ids]
         rates = [worlds[w]["success_rate"] for w in ids if w in worlds]
-        moves = sum(int(m.get("moves", 0)) for m in self.latest.values())
+        moves = self.moves()
         elapsed = time.monotonic() - t0
         library = max([int(m.get("library", 0)) for m in self.latest.values()] or [0])
-        return {"moves": moves, "seconds": round(elapsed, 2), "moves_per_s": moves / max(elapsed, 1e-9),
+        return {"moves": self.moves_before + moves, "seconds": round(self.seconds_before + elapsed, 2),
+                "moves_per_s": moves / max(elapsed, 1e-9),
                 "p": sum(ps) / len(ps) if ps else 0.0, "p_workers": ps, "p_by_world": dict(zip(ids, ps)),
                 "success_rate": sum(rates) / len(rates) if rates else 0.0, "library": library,
                 "pending_episodes": sum(int(m.get("pending_episodes", 0)) for m in self.latest.values())}
@@ -130,67 +180,148 @@ class Monitor:
         self.sub.undeclare()
 
 
-def run(args, stop: threading.Event) -> dict:
-    out = Path(args.out or f"runs/up-{args.world}-{time.strftime('%Y%m%d-%H%M%S')}")
-    out.mkdir(parents=True, exist_ok=True)
-    budget = args.moves if args.moves is not None else (None if args.minutes else 20000)
-    cluster = UpCluster(out, args.world, args.workers, args.planners, args.port, args.namespace, args.seed,
-                        args.settings, args.rematch)
-    printer = ProgressPrinter(quiet=args.quiet, interval=1.0)
-    metrics = MetricsLog(out / "metrics.jsonl")
-    print(f"slearn up: router {cluster.endpoint}, engine, {cluster.n_planners} planner(s), {args.workers} "
-          f"{args.world} world(s); run folder {out}", flush=True)
-    if cluster.n_planners == 1:
-        print(f"add a worker: slearn world --world {args.world} --id w{args.workers} --connect {cluster.endpoint}"
-              f"{'' if args.namespace == keys.DEFAULT_NAMESPACE else ' --namespace ' + args.namespace}", flush=True)
-    row: dict = {}
-    engine_errors = None
+class RunExists(RuntimeError):
+    """The run folder holds a run already and ``--resume`` was not given."""
+
+
+def previous_run(out: Path) -> dict | None:
+    """What ``out`` holds from earlier runs (metrics rows, summary), or None if it holds no run."""
+    metrics, engine = out / "metrics.jsonl", out / "engine"
+    if not (metrics.is_file() and metrics.stat().st_size) and not (engine.is_dir() and any(engine.iterdir())):
+        return None
+    rows = []
+    if metrics.is_file():
+        text = metrics.read_text(errors="replace")
+        for line in text.splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line torn by a kill
+            if isinstance(r, dict) and isinstance(r.get("moves"), int) and isinstance(r.get("p"), (int, float)):
+                rows.append(r)
+        if text and not text.endswith("\n"):
+            with open(metrics, "a") as f:  # the next row starts a line of its own
+                f.write("\n")
     try:
-        cluster.start_all()
-        monitor = Monitor(cluster.session, args.namespace)
-        t0 = None
-        deadline = time.monotonic() + args.minutes * 60 if args.minutes else None
-        last_row = 0.0
+        summary = json.loads((out / "summary.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        summary = {}
+    return {"rows": rows, "summary": summary if isinstance(summary, dict) else {}}
+
+
+def watch(cluster: UpCluster, supervisor: Supervisor, metrics: MetricsLog, printer, stop: threading.Event,
+          budget: int | None, minutes: float | None, last: dict) -> tuple[dict, dict | None, str]:
+    """Supervise and report until the budget, the time limit, the user or a failure stops the run.
+
+    The last row, the engine's error counts and what stopped the run ("moves", "minutes",
+    "user" or "failure").
+    """
+    monitor = Monitor(cluster.session, cluster.ns, int(last.get("moves", 0)), float(last.get("seconds", 0.0)))
+    t0 = None
+    deadline = time.monotonic() + minutes * 60 if minutes else None
+    last_row = 0.0
+    row: dict = {}
+    engine_errors, stopped_by = None, "user"
+
+    def figures() -> dict:
+        return {**monitor.row(t0, cluster.world_ids), "restarts": sum(supervisor.restarts.values())}
+
+    try:
         while not stop.is_set():
             time.sleep(0.2)
-            cluster.check()
+            supervisor.poll()
+            if supervisor.failed:
+                stopped_by = "failure"
+                break
             monitor.poll()
+            now = time.monotonic()
+            if deadline and now >= deadline:
+                stopped_by = "minutes"
+                break
             if t0 is None:
                 if monitor.latest:
-                    t0 = time.monotonic()  # the clock starts when the first planner reports
+                    t0 = now  # the clock starts when the first planner reports
                 continue
-            now = time.monotonic()
             if now - last_row >= 1.0:
                 last_row = now
-                row = monitor.row(t0, cluster.world_ids)
+                row = figures()
                 metrics.write(row)
                 printer(row)
-            if (budget is not None and row.get("moves", 0) >= budget) or (deadline and now >= deadline):
+            if budget is not None and monitor.moves() >= budget:
+                stopped_by = "moves"
                 break
         monitor.poll()
         if t0 is not None:
-            row = monitor.row(t0, cluster.world_ids)
+            row = figures()
             engine = monitor.engine_stats()
             if engine is not None:
                 row["library"] = engine["library"]["sequences"]
                 engine_errors = engine["errors"]
             metrics.write(row)
             printer(row, force=True)
+    finally:
         monitor.close()
+    return row, engine_errors, stopped_by
+
+
+def run(args, stop: threading.Event) -> dict:
+    """One `slearn up` (or the continuation of one): start, supervise, report; the summary."""
+    args = with_defaults(args)
+    out = Path(args.out or f"runs/up-{args.world}-{time.strftime('%Y%m%d-%H%M%S')}")
+    before = previous_run(out)
+    if before is not None and not args.resume:
+        rows = before["rows"]
+        raise RunExists(f"{out} holds a run already ({rows[-1]['moves'] if rows else 0:,} moves, a library in "
+                        f"{out / 'engine'}): give --resume to continue it, or another --out for a new run")
+    out.mkdir(parents=True, exist_ok=True)
+    last = before["rows"][-1] if before and before["rows"] else {}
+    done = before["summary"].get("sessions") if before else 0
+    sessions = (done if isinstance(done, int) else 1) + 1
+    budget = args.moves if args.moves is not None else (None if args.minutes else 20000)
+    cluster = UpCluster(out, args.world, args.workers, args.planners, args.port, args.namespace, args.seed,
+                        args.settings, args.rematch)
+    supervisor = Supervisor(cluster, RestartPolicy(args.restart_backoff, args.restart_backoff_max, args.max_restarts,
+                                                   args.restart_window))
+    printer = ProgressPrinter(quiet=args.quiet, interval=1.0)
+    metrics = MetricsLog(out / "metrics.jsonl")
+    print(f"slearn up: router {cluster.endpoint}, engine, {cluster.n_planners} planner(s), {args.workers} "
+          f"{args.world} world(s); run folder {out}", flush=True)
+    if before is not None:
+        print(f"resuming the run in {out} at {int(last.get('moves', 0)):,} moves (session {sessions})", flush=True)
+    if cluster.n_planners == 1:
+        print(f"add a worker: slearn world --world {args.world} --id w{args.workers} --connect {cluster.endpoint}"
+              f"{'' if args.namespace == keys.DEFAULT_NAMESPACE else ' --namespace ' + args.namespace}", flush=True)
+    row, engine_errors, stopped_by, failure = {}, None, "failure", None
+    try:
+        try:
+            cluster.start_all()
+        except (ServiceDied, TimeoutError) as e:
+            failure = f"a service did not start: {e}"  # a configuration error: restarting would not help
+        else:
+            row, engine_errors, stopped_by = watch(cluster, supervisor, metrics, printer, stop, budget, args.minutes,
+                                                   last)
+            failure = supervisor.failed
     finally:
         codes = cluster.close()
         metrics.close()
-    summary = {**row, "workers": args.workers, "planners": cluster.n_planners, "world": args.world,
-               "engine_errors": engine_errors, "exit_codes": codes, "run_folder": str(out)}
+    summary = {"moves": int(last.get("moves", 0)), **row, "workers": args.workers, "planners": cluster.n_planners,
+               "world": args.world, "engine_errors": engine_errors, "exit_codes": codes, "stopped_by": stopped_by,
+               "failure": failure, "restarts": supervisor.restarts, "restart_events": supervisor.events,
+               "resumed": before is not None, "moves_before": int(last.get("moves", 0)), "sessions": sessions,
+               "run_folder": str(out)}
     if engine_errors:
         print(f"the engine rejected requests: {engine_errors} (see {out / 'logs' / 'engine.log'})", flush=True)
+    if failure:
+        print(f"slearn up stopped the run: {failure}", flush=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    if metrics.rows:
-        runs = {"overall": metrics.rows}
-        for wid in dict.fromkeys(w for r in metrics.rows for w in r["p_by_world"]):
-            runs[wid] = [{"moves": r["moves"], "p": r["p_by_world"][wid]} for r in metrics.rows if wid in r["p_by_world"]]
+    rows = [*(before["rows"] if before else []), *metrics.rows]
+    if rows:
+        runs = {"overall": rows}
+        for wid in dict.fromkeys(w for r in rows for w in r.get("p_by_world", {})):
+            runs[wid] = [{"moves": r["moves"], "p": r["p_by_world"][wid]} for r in rows if wid in r.get("p_by_world", {})]
         plot_progress(runs, out / "progress.png", title=f"Progress p against moves: {args.workers} {args.world} worlds")
-    print(f"stopped; run folder: {out} (metrics.jsonl, progress.png, summary.json, logs/, engine/)", flush=True)
+    print(f"stopped ({stopped_by}); run folder: {out} (metrics.jsonl, progress.png, summary.json, logs/, engine/)",
+          flush=True)
     return summary
 
 
@@ -198,8 +329,12 @@ def main(args) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    summary = run(args, stop)
+    try:
+        summary = run(args, stop)
+    except RunExists as e:
+        print(f"slearn up: {e}", file=sys.stderr, flush=True)
+        return 2
     bad = {k: v for k, v in summary["exit_codes"].items() if v not in (0, None)}
     if bad:
         print(f"processes that did not exit cleanly: {bad}", flush=True)
-    return 0 if not bad else 1
+    return 1 if summary["failure"] or bad else 0

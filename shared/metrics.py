@@ -49,6 +49,8 @@ def progress_line(row: dict[str, Any]) -> str:
     parts.append(f"success {row.get('success_rate', 0) * 100:5.1f}%")
     if "library" in row:
         parts.append(f"library {row['library']:>7,} seq")
+    if row.get("restarts"):
+        parts.append(f"restarts {row['restarts']}")
     return "  ".join(parts)
 
 

@@ -18,6 +18,10 @@ They stop in the reverse order: the Worlds, the Planners (they drain their episo
 the Engine (it writes its snapshot), the router. A whole tier gets SIGINT, the services'
 clean shutdown, at once; what still runs after its grace period gets SIGKILL. Every process
 keeps its name, command line and log, so it can be started again just as it was.
+
+A :class:`Supervisor` keeps them running: a service that exits without being asked to is
+started again after a backoff (``RestartPolicy``: 1 s doubling to 30 s; more than 5 restarts
+of one service within 300 s and it gives up, the run stops with the reason).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 from slearn.shared import keys
@@ -91,11 +96,23 @@ def says(pattern: str):
     return lambda proc: re.search(pattern, proc.log_text())
 
 
+def exit_text(code: int | None) -> str:
+    """An exit status in words: "exit code 1", "signal SIGKILL"."""
+    if code is None:
+        return "still running"
+    if code >= 0:
+        return f"exit code {code}"
+    try:
+        return f"signal {signal.Signals(-code).name}"
+    except ValueError:
+        return f"signal {-code}"
+
+
 class ServiceDied(RuntimeError):
     """A service exited that nobody stopped."""
 
     def __init__(self, proc: ServiceProcess):
-        super().__init__(f"{proc.name} exited with {proc.returncode}:\n{proc.log_text()[-3000:]}")
+        super().__init__(f"{proc.name} exited with {proc.returncode}:\n{proc.log_tail(40)}")
         self.proc = proc
 
 
@@ -157,6 +174,16 @@ class ServiceProcess:
 
     def log_text(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+    def log_tail(self, lines: int = 10) -> str:
+        """The last ``lines`` lines of the log (read from its end: a log of a long run is large)."""
+        try:
+            with open(self.log_path, "rb") as f:
+                f.seek(max(0, f.seek(0, os.SEEK_END) - 200 * lines))
+                text = f.read().decode(errors="replace")
+        except FileNotFoundError:
+            return ""
+        return "\n".join(text.splitlines()[-lines:])
 
     def wait_ready(self, timeout: float = 60.0) -> ServiceProcess:
         """Wait until ``ready`` holds; a service that dies or is not ready in time is stopped and raises."""
@@ -336,3 +363,93 @@ class Cluster:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+# -- supervision ------------------------------------------------------------------------------
+
+
+@dataclass
+class RestartPolicy:
+    """When a Supervisor starts a crashed service again, and when it stops trying.
+
+    The n-th restart of a service within ``window_s`` waits ``backoff_s * 2**(n-1)`` seconds,
+    at most ``backoff_max_s`` (1, 2, 4, 8, 16 s by default); a service that crashes once more
+    after ``max_restarts`` restarts within ``window_s`` keeps failing, and the Supervisor gives up.
+    """
+
+    backoff_s: float = 1.0
+    """Wait before the first restart of a service."""
+    backoff_max_s: float = 30.0
+    """The longest wait: the backoff doubles up to this."""
+    max_restarts: int = 5
+    """Restarts of one service allowed within ``window_s``; one more crash stops the run."""
+    window_s: float = 300.0
+    """Restarts older than this are forgotten: a service that ran well since starts again at ``backoff_s``."""
+
+    def delay(self, recent: int) -> float:
+        """The wait before a restart when ``recent`` restarts of that service lie within the window."""
+        return min(self.backoff_s * 2.0**recent, self.backoff_max_s)
+
+
+class Supervisor:
+    """Keeps a Cluster's services running, as Ray restarts a crashed actor.
+
+    This is what lets the parts of the paper's Fig. 1 run unattended for hours: ``poll()``,
+    called often by the run loop and never blocking, notices a service that exited without
+    being asked to, logs it (its exit code or signal, the last lines of its log, the attempt)
+    and, after the policy's backoff, starts it again with the same command line into the same
+    log. The Engine comes back on its data folder (it recovers from its journal), a Planner
+    resyncs its replica, a World rejoins by liveliness, and every client reconnects to a
+    router started again on its port. Once a service keeps failing, ``failed`` holds why and
+    nothing more is restarted: the caller stops the run. A stop asked through the Cluster
+    (``close``, ``stop``, ``kill``) is no crash.
+    """
+
+    def __init__(self, cluster: Cluster, policy: RestartPolicy | None = None):
+        self.cluster = cluster
+        self.policy = policy or RestartPolicy()
+        self.events: list[dict] = []
+        """One entry per crash: service, exit status, attempt, the wait before its restart."""
+        self.failed: str | None = None
+        self._restarted: dict[str, list[float]] = {}  # name -> monotonic times of its restarts
+        self._due: dict[str, float] = {}  # name -> when its restart is due
+
+    @property
+    def restarts(self) -> dict[str, int]:
+        """Restarts so far of every service of the cluster."""
+        return {name: len(self._restarted.get(name, ())) for name in self.cluster.procs}
+
+    def poll(self) -> None:
+        if self.failed:
+            return
+        now = time.monotonic()
+        for name, proc in list(self.cluster.procs.items()):
+            if name in self._due:
+                if now >= self._due[name] and not proc.stopping:
+                    del self._due[name]
+                    proc.start()
+                    self._restarted.setdefault(name, []).append(now)
+                    log.warning("restarted %s (pid %d): restart %d", name, proc.pid, len(self._restarted[name]))
+            elif proc.crashed():
+                self._crashed(name, proc, now)
+                if self.failed:
+                    return
+
+    def _crashed(self, name: str, proc: ServiceProcess, now: float) -> None:
+        p = self.policy
+        recent = [t for t in self._restarted.get(name, ()) if now - t <= p.window_s]
+        how, tail = exit_text(proc.returncode), proc.log_tail()
+        event = {"service": name, "exit": proc.returncode, "how": how, "attempt": len(recent) + 1,
+                 "time": round(time.time(), 3)}
+        self.events.append(event)
+        if len(recent) >= p.max_restarts:
+            event["gave_up"] = True
+            self.failed = (f"{name} keeps failing: it exited ({how}) after {len(recent)} restarts within "
+                           f"{p.window_s:.0f} s; the last lines of {proc.log_path}:\n{tail}")
+            log.error("%s", self.failed)
+            return
+        event["delay_s"] = delay = p.delay(len(recent))
+        self._due[name] = now + delay
+        log.warning("%s exited (%s) without being asked to: restart attempt %d of %d within %.0f s, in %.1f s; "
+                    "the last lines of %s:\n%s", name, how, len(recent) + 1, p.max_restarts, p.window_s, delay,
+                    proc.log_path, tail)
