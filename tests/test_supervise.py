@@ -172,8 +172,17 @@ def test_the_engine_killed_under_slearn_up_comes_back_with_every_acknowledged_ep
 def test_a_world_a_planner_and_the_router_killed_are_restarted_and_counted(up):
     run = up("--minutes", "10")
     run.wait_for(lambda: run.moves() > 100, "the first moves")
+    client = run.client()
+    driving = lambda: client.planner_stats("p0")["worlds"].get("w0", {}).get("alive")  # noqa: E731
+    back = {"world": lambda: client.world_info("w0") and driving(), "planner": driving,
+            "router": lambda: client.world_info("w0") and driving()}
     for command in ("world", "planner", "router"):
         run.crash(command)
+        # Serving again before the next kill: a service that starts while the router is down
+        # exits at once and is restarted once more (it would count twice), and a planner
+        # whose question to a new World was lost with the router waits for that World to
+        # come again.
+        run.wait_for(back[command], f"{command} to serve again")
     moves = run.moves()
     run.wait_for(lambda: run.moves() > moves + 200, "moves after the restarts")  # all of them talk again
     assert run.finish() == 0, run.output()
