@@ -9,6 +9,7 @@ and the paper's Fig. 4 (``progress.png``) into the run folder.
 
     slearn learn --world planar --moves 20000 --seed 1
     slearn learn --world arm --learner qlearn --moves 5000 --out runs/q
+    slearn learn --world gym:FrozenLake-v1 --learner ppo      # needs the [baselines] extra
 """
 
 from __future__ import annotations
@@ -23,9 +24,11 @@ from typing import Any, Callable
 
 import numpy as np
 
+from slearn.services.world import WORLDS, world_name
 from slearn.shared import config as configfile
 from slearn.shared.agent import Agent
 from slearn.shared.curriculum import Curriculum, CurriculumConfig
+from slearn.shared.curriculum_env import curriculum_for
 from slearn.shared.goals import flag_goal
 from slearn.shared.library import LibraryConfig, SequenceLibrary
 from slearn.shared.metrics import MetricsLog, ProgressPrinter, plot_progress
@@ -33,7 +36,9 @@ from slearn.shared.planner import Planner, PlannerConfig
 from slearn.shared.qlearning import QConfig, QLearner, RandomLearner
 
 log = logging.getLogger("slearn.learn")
-LEARNERS = ("slearn", "qlearn", "random")
+LEARNERS = ("slearn", "qlearn", "random", "ppo", "a2c")
+SB3_LEARNERS = ("ppo", "a2c")
+"""Stable-Baselines3's learners (``services/baselines.py``, the optional extra)."""
 
 
 @dataclass
@@ -41,9 +46,11 @@ class LearnConfig:
     """One in-process learning run."""
 
     world: str = "planar"
-    """The World by name (``arm``: the paper's PyBullet arm; ``planar``: the fast test world)."""
+    """The World by name (``arm``: the paper's PyBullet arm; ``planar``: the fast test world;
+    ``grid1d``: BECCA's 1-D grid task; ``gym:<id>``: a Gymnasium task)."""
     learner: str = "slearn"
-    """``slearn`` (S-Learning), ``qlearn`` (the tabular Q-learning baseline) or ``random``."""
+    """``slearn`` (S-Learning), ``qlearn`` (the tabular Q-learning baseline), ``random``, or
+    Stable-Baselines3's ``ppo`` or ``a2c`` (the ``baselines`` extra)."""
     moves: int = 20000
     seed: int = 0
     log_every: int = 500
@@ -63,6 +70,10 @@ def make_learner(kind: str, world, agent: Agent, library: SequenceLibrary | None
         return QLearner(agent, world.n_actuators, world.n_magnitudes, cfg.qlearn, seed=seed)
     if kind == "random":
         return RandomLearner(agent, world.n_actuators, world.n_magnitudes, seed=seed)
+    if kind in SB3_LEARNERS:
+        from slearn.services.baselines import Sb3Learner
+
+        return Sb3Learner(kind, world, agent, seed=seed)
     raise ValueError(f"unknown learner {kind!r}; known: {LEARNERS}")
 
 
@@ -96,7 +107,7 @@ class SerialRunner:
         self.agent = Agent(flag_goal(self.world.layout.offset("goal")))
         self.library = SequenceLibrary(self.world.layout.size, cfg.library) if cfg.learner == "slearn" else None
         self.learner = make_learner(cfg.learner, self.world, self.agent, self.library, cfg, seed=cfg.seed + 1)
-        self.curriculum = Curriculum(cfg.curriculum)
+        self.curriculum = curriculum_for(self.world, cfg.curriculum)
         self.out = Path(out) if out else None
         self.metrics = MetricsLog(self.out / "metrics.jsonl" if self.out else None)
         self.printer = printer or ProgressPrinter(quiet=True)
@@ -134,9 +145,7 @@ class SerialRunner:
             self.moves += n
             self.episodes += 1
             self.successes += reached
-            for mark in (25, 50, 75, 100):
-                if mark not in self.first_reach and self.curriculum.p >= mark:
-                    self.first_reach[mark] = self.moves
+            self.mark_progress()
             if episode is not None and self.library is not None:
                 self.library.ingest(episode)
             if self.moves >= next_log:
@@ -145,6 +154,12 @@ class SerialRunner:
         final = self.record(t0)
         self.printer(final, force=True)
         return self.summary(final)
+
+    def mark_progress(self) -> None:
+        """Note the moves at which p first reaches 25, 50, 75 and 100."""
+        for mark in (25, 50, 75, 100):
+            if mark not in self.first_reach and self.curriculum.p >= mark:
+                self.first_reach[mark] = self.moves
 
     def summary(self, final: dict[str, Any]) -> dict[str, Any]:
         out = {**final, "learner": self.cfg.learner, "world": self.cfg.world, "seed": self.cfg.seed,
@@ -159,6 +174,15 @@ class SerialRunner:
     def close(self) -> None:
         self.metrics.close()
         self.world.close()
+
+
+def make_runner(cfg: LearnConfig, out: str | Path | None = None, printer: ProgressPrinter | None = None) -> SerialRunner:
+    """The runner for ``cfg.learner``: SB3's learners run their own loop (``Sb3Runner``)."""
+    if cfg.learner in SB3_LEARNERS:
+        from slearn.services.baselines import Sb3Runner
+
+        return Sb3Runner(cfg, out, printer)
+    return SerialRunner(cfg, out, printer)
 
 
 def config_from_args(args) -> LearnConfig:
@@ -180,7 +204,8 @@ def config_from_args(args) -> LearnConfig:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--world", choices=("planar", "arm"), help="World to learn in (default: planar)")
+    p.add_argument("--world", type=world_name, metavar="WORLD",
+                   help=f"World to learn in: {', '.join(WORLDS)} or gym:<gymnasium id> (default: planar)")
     p.add_argument("--learner", choices=LEARNERS, help="learner (default: slearn)")
     p.add_argument("--moves", type=int, help="move budget (default: 20000)")
     p.add_argument("--seed", type=int, help="seed (default: 0)")
@@ -195,7 +220,7 @@ def main(args) -> int:
     out = Path(args.out or f"runs/learn-{cfg.world}-{cfg.learner}-{time.strftime('%Y%m%d-%H%M%S')}")
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2, default=str))
-    runner = SerialRunner(cfg, out, ProgressPrinter(quiet=args.quiet))
+    runner = make_runner(cfg, out, ProgressPrinter(quiet=args.quiet))
     try:
         summary = runner.run()
     except KeyboardInterrupt:
