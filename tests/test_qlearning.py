@@ -107,3 +107,13 @@ def test_q_learning_learns_the_corridor_and_beats_random_commands():
         r = corridor_success(lambda a: RandomLearner(a, 1, 3, seed=seed), 400)
         late_q, late_r = np.mean(q[-100:]), np.mean(r[-100:])
         assert late_q > 0.8 and late_q > late_r + 0.3, (seed, late_q, late_r)
+
+
+def test_q_learning_learns_the_deterministic_lake_where_first_tries_fall_into_holes():
+    """FrozenLake without slipping: repeating a first try that fell into a hole never learns."""
+    from test_gym_world import DETERMINISTIC_LAKE, late_success
+
+    for seed in range(3):
+        q, _ = late_success("gym:FrozenLake-v1", "qlearn", 6000, seed, **DETERMINISTIC_LAKE)
+        r, _ = late_success("gym:FrozenLake-v1", "random", 6000, seed, **DETERMINISTIC_LAKE)
+        assert q > r + 0.3, (seed, q, r)
