@@ -37,6 +37,7 @@ EXPERIMENTS = {
     "robustness": "slearn.services.experiments.robustness",
     "daisy-chain": "slearn.services.experiments.daisy_chain",
     "avoid-failures": "slearn.services.experiments.avoid_failures",
+    "peers": "slearn.services.experiments.peers",
 }
 FULL_MINUTES = 38.0
 """Wall-clock cap of a full command (the issue's limit is 40 minutes; 2 left for set-up and plots)."""

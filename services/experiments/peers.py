@@ -1,0 +1,148 @@
+"""S-Learning beside its peers: Q-learning, PPO, A2C and random commands on outside tasks.
+
+Every learner runs from nothing on each task with the same seeds (World seed, then learner
+seed + 1), the same move budget and the same curriculum rule (Eq. 2 from its own
+successes; held at p = 0 on the Gymnasium tasks, which take no progress). The tasks:
+FrozenLake without and with slipping, CliffWalking and Taxi from Gymnasium's toy-text set
+(``gym:<id>`` Worlds, the goal: the task ended with a positive reward), and BECCA's own 1-D
+grid task (``grid1d``); the arm world too with ``--arm-moves N`` (expensive: about 200 moves/s).
+Per run: the success rate over the last 20 % of its episodes and the moves per success
+over those episodes, then the mean and spread over the seeds. PPO and A2C are
+Stable-Baselines3's with its default settings (the ``baselines`` extra; without it they are
+skipped and the result says so).
+
+Budget: 6,000 moves per run, 3 seeds, 5 tasks, 5 learners (75 runs), capped at 38 minutes
+in all, each run getting an equal share of the time left. A2C, which updates every five
+moves, sets it: about 80-140 moves/s here, so its 15 runs take 10-20 minutes; a run that
+cannot finish in its share stops early and says so. 6,000 moves are 30 tasks of Taxi
+(200 moves each) or 60 of CliffWalking: too few to learn those by any learner here.
+``--quick``: FrozenLake and the 1-D grid, 1,000 moves, one seed. ``--world`` is not used.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from slearn.services.baselines import available as sb3_available
+from slearn.services.runner_serial import SB3_LEARNERS, LearnConfig, make_runner
+from slearn.shared.curriculum_env import EpisodeLog
+
+TASKS = {
+    "frozenlake": {"world": "gym:FrozenLake-v1", "world_config": {"env_kwargs": {"is_slippery": False}},
+                   "name": "FrozenLake 4x4, no slipping"},
+    "frozenlake-slippery": {"world": "gym:FrozenLake-v1", "world_config": {}, "name": "FrozenLake 4x4, slippery"},
+    "cliffwalking": {"world": "gym:CliffWalking-v1", "world_config": {}, "name": "CliffWalking (100 moves)"},
+    "taxi": {"world": "gym:Taxi-v4", "world_config": {}, "name": "Taxi"},
+    "grid1d": {"world": "grid1d", "world_config": {}, "name": "BECCA's 1-D grid"},
+    "arm": {"world": "arm", "world_config": {}, "name": "the paper's arm"},
+}
+LEARNERS = ("slearn", "qlearn", "ppo", "a2c", "random")
+LATE = 0.2
+"""The share of a run's last episodes its success rate is measured over."""
+
+FULL = {"world": "tasks", "moves": 6_000, "seeds": 3,
+        "tasks": ["frozenlake", "frozenlake-slippery", "cliffwalking", "taxi", "grid1d"]}
+QUICK = {"world": "tasks", "moves": 1_000, "seeds": 1, "tasks": ["frozenlake", "grid1d"]}
+EXTRA_FLAGS = ("tasks", "learners", "seeds", "arm_moves")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--tasks", help=f"tasks, comma separated, of {', '.join(TASKS)} "
+                                   f"(default: {','.join(FULL['tasks'])}; --quick: {','.join(QUICK['tasks'])})")
+    p.add_argument("--learners", help=f"learners, comma separated (default: {','.join(LEARNERS)})")
+    p.add_argument("--seeds", type=int, help="seeds per task and learner: seed, seed + 1, ... (default: 3; --quick: 1)")
+    p.add_argument("--arm-moves", type=int, help="also run every learner on the arm world for this many moves")
+
+
+def late_figures(outcomes: list[tuple[int, bool]], share: float = LATE) -> dict:
+    """Success rate and moves per success over the last ``share`` of the episodes."""
+    late = outcomes[-max(1, round(len(outcomes) * share)):] if outcomes else []
+    wins = sum(r for _, r in late)
+    moves = sum(m for m, _ in late)
+    return {"late_episodes": len(late), "late_success_rate": wins / len(late) if late else None,
+            "late_moves_per_success": moves / wins if wins else None}
+
+
+def one_run(ctx, task: str, learner: str, seed: int, moves: int, share: float) -> dict:
+    spec = TASKS[task]
+    cfg = LearnConfig(world=spec["world"], learner=learner, moves=moves, seed=seed,
+                      log_every=max(100, moves // 200), world_config=dict(spec["world_config"]))
+    runner = make_runner(cfg, ctx.out / task / f"{learner}-seed{seed}", ctx.printer())
+    if learner in SB3_LEARNERS:
+        log = runner.env
+    else:
+        runner.world = log = EpisodeLog(runner.world, runner.agent)
+    try:
+        summary = runner.run(stop=ctx.stop_at(share))
+    finally:
+        runner.close()
+    out = {k: summary[k] for k in ("moves", "seconds", "moves_per_s", "p", "max_p", "episodes", "successes")}
+    out.update(late_figures(log.outcomes), seed=seed, budget=moves, stopped_early=summary["moves"] < moves)
+    ctx.log(f"{task} {learner} seed {seed}: late success {out['late_success_rate']}, "
+            f"{out['moves']:,} moves in {out['seconds']:.0f} s")
+    return out
+
+
+def spread(values: list) -> dict:
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return {"mean": None, "min": None, "max": None, "n": 0}
+    return {"mean": float(np.mean(vals)), "min": float(min(vals)), "max": float(max(vals)), "n": len(vals)}
+
+
+def _list(text, default) -> list[str]:
+    return [x.strip() for x in text.split(",") if x.strip()] if text else list(default)
+
+
+def run(ctx) -> dict:
+    args = ctx.args
+    tasks = _list(getattr(args, "tasks", None), ctx.params["tasks"])
+    learners = _list(getattr(args, "learners", None), LEARNERS)
+    n_seeds = getattr(args, "seeds", None) or ctx.params["seeds"]
+    arm_moves = getattr(args, "arm_moves", None)
+    for name in (*tasks, *learners):
+        if name not in TASKS and name not in LEARNERS:
+            raise SystemExit(f"unknown task or learner {name!r}; tasks: {', '.join(TASKS)}; learners: {', '.join(LEARNERS)}")
+    budget = {t: ctx.moves for t in tasks if t != "arm"}
+    if arm_moves or "arm" in tasks:
+        budget["arm"] = arm_moves or ctx.moves
+    skipped = {}
+    if not sb3_available():
+        skipped = {k: "Stable-Baselines3 is not installed (pip install -e '.[baselines]')" for k in learners
+                   if k in SB3_LEARNERS}
+        learners = [k for k in learners if k not in SB3_LEARNERS]
+    seeds = [ctx.seed + k for k in range(n_seeds)]
+    plan = [(t, k, s) for t in budget for k in learners for s in seeds]
+    runs: dict = {t: {k: [] for k in learners} for t in budget}
+    for i, (task, learner, seed) in enumerate(plan):
+        runs[task][learner].append(one_run(ctx, task, learner, seed, budget[task], share=1.0 / (len(plan) - i)))
+    table = {t: {k: {"late_success_rate": spread([r["late_success_rate"] for r in rs]),
+                     "late_moves_per_success": spread([r["late_moves_per_success"] for r in rs]),
+                     "final_p": spread([r["p"] for r in rs]),
+                     "moves_per_s": spread([r["moves_per_s"] for r in rs]),
+                     "stopped_early": sum(r["stopped_early"] for r in rs)}
+                 for k, rs in per.items()} for t, per in runs.items()}
+    plot(ctx, table, tasks=list(budget), learners=learners, seeds=seeds)
+    head = "; ".join(f"{t}: " + ", ".join(f"{k} {_pct(v['late_success_rate']['mean'])}" for k, v in per.items())
+                     for t, per in table.items())
+    return {"tasks": {t: TASKS[t] for t in budget}, "learners": learners, "skipped": skipped, "seeds": seeds,
+            "moves": budget, "late_share": LATE, "table": table, "runs": runs,
+            "headline": f"success over the last {LATE:.0%} of episodes: {head}"}
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None else f"{100 * x:.0f}%"
+
+
+def plot(ctx, table: dict, tasks: list[str], learners: list[str], seeds: list[int]) -> None:
+    from slearn.services.experiments.common import plot_panels
+
+    def bars(field: str) -> dict:
+        return {k: [table[t][k][field]["mean"] for t in tasks] for k in learners}
+
+    plot_panels(ctx.out / "peers.png", [
+        {"title": f"success rate, last {LATE:.0%} of episodes (mean of seeds)", "ylabel": "success rate",
+         "groups": tasks, "bars": bars("late_success_rate"), "ylim": (0, 1.05)},
+        {"title": "moves per success, same episodes", "ylabel": "moves (log)", "groups": tasks,
+         "bars": bars("late_moves_per_success"), "logy": True},
+    ], title=f"S-Learning and its peers, {ctx.moves:,} moves per run, seeds {', '.join(map(str, seeds))}")
