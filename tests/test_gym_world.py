@@ -139,3 +139,18 @@ def test_s_learning_learns_the_deterministic_lake():
         assert s > r + 0.2, (seed, s, r)
         rates.append(s)
     assert np.mean(rates) > 0.5
+
+
+def test_cliff_walking_goal_is_the_end_of_the_task():
+    """Every CliffWalking move costs -1, the last too: its goal rule is "terminated"."""
+    up, right, down = 0, 1, 2
+    w = make_world("gym:CliffWalking-v1", seed=0, goal="terminated")
+    w.reset()
+    obs, _, terminated, _, info = w.step(np.array([right]))  # into the cliff: back to the start
+    assert not terminated and not info["goal"] and info["env_reward"] == -100
+    assert w.layout.from_dense(obs).tolist() == [36]
+    for a in [up] + [right] * 11:
+        assert not w.step(np.array([a]))[2]
+    obs, reward, terminated, _, info = w.step(np.array([down]))
+    assert terminated and info["goal"] and reward == 1.0 and info["env_reward"] == -1
+    w.close()

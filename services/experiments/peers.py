@@ -4,7 +4,8 @@ Every learner runs from nothing on each task with the same seeds (World seed, th
 seed + 1), the same move budget and the same curriculum rule (Eq. 2 from its own
 successes; held at p = 0 on the Gymnasium tasks, which take no progress). The tasks:
 FrozenLake without and with slipping, CliffWalking and Taxi from Gymnasium's toy-text set
-(``gym:<id>`` Worlds, the goal: the task ended with a positive reward), and BECCA's own 1-D
+(``gym:<id>`` Worlds, the goal: the task ended with a positive reward, or on CliffWalking,
+whose every move costs -1, simply the task ended: at its goal cell), and BECCA's own 1-D
 grid task (``grid1d``); the arm world too with ``--arm-moves N`` (expensive: about 200 moves/s).
 Per run: the success rate over the last 20 % of its episodes and the moves per success
 over those episodes, then the mean and spread over the seeds. PPO and A2C are
@@ -31,7 +32,9 @@ TASKS = {
     "frozenlake": {"world": "gym:FrozenLake-v1", "world_config": {"env_kwargs": {"is_slippery": False}},
                    "name": "FrozenLake 4x4, no slipping"},
     "frozenlake-slippery": {"world": "gym:FrozenLake-v1", "world_config": {}, "name": "FrozenLake 4x4, slippery"},
-    "cliffwalking": {"world": "gym:CliffWalking-v1", "world_config": {}, "name": "CliffWalking (100 moves)"},
+    # Every CliffWalking move costs -1, the last one too: its goal is the end of the task.
+    "cliffwalking": {"world": "gym:CliffWalking-v1", "world_config": {"goal": "terminated"},
+                     "name": "CliffWalking (100 moves)"},
     "taxi": {"world": "gym:Taxi-v4", "world_config": {}, "name": "Taxi"},
     "grid1d": {"world": "grid1d", "world_config": {}, "name": "BECCA's 1-D grid"},
     "arm": {"world": "arm", "world_config": {}, "name": "the paper's arm"},
