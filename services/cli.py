@@ -9,8 +9,10 @@ starts fast and a module's heavy imports (PyBullet, numba) stay out of unrelated
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
 import logging
+import signal
 import sys
 
 import zenoh
@@ -94,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     # Zenoh's own log (RUST_LOG, else errors only), first, as zenoh-python's examples do:
     # every slearn process, services and tools alike, starts here.
     zenoh.init_log_from_env_or("error")
+    faulthandler.register(signal.SIGUSR1)  # `kill -USR1 <pid>`: every thread's stack into the log
+
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(argv)
     args = parser.parse_args(argv)

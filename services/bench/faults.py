@@ -119,7 +119,7 @@ class FaultSuite:
 
     def start_engine(self, data: Path | None = None, name: str = "engine", wait: bool = True):
         settings = self.root / "engine.toml"
-        settings.write_text("[engine]\nstorage_retry_s = 0.5\nsnapshot_every = 50\n")
+        settings.write_text("[engine]\nstorage_retry_s = 0.5\nsnapshot_every = 200\n")
         self.data = data or self.data
         proc = self.cluster.engine(name, "--settings", str(settings), data=self.data, wait=False)
         if wait:
@@ -178,26 +178,34 @@ class FaultSuite:
         recover_copy(self.data, copy)
         return len(self.sender.acked), copy
 
-    def verify(self, name: str, start: tuple[int, Path], t0: float, recovered: bool, sole_writer: bool = False,
+    def quiet(self) -> None:
+        """Stop the World and let the Planner drain: this process's sender is the only writer."""
+        self.cluster.stop("w0")
+        self.cluster.wait(lambda: self.client.planner_stats("p0")["pending_episodes"] == 0, 60, "the planner drained")
+
+    def replayed(self, start: tuple[int, Path]) -> int:
+        """Sequences the engine serves that differ from the folder before the fault plus the acked episodes in order."""
+        self.settled()
+        served = self.client.snapshot()["sequences"]
+        replay = recover_copy(start[1], self.root / "replay")
+        replay.ingest_batch([S.pack({"t": "batch", "episodes": [ep]}) for _, ep in self.sender.acked[start[0]:]])
+        return differing(served, replay._frozen_copy())
+
+    def verify(self, name: str, start: tuple[int, Path], t0: float, recovered: bool, corrupted: int = 0,
                reported: set | None = None, lost_by_restore: set | None = None, extra: dict | None = None) -> dict:
         """Stop the engine with the World paused, check its folder offline, start everything again."""
         first, before = start
         crashed = [p.name for p in self.cluster.procs.values() if p.crashed()]
         acked = self.sender.acked[first:]
         self.settled()
-        self.cluster.stop("w0")  # quiet: the library the engine served is the one it saves
-        self.cluster.wait(lambda: self.client.planner_stats("p0")["pending_episodes"] == 0, 60, "the planner drained")
+        self.quiet()  # the library the engine served is then the one it saves
         served = self.client.snapshot()["sequences"]
         self.stop_engine()
         back = recover_copy(self.data, self.root / "offline")
         reported = (reported or set()) | set(back.storage.status["lost_episode_ids"])
         gone = lost_by_restore or set()
         missing = {i for i, _ in self.sender.acked if i not in back.seen}
-        corrupted = differing(served, back._frozen_copy())
-        if sole_writer and not reported:
-            replay = recover_copy(before, self.root / "replay")
-            replay.ingest_batch([S.pack({"t": "batch", "episodes": [ep]}) for _, ep in acked])
-            corrupted += differing(replay._frozen_copy(), back._frozen_copy())
+        corrupted += differing(served, back._frozen_copy())
         shutil.rmtree(before, ignore_errors=True)
         self.start_engine()
         self.cluster.world("w0", seed=2)
@@ -220,13 +228,15 @@ class FaultSuite:
     # -- the faults ----------------------------------------------------------------------
 
     def engine_kill(self) -> dict:
+        self.quiet()
         start, t0 = self.before(), time.monotonic()
         self.send(200, moves=6)
         self.cluster.wait(lambda: len(self.sender.acked) > start[0] + 20, 60, "ingest under way")
         self.stop_engine(kill=True)  # mid-ingest: the sender has episodes in flight
         self.start_engine()
-        self.settled()
-        return self.verify("engine-kill", start, t0, self.recovered())
+        corrupted = self.replayed(start)
+        self.cluster.world("w0", seed=2)
+        return self.verify("engine-kill", start, t0, self.recovered(), corrupted)
 
     def engine_stop(self) -> dict:
         start, t0 = self.before(), time.monotonic()
@@ -297,8 +307,9 @@ class FaultSuite:
                 self.start_engine()
         return result
 
-    def damage(self, name: str, hurt, sole: bool = True) -> dict:
+    def damage(self, name: str, hurt) -> dict:
         """Ingest, stop the engine (killed: no snapshot at exit), ``hurt(folder)``, start it again."""
+        self.quiet()
         start, t0 = self.before(), time.monotonic()
         self.send(60, moves=3)
         self.settled()
@@ -309,7 +320,10 @@ class FaultSuite:
         reported = {i for i in st["lost_episode_ids"] if i != "unreadable"}
         extra = {"reported_records": st["lost_records"], "quarantined": len(st["quarantined"]),
                  "unfinished_tails": st.get("unfinished_tails", 0)}
-        return self.verify(name, start, t0, self.recovered(), sole_writer=sole, reported=reported, extra=extra)
+        # A lost record changes what later changes apply to: the replay holds only without one.
+        corrupted = 0 if st["lost_records"] else self.replayed(start)
+        self.cluster.world("w0", seed=2)
+        return self.verify(name, start, t0, self.recovered(), corrupted, reported=reported, extra=extra)
 
     def torn_tail(self) -> dict:
         def tear(data):
@@ -330,7 +344,9 @@ class FaultSuite:
             while (got := record_at(raw, pos)) is not None:
                 spans.append((pos, got[1], got[0]))
                 pos = got[1]
-            changed = [s for s in spans if s[2].get("t") == "episode" and s[2]["changes"]]
+            # A record the newest snapshot does not cover: its loss is real (snapshots are named by LSN).
+            covered = max((int(p.stem.split("-")[1]) for p in data.glob("snapshot-*.snap")), default=-1)
+            changed = [s for s in spans if s[2].get("t") == "episode" and s[2]["changes"] and s[2]["n"] >= covered]
             a, b, _ = changed[len(changed) // 2]
             flip(segment, a + (b - a) * 3 // 4)
         return self.damage("journal-corruption", flip_record)

@@ -149,10 +149,14 @@ class Storage:
             st["lost_records"], st["lost_episode_ids"] = state.lost_records, state.lost_ids[:100]
             st["damaged_files"] = [p.name for p in stored.damaged]
             ids = f"episode ids {', '.join(state.lost_ids)}" if state.lost_ids else "their episode ids are unreadable"
-            log.error("DATA LOST: %d acknowledged journal record(s) could not be read back (%s); damaged: %s "
-                      "(copies in %s); replicas that saw a lost change will reload the library",
-                      state.lost_records, ids, ", ".join(p.name for p in stored.damaged) or "none",
-                      self.journal.dir / "quarantine")
+            names = ", ".join(p.name for p in stored.damaged) or "none"
+            if state.lost_records:
+                log.error("DATA LOST: %d acknowledged journal record(s) could not be read back (%s); damaged: %s "
+                          "(copies in %s); replicas that saw a lost change will reload the library",
+                          state.lost_records, ids, names, self.journal.dir / "quarantine")
+            else:  # the damage was in bytes another file also holds: nothing is gone
+                log.error("damaged: %s (copies in %s); every acknowledged record was read back from the other files",
+                          names, self.journal.dir / "quarantine")
         start = state.good_version if state.good_version is not None else state.library.version
         epoch = self.epochs.begin(start)
         self.journal.start(stored.next_lsn, stored.snapshot_lsn)
