@@ -103,6 +103,7 @@ class FaultSuite:
         self.data = self.root / "engine"
         self.cluster = Cluster(self.root, namespace="faults", world="planar")
         self.sent = 0
+        self.excused: set[str] = set()  # acked ids the engine reported lost, or a restore took away
         self.sender: RecordingSender | None = None
         self.cluster.router()
         self.start_engine()
@@ -204,12 +205,13 @@ class FaultSuite:
         back = recover_copy(self.data, self.root / "offline")
         reported = (reported or set()) | set(back.storage.status["lost_episode_ids"])
         gone = lost_by_restore or set()
-        missing = {i for i, _ in self.sender.acked if i not in back.seen}
+        missing = {i for i, _ in self.sender.acked if i not in back.seen}  # every fault so far: none may undo one
+        self.excused |= reported | gone
         corrupted += differing(served, back._frozen_copy())
         shutil.rmtree(before, ignore_errors=True)
         self.start_engine()
         self.cluster.world("w0", seed=2)
-        result = {"name": name, "acknowledged": len(acked), "lost": len(missing - reported - gone),
+        result = {"name": name, "acknowledged": len(acked), "lost": len(missing - self.excused),
                   "corrupted": corrupted, "crashed": crashed, "recovered": recovered,
                   "seconds": round(time.monotonic() - t0, 1)}
         if reported:
@@ -337,13 +339,8 @@ class FaultSuite:
 
     def journal_corruption(self) -> dict:
         def flip_record(data):
-            from slearn.services.engine.frames import record_at
-
             segment = sorted(data.glob("journal-*.wal"))[-1]
-            raw, pos, spans = segment.read_bytes(), 0, []
-            while (got := record_at(raw, pos)) is not None:
-                spans.append((pos, got[1], got[0]))
-                pos = got[1]
+            spans = record_spans(segment)
             # A record the newest snapshot does not cover: its loss is real (snapshots are named by LSN).
             covered = max((int(p.stem.split("-")[1]) for p in data.glob("snapshot-*.snap")), default=-1)
             changed = [s for s in spans if s[2].get("t") == "episode" and s[2]["changes"] and s[2]["n"] >= covered]
@@ -391,6 +388,17 @@ class FaultSuite:
         one = self.client.alive("engine") == ["main"]
         return self.verify("twin-engine", start, t0, self.recovered() and refused and one,
                            extra={"twin_exit_code": code})
+
+
+def record_spans(path: Path) -> list[tuple[int, int, dict]]:
+    """(start, end, record) of every intact record of a journal segment, in order."""
+    from slearn.services.engine.frames import record_at
+
+    data, pos, out = path.read_bytes(), 0, []
+    while (got := record_at(data, pos)) is not None:
+        out.append((pos, got[1], got[0]))
+        pos = got[1]
+    return out
 
 
 def flip(path: Path, offset: int) -> None:
