@@ -50,7 +50,7 @@ HELP = {
     "bench": "benchmarks (match, world, pipeline, faults)",
     "match": "match latency against library size: index against brute force",
     "pipeline": "moves/s over Zenoh against one process; workers; engine capacity",
-    "faults": "eleven faults on real services: nothing acknowledged lost or corrupted (about 4 min)",
+    "faults": "eleven faults on real services: nothing acknowledged lost or corrupted (about 7 min)",
     "experiment": "the paper's experiments and ours (Fig. 4, baseline, pooling, ...)",
     "settings": "print every setting with its default (deploy/slearn.toml)",
 }

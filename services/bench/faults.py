@@ -20,7 +20,8 @@ the Planner and World add real traffic where the fault is about them. After each
 - ``recovered``: ingest is acknowledged again, the Planner drives the World again, and
   its replica is synced at the Engine's version.
 
-The whole run takes about 4 minutes (the stops alone take 47 s); ``--only`` runs some.
+The whole run takes about 6 to 7 minutes on a loaded 2-core machine (the stops alone take
+47 s; each fault also stops and starts the engine and the World); ``--only`` runs some.
 The disk-full fault mounts a tmpfs (root only; skipped otherwise).
 """
 
