@@ -9,8 +9,10 @@ starts fast and a module's heavy imports (PyBullet, numba) stay out of unrelated
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
 import logging
+import signal
 import sys
 
 import zenoh
@@ -29,6 +31,7 @@ COMMANDS: dict[str, object] = {
         "match": "slearn.services.bench.match",
         "world": "slearn.services.bench.world",
         "pipeline": "slearn.services.bench.pipeline",
+        "faults": "slearn.services.bench.faults",
     },
     "experiment": "slearn.services.experiments.cli",
     "settings": "slearn.services.settings",
@@ -44,9 +47,10 @@ HELP = {
     "world": "a World actor over Zenoh (or `world render` for pictures)",
     "status": "live workers and the engine's stats",
     "query": "match a state against the library, or dump it",
-    "bench": "benchmarks (match, world, pipeline)",
+    "bench": "benchmarks (match, world, pipeline, faults)",
     "match": "match latency against library size: index against brute force",
     "pipeline": "moves/s over Zenoh against one process; workers; engine capacity",
+    "faults": "eleven faults on real services: nothing acknowledged lost or corrupted (about 7 min)",
     "experiment": "the paper's experiments and ours (Fig. 4, baseline, pooling, ...)",
     "settings": "print every setting with its default (deploy/slearn.toml)",
 }
@@ -92,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     # Zenoh's own log (RUST_LOG, else errors only), first, as zenoh-python's examples do:
     # every slearn process, services and tools alike, starts here.
     zenoh.init_log_from_env_or("error")
+    faulthandler.register(signal.SIGUSR1)  # `kill -USR1 <pid>`: every thread's stack into the log
+
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(argv)
     args = parser.parse_args(argv)
