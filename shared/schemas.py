@@ -19,6 +19,8 @@ import numpy as np
 
 from slearn.shared.channels import PACKED, ChannelLayout
 from slearn.shared.episode import Episode, PlanOutcome
+from slearn.shared.goals import GoalSet, flag_goal
+from slearn.shared.keys import check_id
 from slearn.shared.library import SEQUENCE_KINDS
 
 VERSION = 1
@@ -84,10 +86,13 @@ def pack(msg: dict[str, Any]) -> bytes:
     return msgpack.packb({"v": VERSION, **msg}, use_bin_type=True)
 
 
-def unpack(data: bytes, limit: int) -> dict[str, Any]:
-    """Parse a payload of at most ``limit`` bytes (a :class:`Limit`) into a map, or raise ProtocolError."""
-    if data is None:
-        raise ProtocolError("schema", "empty payload")
+def unpack(data: bytes, limit: int, *types: str) -> dict[str, Any]:
+    """Parse a payload of at most ``limit`` bytes (a :class:`Limit`) into a map, or raise ProtocolError.
+
+    With ``types``, the map's ``t`` must be one of them (the message types this key takes).
+    """
+    if not data:
+        raise ProtocolError("msgpack", "empty payload (a msgpack map with \"v\": 1 was expected)")
     if len(data) > limit:
         raise ProtocolError("size", f"payload of {len(data)} bytes exceeds the limit of {limit}")
     try:
@@ -96,9 +101,23 @@ def unpack(data: bytes, limit: int) -> dict[str, Any]:
         raise ProtocolError("msgpack", f"not msgpack: {type(e).__name__}") from None
     if not isinstance(msg, dict):
         raise ProtocolError("schema", "a payload must be a map")
-    if msg.get("v") != VERSION:
-        raise ProtocolError("version", f"schema version {msg.get('v')!r} is not {VERSION}")
+    v = msg.get("v")
+    if type(v) is not int or v != VERSION:  # True and 1.0 equal 1 in Python; only the integer is version 1
+        raise ProtocolError("version", f"schema version {v!r} is not the integer {VERSION}")
+    if types:
+        message_type(msg, types)
     return msg
+
+
+def message_type(msg: dict, types: tuple[str, ...]) -> str:
+    """The map's ``t`` when it is one of ``types``; otherwise a ``schema`` error that lists them."""
+    t = msg.get("t", ...)
+    known = ", ".join(repr(x) for x in types)
+    if t is ...:
+        raise ProtocolError("schema", f"missing field 't' (the message type; this key takes {known})")
+    if t not in types:
+        raise ProtocolError("schema", f"unknown message type {t!r}; this key takes {known}")
+    return t
 
 
 def field(msg: dict, name: str, types, default=...):
@@ -170,8 +189,14 @@ def decode_commands(data: Any, n: int, n_actuators: int, n_magnitudes: int) -> n
 # -- episodes (Planner -> Engine) ---------------------------------------------------------
 
 
-def encode_episode(ep: Episode, layout: ChannelLayout, episode_id: str) -> dict[str, Any]:
-    return {
+MAX_EPISODE_ID = 200
+"""Longest episode id (characters)."""
+
+
+def encode_episode(ep: Episode, layout: ChannelLayout, episode_id: str, goals: list[dict] | None = None) -> dict[str, Any]:
+    """An episode for ingest; ``goals`` (a ``GoalSet.to_list()``) names the goals it was judged
+    by, when they are not the World's goal flag."""
+    msg = {
         "t": "episode",
         "id": episode_id,
         "worker": ep.worker,
@@ -181,13 +206,39 @@ def encode_episode(ep: Episode, layout: ChannelLayout, episode_id: str) -> dict[
         "commands": encode_command(ep.commands.reshape(-1)) if ep.commands.size else b"",
         "plans": [[p.seq_id, p.offset, p.start, p.expected, p.end, bool(p.success)] for p in ep.plans],
     }
+    if goals is not None:
+        msg["goals"] = goals
+    return msg
+
+
+def episode_goals(msg: dict, layout: ChannelLayout) -> GoalSet | None:
+    """The goals an episode was judged by: the ones it names, else the World's goal flag (None: neither)."""
+    named = field(msg, "goals", list, None)
+    if named is None:
+        return flag_goal(layout.offset("goal")) if "goal" in layout else None
+    try:
+        return GoalSet.from_list(named, layout.size)
+    except ValueError as e:
+        raise ProtocolError("schema", f"goals: {e}") from None
 
 
 def decode_episode(msg: dict, layout: ChannelLayout, n_actuators: int, n_magnitudes: int, max_moves: int = 1000):
-    """An (episode id, Episode) from a validated map."""
+    """An (episode id, Episode) from a validated map.
+
+    ``goal`` is checked against the episode's last state: true exactly when the episode made
+    a move and its last state satisfies the goals in force (:func:`episode_goals`), as a
+    Planner judges it. What the Engine cannot check from the episode alone (the plans' ids
+    against its library) it checks in ``Engine``; the rest (that the commands were the ones
+    executed, that the states are what the World reported) it trusts the Planner for.
+    """
+    message_type(msg, ("episode",))
     ep_id = field(msg, "id", str)
-    if not 0 < len(ep_id) <= 200:
-        raise ProtocolError("schema", "episode id must be 1-200 characters")
+    if not 0 < len(ep_id) <= MAX_EPISODE_ID:
+        raise ProtocolError("schema", f"episode id must be 1-{MAX_EPISODE_ID} characters")
+    try:
+        worker = check_id(field(msg, "worker", str), "worker")
+    except ValueError as e:
+        raise ProtocolError("schema", str(e)) from None
     states_raw = field(msg, "states", list)
     if not 1 <= len(states_raw) <= max_moves + 1:
         raise ProtocolError("schema", f"an episode holds 1 to {max_moves + 1} states")
@@ -203,10 +254,18 @@ def decode_episode(msg: dict, layout: ChannelLayout, n_actuators: int, n_magnitu
         if seq_id < 0 or offset < 0 or not 0 <= start <= end <= n or expected < 1:
             raise ProtocolError("schema", f"plans[{i}] is out of range")
         plans.append(PlanOutcome(seq_id, offset, start, expected, end, success))
-    worker = field(msg, "worker", str, "")
-    if len(worker) > 200:
-        raise ProtocolError("schema", "worker must be at most 200 characters")
-    ep = Episode(states, commands, bool(field(msg, "goal", bool)), plans, worker, number(msg, "progress", 0, 100, 0.0))
+    goal = field(msg, "goal", bool)
+    goals = episode_goals(msg, layout)
+    if goals is None:
+        if goal:
+            raise ProtocolError("schema", "goal is true but this world has no goal flag: name the goals (goals)")
+    elif goal and n == 0:
+        raise ProtocolError("schema", "goal is true but the episode made no move (a start state reaches no goal)")
+    elif goal != goals.satisfied(states[-1]):
+        which = "none of the goals in force" if goal else "the goals in force"
+        raise ProtocolError("schema", f"goal is {str(goal).lower()} but the last state satisfies {which}"
+                            + ("" if "goals" in msg else " (the goal flag: the episode names no goals)"))
+    ep = Episode(states, commands, goal, plans, worker, number(msg, "progress", 0, 100, 0.0))
     return ep_id, ep
 
 

@@ -104,4 +104,6 @@ def random_episode(world, seed: int, moves: int = 3):
         obs, *_ = world.step(c)
         states.append(world.layout.from_dense(obs))
         cmds.append(c)
+    # The Engine checks a goal claim against the last state: this trail ends at the goal flag.
+    states[-1] = world.layout.sparse([*states[-1], world.layout.offset("goal")])
     return Episode(states, np.array(cmds), True, [], "w0", 0.0)

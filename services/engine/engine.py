@@ -190,8 +190,8 @@ class Engine:
         published: list[dict] = []
         for payload in payloads:
             try:
-                msg = S.unpack(payload, S.Limit.EPISODE)
-                batch = msg.get("t") == "batch"
+                msg = S.unpack(payload, S.Limit.EPISODE, "episode", "batch")
+                batch = msg["t"] == "batch"
                 items = S.field(msg, "episodes", list) if batch else [msg]
                 if batch and not 1 <= len(items) <= MAX_BATCH_EPISODES:
                     raise S.ProtocolError("schema", f"a batch holds 1 to {MAX_BATCH_EPISODES} episodes")
@@ -205,6 +205,7 @@ class Engine:
                         raise S.ProtocolError("schema", "an episode must be a map")
                     ep_id, episode = S.decode_episode(item, self.layout, self.n_actuators, self.n_magnitudes,
                                                       self.max_commands)
+                    self._check_plans(episode)
                 except S.ProtocolError as e:
                     if not batch:
                         replies.append(self._error("ingest", e))
@@ -223,6 +224,19 @@ class Engine:
                                        "version": self.library.version, "epoch": self.epochs.current}))
         return replies, published
 
+    def _check_plans(self, episode) -> None:
+        """Refuse plans that this library cannot have given: a sequence id it never allocated, or
+        a position and horizon past the end of the sequence. A plan of a sequence removed since
+        (ids are never reused) is the Planner's honest news: the library counts it as stale."""
+        for i, po in enumerate(episode.plans):
+            if po.seq_id >= self.library.next_id:
+                raise S.ProtocolError("schema", f"plans[{i}] names sequence {po.seq_id}, which this library never "
+                                      f"held (its ids run below {self.library.next_id})")
+            seq = self.library.sequences.get(po.seq_id)
+            if seq is not None and po.offset + po.expected > len(seq.commands):
+                raise S.ProtocolError("schema", f"plans[{i}]: offset {po.offset} + expected {po.expected} runs past "
+                                      f"the {len(seq.commands)} commands of sequence {po.seq_id}")
+
     def _ingest(self, ep_id: str, episode) -> list[dict]:
         changes = [S.encode_change(c, self.layout) for c in self.library.ingest(episode)]
         for i, enc in enumerate(changes):
@@ -238,7 +252,7 @@ class Engine:
     def since(self, payload: bytes) -> bytes:
         """The changes after a replica's (epoch, version), or ``snapshot_needed`` when it must reload."""
         try:
-            msg = S.unpack(payload, S.Limit.REQUEST)
+            msg = S.unpack(payload, S.Limit.REQUEST, "since")
             version = S.integer(msg, "version", 0, 2**62)
             epoch = S.field(msg, "epoch", str, None)
         except S.ProtocolError as e:
@@ -261,7 +275,7 @@ class Engine:
     def snapshot(self, payload: bytes) -> bytes:
         """One page of a frozen copy of the library; ask with the same version for the next pages."""
         try:
-            msg = S.unpack(payload, S.Limit.REQUEST)
+            msg = S.unpack(payload, S.Limit.REQUEST, "snapshot")
             page = S.integer(msg, "page", 0, 2**31, 0)
             want = S.field(msg, "version", int, None)
         except S.ProtocolError as e:
@@ -271,6 +285,9 @@ class Engine:
         seqs = self._frozen_copy() if want is None else self._frozen[2]
         size = self.config.snapshot_page
         pages = max(1, -(-len(seqs) // size))
+        if page >= pages:
+            return self._error("snapshot", S.ProtocolError(
+                "schema", f"page {page} is past the last page of version {self._frozen[0]} (pages 0 to {pages - 1})"))
         self.counts["snapshots_served"] += page == 0
         return S.pack({
             "t": "snapshot", "version": self._frozen[0], "next_id": self._frozen[1],
@@ -289,7 +306,7 @@ class Engine:
     def match(self, payload: bytes) -> bytes:
         """The best plan for the given most recent state(s) under the given goals."""
         try:
-            msg = S.unpack(payload, S.Limit.MATCH)
+            msg = S.unpack(payload, S.Limit.MATCH, "match")
             raw = S.field(msg, "states", list)
             if not 1 <= len(raw) <= self.library.config.max_length + 1:
                 raise S.ProtocolError("schema", "states must hold 1 to N + 1 states, most recent last")
@@ -334,7 +351,7 @@ class Engine:
 
     def stats(self, payload: bytes) -> bytes:
         try:
-            S.unpack(payload, S.Limit.REQUEST)
+            S.unpack(payload, S.Limit.REQUEST, "stats")
         except S.ProtocolError as e:
             return self._error("stats", e)
         return S.pack({"t": "stats", **self.stats_dict()})

@@ -97,7 +97,7 @@ class LibraryReplica:
 
     def on_changes(self, payload: bytes) -> None:
         try:
-            msg = S.unpack(payload, S.Limit.CHANGES)
+            msg = S.unpack(payload, S.Limit.CHANGES, "changes")
         except S.ProtocolError as e:
             self.counts["bad"] += 1
             log.warning("bad library change batch: %s", e)

@@ -241,7 +241,7 @@ class PlannerService:
                 self._reset(slot)
 
     def _on_state(self, payload: bytes) -> None:
-        msg = S.unpack(payload, S.Limit.STATE)
+        msg = S.unpack(payload, S.Limit.STATE, "state")
         wid = S.field(msg, "world", str)
         slot = self.slots.get(wid)
         if slot is None:
@@ -272,7 +272,7 @@ class PlannerService:
         if slot.first_plan_episode is None and slot.planner.plans_found:
             slot.first_plan_episode = episodes
         ep_id = f"{self.pid}:{self.boot}:{slot.wid}:{episodes}"
-        self.sender.submit(ep_id, S.encode_episode(episode, self.layout, ep_id))
+        self.sender.submit(ep_id, S.encode_episode(episode, self.layout, ep_id, self.agent.goals.to_list()))
         self._reset(slot)
 
     def _on_changes(self, payload: bytes) -> None:
@@ -291,7 +291,7 @@ class PlannerService:
             self._ask_since()
 
     def _on_goals(self, payload: bytes) -> None:
-        msg = S.unpack(payload, S.Limit.GOALS)
+        msg = S.unpack(payload, S.Limit.GOALS, "goals")
         mode = S.field(msg, "mode", str, "replace")
         if mode not in ("replace", "add"):
             raise S.ProtocolError("schema", "mode must be 'replace' or 'add'")

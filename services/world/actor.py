@@ -75,8 +75,8 @@ class WorldActor:
                 self._error(kind, S.ProtocolError("internal", f"{type(e).__name__}: {e}"))
 
     def _reset(self, payload: bytes) -> None:
-        msg = S.unpack(payload, S.Limit.RESET)
-        options = {"progress": S.number(msg, "progress", 0.0, 100.0, 0.0)}
+        msg = S.unpack(payload, S.Limit.RESET, "reset")
+        options = {"progress": S.number(msg, "progress", 0.0, 100.0)}
         faults = S.field(msg, "faults", list, None)
         if faults is not None:
             options["faults"] = faults
@@ -94,7 +94,7 @@ class WorldActor:
         self._publish(obs, False, False, 0.0, info)
 
     def _command(self, payload: bytes) -> None:
-        msg = S.unpack(payload, S.Limit.COMMAND)
+        msg = S.unpack(payload, S.Limit.COMMAND, "command")
         seq = S.integer(msg, "seq", 0, 2**62)
         cmd = S.decode_command(S.field(msg, "command", bytes), self.world.n_actuators, self.world.n_magnitudes)
         if seq != self.seq:
@@ -116,6 +116,9 @@ class WorldActor:
             "t": "state", "world": self.wid, "seq": self.seq, "episode": self.episode, "move": self.moves,
             "state": S.encode_state(self.layout, state), "goal": bool(info.get("goal", False)),
             "terminated": bool(terminated), "truncated": bool(truncated), "reward": float(reward),
+            # A careless World holds a command and executes it with the next one: this state is
+            # the one before, unchanged, and the command still counts as a move of the trail.
+            "held": info.get("careless_with") == "next",
             "progress": float(info.get("progress", 0.0)) if self.moves == 0 else None,
         }))
 
@@ -123,7 +126,14 @@ class WorldActor:
         try:
             body = {"t": "info", "id": self.wid, **self.world.describe(), "seq": self.seq, "episode": self.episode,
                     "counts": dict(self.counts), "errors": dict(self.errors)}
-            query.reply(query.key_expr, S.pack(body))
+            reply = S.pack(body)
+            if len(reply) > S.Limit.INFO:  # no client may read it: say so rather than send it
+                err = S.ProtocolError("internal", f"this world's info is {len(reply)} bytes, over the limit of "
+                                      f"{S.Limit.INFO}: its layout or command space is too large for the protocol")
+                self._error("info", err)
+                query.reply_err(S.error_reply(err))
+            else:
+                query.reply(query.key_expr, reply)
         except Exception as e:  # a vanished client must not stop the world
             log.debug("info reply failed: %s", e)
         finally:
