@@ -1,7 +1,8 @@
 """Bad input on every key a service listens on: rejected, counted, logged; nothing changes.
 
-For each key: malformed msgpack, a wrong schema version, wrong types and an oversized
-payload. Queries get an error reply; publications are dropped. The service keeps serving
+For each key: malformed msgpack, an empty payload, a wrong schema version (99, and True,
+which Python takes for 1), wrong types, a message type the key does not take and an
+oversized payload. Queries get an error reply; publications are dropped. The service keeps serving
 and the library keeps its version.
 """
 
@@ -21,13 +22,25 @@ WORLD = describe_world("planar")
 LAYOUT = ChannelLayout.from_list(WORLD["layout"])
 
 
-def bad_payloads(limit: int, valid: dict, wrong_types: dict) -> dict[str, bytes]:
-    return {
-        "msgpack": b"\xc1\xff not msgpack",
-        "version": msgpack.packb({**valid, "v": 99}),
-        "schema": S.pack({**valid, **wrong_types}),
-        "size": S.pack({**valid, "pad": b"x" * (limit + 1)}),
-    }
+def bad_payloads(limit: int, valid: dict, wrong_types: dict) -> list[tuple[str, bytes]]:
+    """(the error code expected, the payload) for each kind of bad input."""
+    return [
+        ("msgpack", b"\xc1\xff not msgpack"),
+        ("msgpack", b""),
+        ("version", msgpack.packb({**valid, "v": 99})),
+        ("version", msgpack.packb({**valid, "v": True})),
+        ("schema", S.pack({**valid, **wrong_types})),
+        ("schema", S.pack({**valid, "t": "foo"})),
+        ("size", S.pack({**valid, "pad": b"x" * (limit + 1)})),
+    ]
+
+
+def counted(payloads: list[tuple[str, bytes]], kind: str) -> dict[str, int]:
+    """The error counters a service should show after rejecting ``payloads`` on ``kind``."""
+    out: dict[str, int] = {}
+    for code, _ in payloads:
+        out[f"{kind}.{code}"] = out.get(f"{kind}.{code}", 0) + 1
+    return out
 
 
 def episode_msg(i: int) -> dict:
@@ -88,12 +101,16 @@ def test_engine_rejects_bad_requests_and_keeps_its_library(services):
     expected = {}
     for topic, (limit, valid, wrong) in ENGINE_CASES.items():
         name = topic.split("/")[-1]
-        for code, payload in bad_payloads(limit, valid, wrong).items():
-            if topic == keys.ENGINE_STATS and code == "schema":
-                continue  # stats takes no fields: nothing to get wrong
+        for code, payload in bad_payloads(limit, valid, wrong):
+            if topic == keys.ENGINE_STATS and payload == S.pack(valid):
+                continue  # stats takes no other fields: nothing to get wrong
             kind, body = query(services, topic, payload)
             assert kind == "err" and body["t"] == "error" and body["code"] == code, (topic, code, body)
             expected[f"{name}.{code}"] = expected.get(f"{name}.{code}", 0) + 1
+            if payload == b"":
+                assert body["error"].startswith("empty payload")
+            if b"foo" in payload:
+                assert "unknown message type 'foo'" in body["error"], body
     # Inside a batch, a bad episode is rejected alone; the good one is applied.
     kind, body = query(services, keys.ENGINE_INGEST, S.pack({"t": "batch", "episodes": [
         {**episode_msg(7), "commands": b"\x00"}, episode_msg(8)]}))
@@ -121,9 +138,9 @@ def test_world_rejects_bad_commands_and_resets(services):
         keys.WORLD_RESET: bad_payloads(S.Limit.RESET, {"t": "reset", "progress": 10.0}, {"progress": 1000}),
     }
     for topic, payloads in cases.items():
-        for payload in payloads.values():
+        for _, payload in payloads:
             session.put(k(topic), payload)
-    want = {f"{t.split('/')[-1]}.{c}": 1 for t in cases for c in ("msgpack", "version", "schema", "size")}
+    want = {**counted(cases[keys.WORLD_COMMAND], "command"), **counted(cases[keys.WORLD_RESET], "reset")}
     info = services.wait(lambda: (i := client.world_info("w0"))["errors"] == want and i, 10, "the errors counted")
     assert info["counts"]["moves"] == 0 and info["counts"]["resets"] == 1 and info["seq"] == seq
     # A stale command (wrong seq) is ignored and counted; the right one moves the world.
@@ -145,19 +162,24 @@ def test_planner_rejects_bad_goals_states_and_changes(services):
     session = Blocking(client.session)
     ns = services.ns
     valid_goals = {"t": "goals", "goals": [{"kind": "channels", "active": [LAYOUT.offset("goal")]}]}
-    for payload in bad_payloads(S.Limit.GOALS, valid_goals, {"goals": [{"kind": "channels", "active": [10**6]}]}).values():
+    bad_goals = bad_payloads(S.Limit.GOALS, valid_goals, {"goals": [{"kind": "channels", "active": [10**6]}]})
+    for _, payload in bad_goals:
         session.put(keys.key(ns, keys.PLANNER_GOALS, "p0"), payload)
     state = {"t": "state", "world": "w9", "seq": 1, "episode": 1, "move": 0,
              "state": S.encode_state(LAYOUT, LAYOUT.sparse([1, 2])), "goal": False}
-    for payload in bad_payloads(S.Limit.STATE, state, {"seq": "one"}).values():
+    bad_states = bad_payloads(S.Limit.STATE, state, {"seq": "one"})
+    for _, payload in bad_states:
         session.put(keys.key(ns, keys.WORLD_STATE, "w9"), payload)
     changes = {"t": "changes", "from": version, "to": version + 1, "changes": [{"op": "remove", "id": 0}]}
-    for payload in bad_payloads(S.Limit.CHANGES, changes, {"from": "x"}).values():
+    bad_changes = bad_payloads(S.Limit.CHANGES, changes, {"from": "x"})
+    for _, payload in bad_changes:
         session.put(keys.key(ns, keys.ENGINE_CHANGES, "main"), payload)
-    want = {f"goals.{c}": 1 for c in ("msgpack", "version", "schema", "size")}
-    want.update({f"state.{c}": 1 for c in ("msgpack", "version", "size")})
-    st = services.wait(lambda: (s := client.planner_stats("p0"))["errors"] == want and s["replica"]["bad"] == 4 and s,
-                       15, "the planner's error counts")
+    want = counted(bad_goals, "goals")
+    # A state of a World this planner does not drive is dropped before its fields are read:
+    # only the bad type among the schema cases is seen.
+    want.update({**counted(bad_states, "state"), "state.schema": 1})
+    st = services.wait(lambda: (s := client.planner_stats("p0"))["errors"] == want
+                       and s["replica"]["bad"] == len(bad_changes) and s, 15, "the planner's error counts")
     assert st["version"] == version and st["library"] == library  # the replica did not move
     assert [g["active"] for g in st["goals"]] == [[LAYOUT.offset("goal")]]  # the default goal is still in force
     assert planner.alive() and "rejected goals" in planner.log_text()
