@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import msgpack
 import pytest
+import zenoh
 
 from slearn.services.engine.engine import Engine, EngineConfig
 from slearn.services.world import describe_world
@@ -19,8 +20,7 @@ from slearn.shared import keys
 from slearn.shared import schemas as S
 from slearn.shared.channels import ChannelLayout
 from slearn.shared.library import LibraryConfig
-from services_harness import local_cluster
-from test_bad_input import Blocking, query
+from test_bad_input import Blocking, query, services  # noqa: F401 (services: the cluster fixture)
 
 WORLD = describe_world("planar")
 LAYOUT = ChannelLayout.from_list(WORLD["layout"])
@@ -157,13 +157,6 @@ def test_a_snapshot_page_past_the_last_is_an_error(engine):
 # -- real services -----------------------------------------------------------------------
 
 
-@pytest.fixture
-def services(tmp_path):
-    s = local_cluster(tmp_path)
-    yield s
-    s.close()
-
-
 def test_the_engine_service_refuses_false_claims_and_keeps_its_library(services):
     engine = services.engine()
     client = services.client()
@@ -225,8 +218,6 @@ def test_the_state_marks_a_held_command(services, tmp_path):
     settings.write_text("[world]\ncareless_rate = 1.0\n")
     services.world("w2", "--settings", str(settings), world="arm")
     session = services.session
-    import zenoh
-
     states = session.declare_subscriber(keys.key(services.ns, keys.WORLD_STATE, "w2"), zenoh.handlers.FifoChannel(64))
     try:
         put = Blocking(session).put
