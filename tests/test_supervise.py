@@ -8,6 +8,7 @@ of that `slearn up` process. Every wait is bounded.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -29,6 +30,13 @@ from slearn.shared.metrics import read_jsonl
 from test_engine import WORLD, episode
 
 NS = "sup"
+
+
+def argv_of(pid: int) -> bytes | None:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return None
 
 
 class Up:
@@ -104,17 +112,24 @@ class Up:
         return self.stdout.read_text() + self.stderr.read_text()
 
     def close(self) -> None:
+        """Stop the run if it still goes (SIGTERM, else SIGKILL), and any service it left."""
         if self._session is not None:
             self._session.close()
             self._session = None
         if self.proc.poll() is None:
-            self.proc.kill()  # its services are in sessions of their own: stop them too
-            for _ in range(5):
-                for command in ("world", "planner", "engine", "router"):
-                    pid = self.service(command)
-                    if pid:
+            # Collected before the parent goes: an orphan is no child of it any more.
+            left = {pid: argv_of(pid) for pid in
+                    filter(None, (self.service(c) for c in ("world", "planner", "engine", "router")))}
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(60)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+            for pid, argv in left.items():
+                if argv and argv_of(pid) == argv:  # still that service, not a new process on its pid
+                    with contextlib.suppress(ProcessLookupError):
                         os.kill(pid, signal.SIGKILL)
-            self.proc.wait()
 
 
 @pytest.fixture
