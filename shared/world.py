@@ -41,6 +41,16 @@ class World(gym.Env):
     max_moves: int = DEFAULT_MAX_MOVES
     name: str = "world"
 
+    def draw_start(self, seed: int | None, options: dict | None) -> tuple[float, float]:
+        """Begin a reset: reseed on ``seed``; the progress p of ``options`` (clipped to
+        [0, 100]) and how far out this start lies, a fraction drawn uniformly from [0, p / 100]
+        (section II.C.2). Subclasses keep their generator in ``_rng``."""
+        gym.Env.reset(self, seed=seed)
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        p = float(np.clip((options or {}).get("progress", 0.0), 0.0, 100.0))
+        return p, (self._rng.uniform(0.0, p / 100.0) if p > 0 else 0.0)
+
     def _declare_spaces(self) -> None:
         self.observation_space = gym.spaces.MultiBinary(self.layout.size)
         self.action_space = gym.spaces.MultiDiscrete([self.n_magnitudes] * self.n_actuators)

@@ -78,12 +78,8 @@ class Grid1DWorld(World):
         self.moves = 0
 
     def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
+        p, u = self.draw_start(seed, options)
         c = self.config
-        p = float(np.clip((options or {}).get("progress", 0.0), 0.0, 100.0))
-        u = self._rng.uniform(0.0, p / 100.0) if p > 0 else 0.0
         d = 1 + min(int(4 * u), 3)
         side = 1 if self._rng.random() < 0.5 else -1
         self.position = (c.rewarded + side * d) % c.positions

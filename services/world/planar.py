@@ -100,12 +100,8 @@ class PlanarArmWorld(World):
     # -- Gymnasium API ------------------------------------------------------------------
 
     def reset(self, *, seed=None, options=None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
+        p, frac = self.draw_start(seed, options)
         c = self.config
-        p = float(np.clip((options or {}).get("progress", 0.0), 0.0, 100.0))
-        frac = self._rng.uniform(0.0, p / 100.0) if p > 0 else 0.0
         scale = p / 100.0
         joints = self.ready + frac * np.array(c.far_offset)
         joints += self._rng.uniform(-1, 1, 2) * c.joint_jitter * scale
