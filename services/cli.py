@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import importlib
+import io
 import logging
 import signal
 import sys
@@ -96,7 +97,10 @@ def main(argv: list[str] | None = None) -> int:
     # Zenoh's own log (RUST_LOG, else errors only), first, as zenoh-python's examples do:
     # every slearn process, services and tools alike, starts here.
     zenoh.init_log_from_env_or("error")
-    faulthandler.register(signal.SIGUSR1)  # `kill -USR1 <pid>`: every thread's stack into the log
+    try:  # `kill -USR1 <pid>`: every thread's stack into the log
+        faulthandler.register(signal.SIGUSR1)
+    except (AttributeError, ValueError, io.UnsupportedOperation):
+        pass  # no stderr file to write to (main() called in a process whose stderr is captured)
 
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(argv)

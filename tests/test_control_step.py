@@ -92,7 +92,7 @@ def test_the_serial_runner_counts_through_its_control():
 def test_ctrl_c_figures_count_from_the_run_start(tmp_path):
     out = tmp_path / "run"
     proc = ServiceProcess("learn", ["learn", "--world", "planar", "--moves", str(10**9), "--out", str(out), "--quiet"],
-                          tmp_path / "learn.log").start()
+                          tmp_path / "learn.log", grace=60).start()  # its summary and Fig. 4 take a while on a busy machine
     try:
         wait_until(lambda: (out / "metrics.jsonl").exists() and len((out / "metrics.jsonl").read_text().splitlines()) >= 3
                    or not proc.alive(), 120, "a few metrics rows")

@@ -148,7 +148,7 @@ def up(tmp_path):
 def ingest_own(client: ProtocolClient, n: int) -> list[str]:
     """Episodes of the test's own, acknowledged by the Engine: their ids."""
     eps = [episode(200 + i) for i in range(n)]
-    ack = client.get(keys.key(NS, keys.ENGINE_INGEST, keys.DEFAULT_ENGINE), {"t": "batch", "episodes": eps}, "query")
+    ack = client.get(keys.key(NS, keys.ENGINE_INGEST, keys.DEFAULT_ENGINE), {"t": "batch", "episodes": eps}, S.Limit.ACK)
     assert sorted(ack["ids"]) == sorted(e["id"] for e in eps), ack
     return ack["ids"]
 
