@@ -3,7 +3,9 @@
 A Franka Panda (``franka_panda/panda.urdf`` from pybullet_data) on a table, with its
 redundant third joint locked, so that six rotary joints and one parallel-finger gripper DOF
 remain, as on the paper's PowerCube arm. It executes commands and reports 4141 binary
-sensor channels (Table I); it knows nothing about learning. See ``docs/world.md``.
+sensor channels (Table I); it knows nothing about learning. How a move is executed (the
+paper's inertia-free arm and contact model, or PyBullet's physics) is ``motion.py``'s.
+See ``docs/world.md``.
 """
 
 from __future__ import annotations
@@ -15,13 +17,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from slearn.services.world import faults as F
+from slearn.services.world import kinematics as K
 from slearn.services.world import vision as V
+from slearn.services.world.motion import ARM_JOINTS, FINGERS, LOCKED_JOINT, MOTIONS
 from slearn.shared.channels import arm_layout
 from slearn.shared.world import World
 
-ARM_JOINTS = (0, 1, 3, 4, 5, 6)  # Panda joints 1, 2, 4, 5, 6, 7: the six commanded rotary joints
-LOCKED_JOINT = 2  # Panda joint 3, the redundant upper-arm roll, locked at 0
-FINGERS = (9, 10)  # one commanded DOF: both finger motors get the same target
 TCP_LINK = 11  # panda_grasptarget: between the fingertips
 N_CMD = 7
 
@@ -30,6 +31,10 @@ N_CMD = 7
 class ArmConfig:
     """Every knob of the arm world; defaults are the paper's numbers where it gives them."""
 
+    motion: str = "kinematic"
+    """How a move is executed: "kinematic" (the paper's: no inertia, joint positions set
+    directly, a contact model of collision queries stops joints) or "dynamic" (PyBullet's
+    physics with position-controlled motors and a contact-torque guard)."""
     n_magnitudes: int = 33
     """Step magnitudes per joint (section II.C): a symmetric set, index 16 is no step."""
     max_step: tuple[float, ...] = (0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.02)
@@ -72,22 +77,37 @@ class ArmConfig:
     """...while each finger is still at least this far open, m (the block holds them apart)."""
     table_friction: float = 0.1
     """Table friction coefficient (combined by product with the block's and the fingers' 1.0)."""
+    contact_tolerance: float = 0.001
+    """Kinematic motion: how deep (m) a link may go into the table, the block or an obstruction
+    before the contact model stops the joints driving it there."""
+    contact_resolution: float = 0.0005
+    """Kinematic motion: a stopped joint is within this (m, at any point of the arm) of its
+    first contact; the bisection of a blocked step ends there."""
+    sweep_step: float = 0.03
+    """Kinematic motion: where the block or an obstruction is within reach of a move, the move
+    is checked at least every this far (m, at any point of the arm), so that no link jumps
+    through them: less than the thinnest of them (the 3 cm block) plus the thinnest link (a
+    2 cm finger). 0 checks the end pose only."""
+    contact_rate: float = 0.001
+    """Kinematic motion: a joint drives into a contact when its motion closes the gap there by
+    more than this (m per rad, or per m of finger travel); a joint moving nearly along the
+    contact goes on."""
     guard_torque: float = 0.25
-    """A moving joint stops where it is when contacts load it against its motion by more than
+    """Dynamic motion: a moving joint stops where it is when contacts load it against its motion by more than
     this fraction of its motor's force limit (section II.C: "if the forces or torques at any
     given joint exceeded a threshold in the direction of that joint's movement, they
     prevented the joint from moving against that load"): the gripper cannot be driven into
     the table nor crush the block, and a joint may always move away from the load."""
     time_step: float = 1 / 240
-    """Physics time step, s."""
+    """Dynamic motion: physics time step, s."""
     max_physics_steps: int = 120
-    """A move ends after this many physics steps even if the joints have not settled."""
+    """Dynamic motion: a move ends after this many physics steps even if the joints have not settled."""
     settle_velocity: float = 0.05
-    """A move ends when every joint moves slower than this (rad/s or m/s)."""
+    """Dynamic motion: a move ends when every joint moves slower than this (rad/s or m/s)."""
     position_gain: float = 0.3
-    """Position-control gain of the joint motors (stiff, fast settling)."""
+    """Dynamic motion: position-control gain of the joint motors (stiff, fast settling)."""
     max_joint_velocity: float = 3.0
-    """Joint speed limit during a move, rad/s (links are nearly inertia-free, as in the paper)."""
+    """Dynamic motion: joint speed limit during a move, rad/s (links nearly inertia-free, as in the paper)."""
     joint_code_width: int = 1
     """Active channels per joint position (1 in the paper); >1 turns on that many neighbours."""
     view_center: tuple[float, float] = (0.5, 0.0)
@@ -114,17 +134,21 @@ class ArmWorld(World):
         self.n_actuators, self.n_magnitudes, self.max_moves = N_CMD, cfg.n_magnitudes, cfg.max_moves
         if cfg.n_magnitudes % 2 != 1:
             raise ValueError("n_magnitudes must be odd, so that the middle one is no step")
+        if cfg.motion not in MOTIONS:
+            raise ValueError(f"motion must be one of {sorted(MOTIONS)}, got {cfg.motion!r}")
         self._declare_spaces()
         self.render_mode = render_mode
         half = cfg.n_magnitudes // 2
         ladder = cfg.min_step_ratio ** ((half - np.arange(1, half + 1)) / max(half - 1, 1))
         self.magnitudes = np.array([np.r_[-m * ladder[::-1], 0.0, m * ladder] for m in cfg.max_step])
         self.timings = {"physics": 0.0, "vision": 0.0, "encode": 0.0, "reset": 0.0}
-        self.counts = {"moves": 0, "resets": 0, "physics_steps": 0}
-        self._client = None
+        groups = self.layout.groups[1 : 1 + N_CMD]
+        self._joint_groups = (np.array([g.offset for g in groups]), np.array([g.size for g in groups]))
+        self.counts = {"moves": 0, "resets": 0, "physics_steps": 0, "checks": 0}
+        self._bullet = None
+        self._obstruction_body = None
         self._build()
         self._faults: tuple = ()
-        self._obstruction_body = None
         self._frozen: dict[int, float] = {}
         self._deferred = None
         self.moves = 0
@@ -141,7 +165,7 @@ class ArmWorld(World):
 
         cfg = self.config
         self._pb = pb
-        self._client = c = BulletClient(connection_mode=pb.DIRECT)
+        self._bullet = c = BulletClient(connection_mode=pb.DIRECT)
         c.setAdditionalSearchPath(pybullet_data.getDataPath())
         c.setGravity(0, 0, -9.81)
         c.setPhysicsEngineParameter(fixedTimeStep=cfg.time_step, numSolverIterations=50, deterministicOverlappingPairs=1)
@@ -171,21 +195,27 @@ class ArmWorld(World):
         info = [c.getJointInfo(self.arm, j) for j in ARM_JOINTS + FINGERS[:1]]
         self.lower = np.array([i[8] for i in info])
         self.upper = np.array([i[9] for i in info])
-        self._forces = [i[10] for i in info[:6]] + [cfg.grip_force]
+        self.joint_forces = [i[10] for i in info[:6]]
+        self.chain = K.chain_arrays(c, self.arm)
         self.vision = V.PlanView(50, cfg.view_center, cfg.view_size)
         for body, label in ((self.table, V.TABLE), (self.arm, V.ARM), (self.block, V.BLOCK)):
             self.vision.add_body(c, body, label)
         self._ready_cache: dict = {}
         self._clean_state = c.saveState()
-        # BulletClient looks each method up through __getattr__ on every call; the hot ones
-        # are bound once (a measurable share of a move otherwise).
-        self._step_sim, self._joint_states = c.stepSimulation, c.getJointStates
-        self._contacts, self._motor = c.getContactPoints, c.setJointMotorControl2
+        self.motion = MOTIONS[cfg.motion](self)
+
+    @property
+    def _client(self):
+        """The PyBullet client, its copy of the arm's pose brought up to date (the kinematic
+        motion updates that copy only when something reads it: pictures, IK, tests)."""
+        if self._bullet is not None:
+            self.motion.sync()
+        return self._bullet
 
     def close(self) -> None:
-        if self._client is not None:
-            self._client.disconnect()
-            self._client = None
+        if self._bullet is not None:
+            self._bullet.disconnect()
+            self._bullet = None
 
     # -- kinematics: the grasp-ready pose and the start path ------------------------------
 
@@ -201,35 +231,11 @@ class ArmWorld(World):
         ``pos`` with the hand pointing straight down, fingers closing along y.
 
         Damped least squares on the six unlocked joints, from ``q7`` (default: where the arm
-        is): PyBullet's own IK cannot keep joint 3 exactly locked. The simulation is left as
-        it was: joint positions and speeds are put back after."""
-        c = self._client
-        joints = list(range(7)) + list(FINGERS)
-        saved = c.getJointStates(self.arm, joints)
-        try:
-            seed = self.joint_states()[0] if q7 is None else np.asarray(q7, dtype=np.float64)
-            return self._ik(np.asarray(pos, dtype=np.float64), seed, iters)
-        finally:
-            for j, st in zip(joints, saved):
-                c.resetJointState(self.arm, j, st[0], st[1])
-
-    def _ik(self, pos: np.ndarray, q7: np.ndarray, iters: int = 100) -> np.ndarray:
-        c, q = self._client, q7.copy()
-        down = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])  # Euler (pi, 0, 0)
-        for _ in range(iters):
-            self._set_q(q)
-            st = c.getLinkState(self.arm, TCP_LINK, computeForwardKinematics=1)
-            rot = V.quat_matrix(st[5])
-            err_r = 0.5 * sum(np.cross(rot[:, k], down[:, k]) for k in range(3))
-            err = np.r_[pos - np.asarray(st[4]), err_r]
-            if np.linalg.norm(err[:3]) < 1e-5 and np.linalg.norm(err[3:]) < 1e-5:
-                break
-            full = [float(v) for v in (q[0], q[1], 0.0, *q[2:6], q[6], q[6])]
-            lin, ang = c.calculateJacobian(self.arm, TCP_LINK, [0, 0, 0], full, [0.0] * 9, [0.0] * 9)
-            jac = np.vstack([lin, ang])[:, [0, 1, 3, 4, 5, 6]]
-            dq = jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), err)
-            q[:6] = np.clip(q[:6] + dq, self.lower[:6], self.upper[:6])
-        return q
+        is), on the arm's own kinematics (``kinematics.ik``): PyBullet's IK cannot keep
+        joint 3 exactly locked. The simulation is not touched."""
+        seed = self.joint_states()[0] if q7 is None else np.asarray(q7, dtype=np.float64)
+        return K.kernels()["ik"](np.asarray(pos, dtype=np.float64), seed.astype(np.float64), self.lower[:6],
+                                 self.upper[:6], TCP_LINK, iters, *self.chain)
 
     def start_path(self, block_xy) -> list[np.ndarray]:
         """Waypoints of the start path: grasp-ready, lifted, far (p = 0 ... 100)."""
@@ -262,12 +268,15 @@ class ArmWorld(World):
         in a fresh world and in a used one. ``restoreState`` alone leaves old contact
         manifolds behind (their warm-start impulses then change the next moves), so the
         other bodies are first moved far apart and one collision pass drops every contact.
-        The saved state has no obstruction; ``set_faults`` puts it back after."""
+        The saved state has no obstruction; ``set_faults`` puts it back after. The kinematic
+        motion keeps no solver state: it only needs the obstruction gone."""
         c = self._client
         if self._obstruction_body is not None:
             self.vision.remove_body(self._obstruction_body)
             c.removeBody(self._obstruction_body)
             self._obstruction_body = None
+        if self.config.motion != "dynamic":
+            return
         for k, body in enumerate((self.floor, self.table, self.block)):
             c.resetBasePositionAndOrientation(body, [100.0 * (k + 1), 0, 0], [0, 0, 0, 1])
         c.performCollisionDetection()
@@ -298,12 +307,10 @@ class ArmWorld(World):
             if isinstance(fault, F.FrozenJoint) and fault.position is not None:
                 q[fault.joint] = fault.position
         q = np.clip(q, self.lower, self.upper)
-        self._set_q(q)
         c.resetBasePositionAndOrientation(self.block, [*block_xy, cfg.block_size[2] / 2], [0, 0, 0, 1])
         c.resetBaseVelocity(self.block, [0, 0, 0], [0, 0, 0])
-        self._target = q.copy()
-        self._drive(self._target)
-        self.set_faults(faults, _keep_frozen=False)
+        self.set_faults(faults, _keep_frozen=False, q=q)
+        self.motion.place(q)
         self.moves, self._deferred, self._goal = 0, None, False
         self.block_xy, self.start_fraction, self.progress = block_xy, fraction, progress
         self.timings["reset"] += time.perf_counter() - t0
@@ -341,114 +348,53 @@ class ArmWorld(World):
             return self.camera_image()
         return None
 
-    # -- one move: physics ---------------------------------------------------------------
-
-    def _drive(self, target: np.ndarray) -> None:
-        pb, cfg, motor = self._pb, self.config, self._motor
-        for j, t, f in zip(ARM_JOINTS, target[:6], self._forces):
-            motor(self.arm, j, pb.POSITION_CONTROL, targetPosition=float(t), force=f,
-                  positionGain=cfg.position_gain, maxVelocity=cfg.max_joint_velocity)
-        motor(self.arm, LOCKED_JOINT, pb.POSITION_CONTROL, targetPosition=0.0, force=87.0, positionGain=cfg.position_gain)
-        for j in FINGERS:
-            motor(self.arm, j, pb.POSITION_CONTROL, targetPosition=float(target[6]), force=cfg.grip_force,
-                  positionGain=cfg.position_gain, maxVelocity=0.2)
+    # -- one move ------------------------------------------------------------------------
 
     def joint_states(self):
         """Positions (7,: the gripper as the mean finger travel), speeds (8,: both fingers)
         and finger motor forces (2,) of the commanded DOFs."""
-        st = self._joint_states(self.arm, ARM_JOINTS + FINGERS)
-        q = np.array([s[0] for s in st[:6]] + [0.5 * (st[6][0] + st[7][0])])
-        return q, np.array([abs(s[1]) for s in st]), np.array([st[6][3], st[7][3]])
+        return self.motion.joint_states()
 
     def _move(self, delta: np.ndarray) -> list[int]:
         """Execute one (noisy, limit-checked) position step; return the joints a limit clipped."""
         cfg = self.config
         delta = delta * (1.0 + cfg.command_noise * self.np_random.standard_normal(N_CMD))
-        q, _, _ = self.joint_states()
-        # Step from the last target while the joint tracks it, from where it is when something
-        # holds it (the table, the block): no hidden wind-up builds behind a blocked joint.
-        tol = np.r_[[0.01] * 6, 0.001]
-        base = np.where(np.abs(q - self._target) < tol, self._target, q)
-        want = base + delta
+        want = self.motion.base() + delta
         target = np.clip(want, self.lower, self.upper)
         for j, pos in self._frozen.items():
             target[j] = want[j] = pos  # a frozen joint is not moved, so no limit clips it
         limited = [int(j) for j in np.flatnonzero(np.abs(target - want) > 1e-12)]
-        self._target = target
-        self._drive(target)
-        direction = np.sign(target[:6] - q[:6])
-        limit = cfg.guard_torque * np.asarray(self._forces[:6])
-        steps, still = 0, 0
-        watched = ARM_JOINTS + FINGERS
-        tracked = [*self._target[:6], self._target[6], self._target[6]]  # a list: fast to zip
-        while steps < cfg.max_physics_steps:
-            self._step_sim()
-            steps += 1
-            if direction.any():
-                load = self._contact_torques()
-                stop = (direction * load < -limit) if load is not None else None
-                if stop is not None and stop.any():
-                    q_now, _, _ = self.joint_states()
-                    self._target[:6][stop] = q_now[:6][stop]
-                    direction[stop] = 0.0
-                    self._drive(self._target)
-                    tracked = [*self._target[:6], self._target[6], self._target[6]]
-            if steps % 2 == 0:
-                st = self._joint_states(self.arm, watched)
-                # Still for two checks running: a joint at the turning point of an overshoot
-                # is still for an instant only.
-                still = still + 1 if max(abs(x[1]) for x in st) < cfg.settle_velocity else 0
-                if still >= 2 and (still >= 4 or max(abs(x[0] - t) for x, t in zip(st, tracked)) < 0.005):
-                    break
-        self.counts["physics_steps"] += steps
+        self.motion.go(target)
         self._goal = self._grips()
         return limited
-
-    def _contact_torques(self) -> np.ndarray | None:
-        """Joint torques (6,) that the contact forces on the arm exert, or None without contact."""
-        c = self._client
-        by_link: dict[int, list] = {}
-        for p in self._contacts(self.arm):
-            if p[9] > 0 and p[3] >= 0:
-                # The normal on B points from B to A, the arm: the push on the arm is along it.
-                by_link.setdefault(p[3], []).append((np.asarray(p[5]), p[9] * np.asarray(p[7])))
-        if not by_link:
-            return None
-        st = c.getJointStates(self.arm, list(range(7)) + list(FINGERS))
-        q_full = [s[0] for s in st]
-        tau = np.zeros(9)
-        for link, pushes in by_link.items():
-            com = np.asarray(c.getLinkState(self.arm, link)[0])
-            force = sum(f for _, f in pushes)
-            moment = sum(np.cross(x - com, f) for x, f in pushes)
-            lin, ang = c.calculateJacobian(self.arm, link, [0, 0, 0], q_full, [0.0] * 9, [0.0] * 9)
-            tau += np.asarray(lin).T @ force + np.asarray(ang).T @ moment
-        return tau[[0, 1, 3, 4, 5, 6]]
 
     def _grips(self) -> bool:
         """The goal of section II.C.1: trying to close with effort, but held apart."""
         cfg = self.config
-        st = self._client.getJointStates(self.arm, FINGERS)
-        opening = min(s[0] for s in st)
-        effort = min(-s[3] for s in st)  # closing is toward 0, so a closing push is negative
-        return bool(effort >= cfg.goal_effort * cfg.grip_force and opening >= cfg.goal_min_opening)
+        opening, force = self.motion.fingers()
+        effort = min(-force)  # closing is toward 0, so a closing push is negative
+        return bool(effort >= cfg.goal_effort * cfg.grip_force and opening.min() >= cfg.goal_min_opening)
 
     # -- sensors ----------------------------------------------------------------------
 
     def _observe(self) -> np.ndarray:
         t0 = time.perf_counter()
-        labels = self.vision.capture(self._client)
+        known = self.motion.link_poses()
+        known = {self.arm: known} if known is not None else None
+        labels = self.vision.capture(self._bullet if known else self._client, known)
         t1 = time.perf_counter()
         obs = np.zeros(self.layout.size, dtype=np.int8)
-        obs[:2500] = np.isin(labels, self._visible).ravel()
+        obs[:2500] = self._visible_lut[labels].ravel()
         q, _, _ = self.joint_states()
         width = self.config.joint_code_width
-        for k in range(N_CMD):
-            g = self.layout.groups[1 + k]
-            frac = (q[k] - self.lower[k]) / (self.upper[k] - self.lower[k])
-            b = min(max(int(frac * g.size), 0), g.size - 1)
-            lo, hi = max(b - (width - 1) // 2, 0), min(b + width // 2 + 1, g.size)
-            obs[g.offset + lo : g.offset + hi] = 1
+        offsets, sizes = self._joint_groups
+        frac = (q - self.lower) / (self.upper - self.lower)
+        bins = np.minimum(np.maximum((frac * sizes).astype(np.int64), 0), sizes - 1)  # int() truncates alike
+        if width == 1:
+            obs[offsets + bins] = 1
+        else:
+            for off, size, b in zip(offsets, sizes, bins):
+                obs[off + max(b - (width - 1) // 2, 0) : off + min(b + width // 2 + 1, size)] = 1
         obs[self.layout.offset("goal")] = int(self._goal)
         for fault in self._faults:
             if isinstance(fault, F.SensorFailure):
@@ -465,14 +411,16 @@ class ArmWorld(World):
 
     # -- faults -----------------------------------------------------------------------
 
-    def set_faults(self, faults, _keep_frozen: bool = True) -> None:
-        """Put ``faults`` in force now (replacing those in force); ``[]`` clears them all."""
+    def set_faults(self, faults, _keep_frozen: bool = True, q: np.ndarray | None = None) -> None:
+        """Put ``faults`` in force now (replacing those in force); ``[]`` clears them all.
+        (``q``: the pose a reset is about to put the arm in, where a frozen joint stays.)"""
         parsed = F.parse(faults)
         for fault in parsed:
             if isinstance(fault, F.SensorFailure) and fault.group not in self.layout:
                 raise ValueError(f"no sensor group {fault.group!r}")
         c = self._client
-        q, _, _ = self.joint_states()
+        if q is None:
+            q, _, _ = self.joint_states()
         frozen = {}
         for fault in parsed:
             if isinstance(fault, F.FrozenJoint):
@@ -495,7 +443,10 @@ class ArmWorld(World):
                 vis = c.createVisualShape(pb.GEOM_BOX, halfExtents=list(obs_fault.half_extents), rgbaColor=[0.3, 0.3, 0.8, 1])
                 self._obstruction_body = c.createMultiBody(0, shape, vis, list(obs_fault.position))
                 self.vision.add_body(c, self._obstruction_body, V.OBSTRUCTION)
+            self.motion.obstacles_changed()
         self._visible = [V.ARM, V.BLOCK] + ([V.OBSTRUCTION] if obs_fault is not None and obs_fault.visible else [])
+        self._visible_lut = np.zeros(max(V.LABEL_NAMES) + 1, dtype=np.int8)
+        self._visible_lut[self._visible] = 1
         self._faults = parsed
 
     @property

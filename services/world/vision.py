@@ -35,15 +35,17 @@ LABEL_NAMES = {BACKGROUND: "background", TABLE: "table", ARM: "arm", BLOCK: "blo
 
 @dataclass(frozen=True)
 class Hull:
-    """A convex body in its own frame: vertices (V, 3) and facet planes ``normals . x <= offsets``."""
+    """A convex body in its own frame: vertices (V, 3), facet planes ``normals . x <= offsets``
+    and edges (E, 4): two vertex indices and the two facet planes that meet there."""
 
     vertices: np.ndarray
     normals: np.ndarray
     offsets: np.ndarray
+    edges: np.ndarray
 
     def transformed(self, rot: np.ndarray, pos: np.ndarray) -> "Hull":
         normals = self.normals @ rot.T
-        return Hull(self.vertices @ rot.T + pos, normals, self.offsets + normals @ pos)
+        return Hull(self.vertices @ rot.T + pos, normals, self.offsets + normals @ pos, self.edges)
 
 
 def convex_hull(points: np.ndarray, eps: float = 1e-7) -> Hull:
@@ -99,16 +101,33 @@ def convex_hull(points: np.ndarray, eps: float = 1e-7) -> Hull:
     offsets = np.array([pl[1] for pl in planes])
     # Coplanar triangles share one plane: keep each plane once (fewer planes, faster raster).
     key = np.round(np.c_[normals, offsets], 6)
-    _, keep = np.unique(key, axis=0, return_index=True)
+    _, keep, group = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    kept = np.sort(keep)
+    plane_of = np.searchsorted(kept, keep)[group.ravel()]  # each triangle's plane, among those kept
     used = np.unique(np.array(faces).ravel())
-    return Hull(pts[used], normals[np.sort(keep)], offsets[np.sort(keep)])
+    vertex_of = {int(v): k for k, v in enumerate(used)}
+    sides: dict[tuple[int, int], list[int]] = {}
+    for f, face in enumerate(faces):
+        for k in range(3):
+            e = (min(face[k], face[(k + 1) % 3]), max(face[k], face[(k + 1) % 3]))
+            sides.setdefault(e, []).append(int(plane_of[f]))
+    edges = [(vertex_of[e[0]], vertex_of[e[1]], pa, pb) for e, (pa, pb) in sides.items() if pa != pb]
+    return Hull(pts[used], normals[kept], offsets[kept], np.array(edges, dtype=np.int64).reshape(-1, 4))
 
 
 def box_hull(half_extents) -> Hull:
     h = np.asarray(half_extents, dtype=np.float64)
     corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h
-    normals = np.vstack([np.eye(3), -np.eye(3)])
-    return Hull(corners, normals, np.r_[h, h])
+    normals = np.vstack([np.eye(3), -np.eye(3)])  # planes +x, +y, +z, -x, -y, -z
+    bits = (4, 2, 1)  # corner index bit of each axis
+    edges = []
+    for a in range(3):
+        others = [b for b in range(3) if b != a]
+        for c in range(8):
+            if not c & bits[a]:
+                pa, pb = (b if c & bits[b] else 3 + b for b in others)
+                edges.append((c, c | bits[a], pa, pb))
+    return Hull(corners, normals, np.r_[h, h], np.array(edges, dtype=np.int64))
 
 
 @functools.lru_cache(maxsize=64)
@@ -119,6 +138,16 @@ def _obj_hull(path: str, scale: tuple) -> Hull:
             if line.startswith("v "):
                 verts.append([float(x) for x in line.split()[1:4]])
     return convex_hull(np.array(verts) * np.asarray(scale))
+
+
+def quat_matrices(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) of PyBullet quaternions (N, 4) (x, y, z, w)."""
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    out = np.empty((len(q), 3, 3))
+    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
+    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
+    return out
 
 
 def quat_matrix(q) -> np.ndarray:
@@ -177,51 +206,71 @@ class PlanView:
         self.size = float(size)
         self.pieces: list[Piece] = []
         self._packed = None
+        self._index = None
+        self._bases: dict[int, tuple] = {}
         self.set_misalignment()
 
     # -- the scene -------------------------------------------------------------------
 
     def add_body(self, client, body: int, label: int) -> None:
         self.pieces.extend(body_pieces(client, body, label))
-        self._packed = None
+        self._packed = self._index = None
 
     def remove_body(self, body: int) -> None:
         self.pieces = [pc for pc in self.pieces if pc.body != body]
-        self._packed = None
+        self._packed = self._index = None
 
     def _pack(self):
         """All pieces' planes and vertices in flat arrays, the form the kernel reads."""
         if self._packed is None:
             planes = [np.c_[pc.hull.normals, pc.hull.offsets] for pc in self.pieces]
             verts = [pc.hull.vertices for pc in self.pieces]
+            edges = [pc.hull.edges for pc in self.pieces]
             self._packed = (
                 np.ascontiguousarray(np.vstack(planes)),
                 np.r_[0, np.cumsum([len(p) for p in planes])].astype(np.int64),
                 np.ascontiguousarray(np.vstack(verts)),
                 np.r_[0, np.cumsum([len(v) for v in verts])].astype(np.int64),
                 np.array([pc.label for pc in self.pieces], dtype=np.int8),
+                np.ascontiguousarray(np.vstack(edges)),
+                np.r_[0, np.cumsum([len(e) for e in edges])].astype(np.int64),
             )
         return self._packed
 
-    def poses(self, client) -> tuple[np.ndarray, np.ndarray]:
-        """World rotation (P, 3, 3) and position (P, 3) of each piece's link frame."""
-        frames: dict[tuple[int, int], tuple] = {}
-        by_body: dict[int, set[int]] = {}
-        for pc in self.pieces:
-            by_body.setdefault(pc.body, set()).add(pc.link)
-        for body, links in by_body.items():
-            if -1 in links:
-                frames[body, -1] = client.getBasePositionAndOrientation(body)
-            moving = sorted(link for link in links if link >= 0)
-            if moving:
-                for link, st in zip(moving, client.getLinkStates(body, moving, computeForwardKinematics=1)):
-                    frames[body, link] = (st[0], st[1])
+    def poses(self, client, known: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """World rotation (P, 3, 3) and position (P, 3) of each piece's link frame.
+
+        ``known`` maps a body to the rotations (L, 3, 3) and positions (L, 3) of its links'
+        centre-of-mass frames, where the caller has them already (the kinematic arm's own
+        forward kinematics); the other frames are read from PyBullet."""
+        if self._index is None:
+            index: dict[int, tuple] = {}
+            for k, pc in enumerate(self.pieces):
+                index.setdefault(pc.body, ([], []))[0 if pc.link < 0 else 1].append(k)
+            self._index = {body: (np.array(base, dtype=np.int64), np.array(moving, dtype=np.int64),
+                                  np.array([self.pieces[k].link for k in moving], dtype=np.int64))
+                           for body, (base, moving) in index.items()}
         rots = np.empty((len(self.pieces), 3, 3))
         pos = np.empty((len(self.pieces), 3))
-        for k, pc in enumerate(self.pieces):
-            p, q = frames[pc.body, pc.link]
-            rots[k] = quat_matrix(q)
-            pos[k] = p
+        for body, (base, moving, links) in self._index.items():
+            if len(base):
+                pose = client.getBasePositionAndOrientation(body)
+                seen = self._bases.get(body)
+                if seen is None or seen[0] != pose:  # bases seldom move: their matrices are kept
+                    seen = self._bases[body] = (pose, quat_matrix(pose[1]), np.asarray(pose[0]))
+                rots[base], pos[base] = seen[1], seen[2]
+            if not len(moving):
+                continue
+            if known is not None and body in known:
+                r, t = known[body]
+                rots[moving], pos[moving] = r[links], t[links]
+            else:
+                wanted = sorted(set(links.tolist()))
+                states = client.getLinkStates(body, wanted, computeForwardKinematics=1)
+                at = {link: k for k, link in enumerate(wanted)}
+                rows = [at[link] for link in links]
+                rots[moving] = quat_matrices(np.array([states[k][1] for k in rows]))
+                pos[moving] = [states[k][0] for k in rows]
         return rots, pos
 
     # -- the camera ------------------------------------------------------------------
@@ -240,13 +289,12 @@ class PlanView:
         self.pixel_y = self._origin[1] + up[:, None] * self._up_axis[1] + right[None, :] * self._right_axis[1]
         self._frame = np.r_[self._origin, self._up_axis, self._right_axis, s].astype(np.float64)
 
-    def capture(self, client) -> np.ndarray:
-        """Labels (n, n) of the top-most body at each pixel centre (the fast kernel)."""
-        rots, pos = self.poses(client)
-        planes, pstart, verts, vstart, labels = self._pack()
+    def capture(self, client, known: dict | None = None) -> np.ndarray:
+        """Labels (n, n) of the top-most body at each pixel centre (the fast kernel);
+        ``known`` as in :meth:`poses`."""
+        rots, pos = self.poses(client, known)
         out = np.zeros((self.resolution, self.resolution), dtype=np.int8)
-        top = np.full((self.resolution, self.resolution), -np.inf)
-        _kernel()(planes, pstart, verts, vstart, labels, rots, pos, self.pixel_x, self.pixel_y, self._frame, out, top)
+        _kernel()(*self._pack(), rots, pos, self.pixel_x, self.pixel_y, self._frame, out)
         return out
 
     def capture_reference(self, client) -> tuple[np.ndarray, np.ndarray]:
@@ -333,65 +381,244 @@ def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
 EPS_NZ = 1e-9
 
 
-def _raster(planes, pstart, verts, vstart, labels, rots, pos, pixel_x, pixel_y, frame, out, top):
-    """The fast version of :meth:`PlanView.rasterise` (compiled by Numba; same arithmetic).
+DELTA = 1e-3  # pixels: a pixel centre nearer than this to a silhouette's edge gets the plane test
+Z_MARGIN = 1e-9  # m: a body wins a pixel outright only when it is this much above every other
 
-    Per piece: move its vertices and planes to the world, bound the pixels under it, and clip
-    the vertical line through each pixel centre against its planes, stopping at the first
-    plane that shows the line misses the body.
+
+def _silhouette(px, py, keep, m, hull):
+    """Convex hull (counter-clockwise) of the points (``px``, ``py``) indexed by ``keep[:m]``:
+    its vertices' indices into ``hull``; returns how many. The monotone chain, over the
+    points sorted by x, then y (in place, by insertion: there are few)."""
+    for j in range(1, m):
+        i = keep[j]
+        while j > 0 and (px[keep[j - 1]] > px[i] or (px[keep[j - 1]] == px[i] and py[keep[j - 1]] > py[i])):
+            keep[j] = keep[j - 1]
+            j -= 1
+        keep[j] = i
+    count = 0
+    for j in range(m):  # lower chain
+        i = keep[j]
+        while count >= 2 and ((px[hull[count - 1]] - px[hull[count - 2]]) * (py[i] - py[hull[count - 2]])
+                              - (py[hull[count - 1]] - py[hull[count - 2]]) * (px[i] - px[hull[count - 2]])) <= 0:
+            count -= 1
+        hull[count] = i
+        count += 1
+    lower = count + 1
+    for j in range(m - 2, -1, -1):  # upper chain
+        i = keep[j]
+        while count >= lower and ((px[hull[count - 1]] - px[hull[count - 2]]) * (py[i] - py[hull[count - 2]])
+                                  - (py[hull[count - 1]] - py[hull[count - 2]]) * (px[i] - px[hull[count - 2]])) <= 0:
+            count -= 1
+        hull[count] = i
+        count += 1
+    return max(count - 1, 0)  # the last point is the first again
+
+
+def _line_hit(wp, x, y):
+    """The plane test of :meth:`PlanView.rasterise` at one pixel centre: does the vertical line
+    through (x, y) meet the body of world planes ``wp``, and the body's top there."""
+    z_top, z_bot = np.inf, -np.inf
+    for i in range(wp.shape[0]):
+        rest = wp[i, 3] - wp[i, 0] * x - wp[i, 1] * y
+        nz = wp[i, 2]
+        if nz > EPS_NZ:
+            z_top = min(z_top, rest / nz)
+        elif nz < -EPS_NZ:
+            z_bot = max(z_bot, rest / nz)
+        elif rest < -1e-9:
+            return False, z_top
+        if z_bot > z_top:
+            return False, z_top
+    return True, z_top
+
+
+def _raster(planes, pstart, verts, vstart, labels, edges, estart, rots, pos, pixel_x, pixel_y, frame, out):
+    """The fast version of :meth:`PlanView.rasterise` (compiled by Numba), with the same result.
+
+    Which pixels a piece covers follows from its silhouette, the 2-D convex hull of its
+    vertices seen from above (only the ends of edges between a facet that faces up and one
+    that does not can be on it): a pixel centre inside it by more than ``DELTA`` pixels is
+    covered, one outside it by more is not, and the few in between get the plane test. Which
+    covering piece is on top matters only between labels: a pixel whose covering pieces of
+    one label all lie (by their vertices' heights) above those of any other label gets that
+    label outright; the others get the per-pixel z-buffer of the plane test, pieces in order.
     """
     n = out.shape[0]
+    n_pieces = labels.shape[0]
+    words = (n_pieces + 63) // 64
     ox, oy, ux, uy, rx, ry, size = frame[0], frame[1], frame[2], frame[3], frame[4], frame[5], frame[6]
-    for k in range(labels.shape[0]):
+    scale = n / size
+    cover = np.zeros((n, n, words), dtype=np.uint64)
+    z_lo = np.empty(n_pieces)
+    z_hi = np.empty(n_pieces)
+    world = np.empty((planes.shape[0], 4))
+    have_world = np.zeros(n_pieces, dtype=np.bool_)
+    most = 0
+    for k in range(n_pieces):
+        most = max(most, vstart[k + 1] - vstart[k])
+    px = np.empty(most)
+    py = np.empty(most)
+    hull = np.empty(2 * most + 1, dtype=np.int64)
+    keep = np.empty(most, dtype=np.int64)
+    rim = np.zeros(most, dtype=np.bool_)
+    facing = np.empty(planes.shape[0], dtype=np.int64)
+    sides = np.empty((2 * most + 1, 3))
+    for k in range(n_pieces):
         r = rots[k]
         t = pos[k]
-        umin, umax, rmin, rmax = np.inf, -np.inf, np.inf, -np.inf
-        for v in range(vstart[k], vstart[k + 1]):
-            wx = r[0, 0] * verts[v, 0] + r[0, 1] * verts[v, 1] + r[0, 2] * verts[v, 2] + t[0] - ox
-            wy = r[1, 0] * verts[v, 0] + r[1, 1] * verts[v, 1] + r[1, 2] * verts[v, 2] + t[1] - oy
-            u = wx * ux + wy * uy
-            w = wx * rx + wy * ry
-            umin, umax, rmin, rmax = min(umin, u), max(umax, u), min(rmin, w), max(rmax, w)
-        r0 = max(int(np.floor((size / 2 - umax) * n / size - 0.5)), 0)
-        r1 = min(int(np.ceil((size / 2 - umin) * n / size - 0.5)), n - 1)
-        c0 = max(int(np.floor((rmin + size / 2) * n / size - 0.5)), 0)
-        c1 = min(int(np.ceil((rmax + size / 2) * n / size - 0.5)), n - 1)
+        nv = vstart[k + 1] - vstart[k]
+        lo_z, hi_z = np.inf, -np.inf
+        for v in range(nv):
+            a = verts[vstart[k] + v]
+            wx = r[0, 0] * a[0] + r[0, 1] * a[1] + r[0, 2] * a[2] + t[0] - ox
+            wy = r[1, 0] * a[0] + r[1, 1] * a[1] + r[1, 2] * a[2] + t[1] - oy
+            wz = r[2, 0] * a[0] + r[2, 1] * a[1] + r[2, 2] * a[2] + t[2]
+            px[v] = (wx * rx + wy * ry + size / 2) * scale - 0.5  # column, in pixels
+            py[v] = (size / 2 - (wx * ux + wy * uy)) * scale - 0.5  # row, in pixels
+            lo_z, hi_z = min(lo_z, wz), max(hi_z, wz)
+        z_lo[k], z_hi[k] = lo_z, hi_z
+        r0 = max(int(np.ceil(py[:nv].min() - DELTA)), 0)
+        r1 = min(int(np.floor(py[:nv].max() + DELTA)), n - 1)
+        c0 = max(int(np.ceil(px[:nv].min() - DELTA)), 0)
+        c1 = min(int(np.floor(px[:nv].max() + DELTA)), n - 1)
         if r0 > r1 or c0 > c1:
-            continue
-        m = pstart[k + 1] - pstart[k]
-        wp = np.empty((m, 4))
-        for i in range(m):
-            p = planes[pstart[k] + i]
-            for a in range(3):
-                wp[i, a] = r[a, 0] * p[0] + r[a, 1] * p[1] + r[a, 2] * p[2]
-            wp[i, 3] = p[3] + wp[i, 0] * t[0] + wp[i, 1] * t[1] + wp[i, 2] * t[2]
-        lab = labels[k]
+            continue  # outside the window
+        for i in range(pstart[k], pstart[k + 1]):
+            nz = r[2, 0] * planes[i, 0] + r[2, 1] * planes[i, 1] + r[2, 2] * planes[i, 2]
+            facing[i] = 1 if nz > 1e-12 else (-1 if nz < -1e-12 else 0)
+        for e in range(estart[k], estart[k + 1]):
+            fa, fb = facing[pstart[k] + edges[e, 2]], facing[pstart[k] + edges[e, 3]]
+            if fa != fb or fa == 0:
+                rim[edges[e, 0]] = True
+                rim[edges[e, 1]] = True
+        m = 0
+        for v in range(nv):
+            if rim[v]:
+                keep[m] = v
+                m += 1
+                rim[v] = False
+        count = _silhouette(px, py, keep, m, hull)
+        area = 0.0
+        for e in range(count):
+            i, j = hull[e], hull[(e + 1) % count]
+            area += px[i] * py[j] - px[j] * py[i]
+            dx, dy = px[j] - px[i], py[j] - py[i]
+            norm = np.sqrt(dx * dx + dy * dy)
+            if norm > 0:  # the inward unit normal (counter-clockwise) and its offset
+                sides[e, 0], sides[e, 1] = -dy / norm, dx / norm
+                sides[e, 2] = sides[e, 0] * px[i] + sides[e, 1] * py[i]
+            else:
+                sides[e, 0] = sides[e, 1] = sides[e, 2] = 0.0
+        flat = count < 3 or area < 1e-9  # seen edge-on: every pixel near it gets the plane test
+        word, bit = k // 64, np.uint64(1) << np.uint64(k % 64)
         for row in range(r0, r1 + 1):
-            for col in range(c0, c1 + 1):
-                x = pixel_x[row, col]
-                y = pixel_y[row, col]
-                z_top, z_bot = np.inf, -np.inf
-                hit = True
-                for i in range(m):
-                    rest = wp[i, 3] - wp[i, 0] * x - wp[i, 1] * y
-                    nz = wp[i, 2]
-                    if nz > EPS_NZ:
-                        z_top = min(z_top, rest / nz)
-                    elif nz < -EPS_NZ:
-                        z_bot = max(z_bot, rest / nz)
-                    elif rest < -1e-9:
-                        hit = False
-                        break
-                    if z_bot > z_top:
-                        hit = False
-                        break
-                if hit and z_top > top[row, col]:
-                    top[row, col] = z_top
-                    out[row, col] = lab
+            a_in, b_in, a_out, b_out = -np.inf, np.inf, -np.inf, np.inf
+            if flat:
+                a_in, b_in = np.inf, -np.inf
+            else:
+                for e in range(count):
+                    nc = sides[e, 0]
+                    rest = sides[e, 2] - sides[e, 1] * row  # inside: nc * col >= rest
+                    if nc > 0:
+                        a_in = max(a_in, (rest + DELTA) / nc)
+                        a_out = max(a_out, (rest - DELTA) / nc)
+                    elif nc < 0:
+                        b_in = min(b_in, (rest + DELTA) / nc)
+                        b_out = min(b_out, (rest - DELTA) / nc)
+                    else:
+                        if rest + DELTA > 0:
+                            a_in, b_in = np.inf, -np.inf
+                        if rest - DELTA > 0:
+                            a_out, b_out = np.inf, -np.inf
+            lo_out = max(c0, int(np.ceil(a_out))) if a_out > -np.inf else c0
+            hi_out = min(c1, int(np.floor(b_out))) if b_out < np.inf else c1
+            lo_in = int(np.ceil(a_in)) if a_in > -np.inf else c0
+            hi_in = int(np.floor(b_in)) if b_in < np.inf else c1
+            for col in range(lo_out, hi_out + 1):
+                if lo_in <= col <= hi_in:
+                    cover[row, col, word] |= bit
+                    continue
+                if not have_world[k]:
+                    _world_planes(planes, pstart, k, r, t, world)
+                    have_world[k] = True
+                hit, _ = _line_hit(world[pstart[k]:pstart[k + 1]], pixel_x[row, col], pixel_y[row, col])
+                if hit:
+                    cover[row, col, word] |= bit
+    n_labels = labels.max() + 1
+    lab_lo = np.empty(n_labels)
+    lab_hi = np.empty(n_labels)
+    for row in range(n):
+        for col in range(n):
+            if words == 1:
+                w = cover[row, col, 0]
+                if w == 0:
+                    out[row, col] = 0
+                    continue
+                if w & (w - np.uint64(1)) == 0:  # one piece covers it
+                    k = 0
+                    while w > np.uint64(1):
+                        w >>= np.uint64(1)
+                        k += 1
+                    out[row, col] = labels[k]
+                    continue
+            lab_lo[:] = -np.inf
+            lab_hi[:] = -np.inf
+            first = -1
+            mixed = False
+            for k in range(n_pieces):
+                if cover[row, col, k // 64] & (np.uint64(1) << np.uint64(k % 64)):
+                    lab = labels[k]
+                    lab_lo[lab] = max(lab_lo[lab], z_lo[k])
+                    lab_hi[lab] = max(lab_hi[lab], z_hi[k])
+                    if first < 0:
+                        first = lab
+                    elif lab != first:
+                        mixed = True
+            if first < 0:
+                out[row, col] = 0
+                continue
+            if not mixed:
+                out[row, col] = first
+                continue
+            winner = -1
+            for lab in range(n_labels):
+                if lab_lo[lab] == -np.inf:
+                    continue
+                above = True
+                for other in range(n_labels):
+                    if other != lab and lab_hi[other] > -np.inf and lab_lo[lab] <= lab_hi[other] + Z_MARGIN:
+                        above = False
+                if above:
+                    winner = lab
+            if winner >= 0:
+                out[row, col] = winner
+                continue
+            top = -np.inf
+            for k in range(n_pieces):
+                if cover[row, col, k // 64] & (np.uint64(1) << np.uint64(k % 64)):
+                    if not have_world[k]:
+                        _world_planes(planes, pstart, k, rots[k], pos[k], world)
+                        have_world[k] = True
+                    hit, z_top = _line_hit(world[pstart[k]:pstart[k + 1]], pixel_x[row, col], pixel_y[row, col])
+                    if hit and z_top > top:
+                        top = z_top
+                        out[row, col] = labels[k]
+
+
+def _world_planes(planes, pstart, k, r, t, world):
+    """Piece ``k``'s facet planes moved by rotation ``r`` and translation ``t``, into ``world``."""
+    for i in range(pstart[k], pstart[k + 1]):
+        p = planes[i]
+        for a in range(3):
+            world[i, a] = r[a, 0] * p[0] + r[a, 1] * p[1] + r[a, 2] * p[2]
+        world[i, 3] = p[3] + world[i, 0] * t[0] + world[i, 1] * t[1] + world[i, 2] * t[2]
 
 
 @functools.lru_cache(maxsize=1)
 def _kernel():
     import numba  # compiled on first use, cached on disk beside this file
 
-    return numba.njit(cache=True, nogil=True)(_raster)
+    g = globals()
+    for name in ("_silhouette", "_line_hit", "_world_planes", "_raster"):  # callees first
+        g[name] = numba.njit(cache=True, nogil=True)(g[name])
+    return g["_raster"]

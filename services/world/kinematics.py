@@ -1,0 +1,482 @@
+"""Kinematics and contact geometry of the arm (section II.C): where the links are, what they touch.
+
+In the paper's simulation "each link of the robot was treated as a rigid body, and its
+position relative to the other links was described completely by the kinematic constraints
+and position of each joint", and its contact model checks the volume of each link against
+what it may meet. Here a link's volume is the convex hulls of its PyBullet collision shapes
+(the same hulls the plan view draws, ``vision.py``), and what it may meet are boxes: the
+table, the block and an obstruction. Kernels compiled by Numba answer the kinematic
+motion's questions (``motion.KinematicMotion``) without a PyBullet call:
+
+- :func:`link_frames`: forward kinematics of the chain, from the joint frames PyBullet
+  reports (a test checks it against ``getLinkStates``); :func:`ik`: the joints that put the
+  hand at a point, pointing down;
+- :func:`pair_depth`: how deep a hull is in a box, by the separating-axis test over the box's
+  three axes and the hull's facet normals: the least overlap of their projections, so
+  negative when they are apart. Edge-against-edge axes are left out, so two bodies that
+  only such an axis separates count as touching: the contact is conservative, by at most
+  a few millimetres at edges (a test checks it against PyBullet's ``getClosestPoints``);
+- :func:`walk`: a straight joint-space move, checked at sub-steps where a thin box is within
+  reach and bisected to its last contact-free point; :func:`pushing`: which joints drive a
+  touching link further in.
+
+A pose is free when every (hull, box) pair is at most ``max(tol, ref)`` deep, ``ref`` being
+the pair's depth at the start of the move: a link may rest up to ``tol`` deep, and one that
+starts deeper (an obstruction put onto the arm) may not go deeper.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import numpy as np
+
+REVOLUTE, PRISMATIC = 0, 1  # PyBullet's joint types; any other is fixed
+COMMANDED = np.array([0, 1, 3, 4, 5, 6, 9, 10])  # the joints of the eight kinematic positions
+LOCKED = 2
+MAX_POINTS = 16  # contact points per touching pair that the push test looks at
+
+
+def chain_arrays(client, body: int):
+    """The joint frames of ``body`` as the kernels read them.
+
+    ``ints`` (L, 2): parent link, joint type; ``floats`` (L, 27): joint axis (3), joint origin
+    in the parent's centre-of-mass frame (3), its rotation (9), the link's centre-of-mass
+    offset from its joint frame (3) and rotation (9). ``base`` (3, 4): the base's centre-of-mass
+    frame. (PyBullet's ``getJointInfo`` gives the parent frame's orientation inverted.)"""
+    from slearn.services.world.vision import quat_matrix
+
+    n = client.getNumJoints(body)
+    ints = np.zeros((n, 2), dtype=np.int64)
+    floats = np.zeros((n, 27))
+    for i in range(n):
+        info = client.getJointInfo(body, i)
+        dyn = client.getDynamicsInfo(body, i)
+        ints[i] = info[16], info[2]
+        floats[i, 0:3] = info[13]
+        floats[i, 3:6] = info[14]
+        floats[i, 6:15] = quat_matrix(info[15]).T.ravel()
+        floats[i, 15:18] = dyn[3]
+        floats[i, 18:27] = quat_matrix(dyn[4]).ravel()
+    pos, orn = client.getBasePositionAndOrientation(body)
+    base = np.c_[quat_matrix(orn), pos]
+    return ints, floats, base
+
+
+def link_frames(q, ints, floats, base, com, frame):
+    """Centre-of-mass frames ``com`` (L, 3, 4) and joint (URDF link) frames ``frame`` (L, 3, 4)
+    of every link for joint values ``q`` (L,), parents before children."""
+    jr = np.empty((3, 3))
+    jt = np.empty(3)
+    for i in range(ints.shape[0]):
+        parent = ints[i, 0]
+        f = floats[i]
+        # joint frame = parent's centre-of-mass frame . joint origin
+        for a in range(3):
+            if parent < 0:
+                p0, p1, p2, p3 = base[a, 0], base[a, 1], base[a, 2], base[a, 3]
+            else:
+                p0, p1, p2, p3 = com[parent, a, 0], com[parent, a, 1], com[parent, a, 2], com[parent, a, 3]
+            for b in range(3):
+                jr[a, b] = p0 * f[6 + b] + p1 * f[9 + b] + p2 * f[12 + b]
+            jt[a] = p0 * f[3] + p1 * f[4] + p2 * f[5] + p3
+        ax, ay, az = f[0], f[1], f[2]
+        if ints[i, 1] == REVOLUTE:
+            c, s = math.cos(q[i]), math.sin(q[i])
+            t = 1.0 - c
+            m00, m01, m02 = c + ax * ax * t, ax * ay * t - az * s, ax * az * t + ay * s
+            m10, m11, m12 = ay * ax * t + az * s, c + ay * ay * t, ay * az * t - ax * s
+            m20, m21, m22 = az * ax * t - ay * s, az * ay * t + ax * s, c + az * az * t
+            for a in range(3):
+                r0, r1, r2 = jr[a, 0], jr[a, 1], jr[a, 2]
+                frame[i, a, 0] = r0 * m00 + r1 * m10 + r2 * m20
+                frame[i, a, 1] = r0 * m01 + r1 * m11 + r2 * m21
+                frame[i, a, 2] = r0 * m02 + r1 * m12 + r2 * m22
+                frame[i, a, 3] = jt[a]
+        else:
+            d = q[i] if ints[i, 1] == PRISMATIC else 0.0
+            for a in range(3):
+                for b in range(3):
+                    frame[i, a, b] = jr[a, b]
+                frame[i, a, 3] = jt[a] + (jr[a, 0] * ax + jr[a, 1] * ay + jr[a, 2] * az) * d
+        for a in range(3):
+            r0, r1, r2 = frame[i, a, 0], frame[i, a, 1], frame[i, a, 2]
+            for b in range(3):
+                com[i, a, b] = r0 * f[18 + b] + r1 * f[21 + b] + r2 * f[24 + b]
+            com[i, a, 3] = r0 * f[15] + r1 * f[16] + r2 * f[17] + frame[i, a, 3]
+
+
+def _in_box(pose, box, m, u):
+    """The map from a piece's frame ``pose`` (3, 4) to the frame of ``box`` (15,: rotation (9),
+    centre (3), half extents (3)), into ``m`` (3, 3) and ``u`` (3,): ``x_box = m @ x + u``."""
+    for a in range(3):
+        b0, b1, b2 = box[a], box[3 + a], box[6 + a]
+        for b in range(3):
+            m[a, b] = b0 * pose[0, b] + b1 * pose[1, b] + b2 * pose[2, b]
+        u[a] = b0 * (pose[0, 3] - box[9]) + b1 * (pose[1, 3] - box[10]) + b2 * (pose[2, 3] - box[11])
+
+
+def sphere_gap(pose, sphere, box):
+    """Distance from a piece's bounding sphere to ``box`` (0 when they overlap)."""
+    cx = pose[0, 0] * sphere[0] + pose[0, 1] * sphere[1] + pose[0, 2] * sphere[2] + pose[0, 3] - box[9]
+    cy = pose[1, 0] * sphere[0] + pose[1, 1] * sphere[1] + pose[1, 2] * sphere[2] + pose[1, 3] - box[10]
+    cz = pose[2, 0] * sphere[0] + pose[2, 1] * sphere[1] + pose[2, 2] * sphere[2] + pose[2, 3] - box[11]
+    gap = 0.0
+    for a in range(3):
+        e = abs(box[a] * cx + box[3 + a] * cy + box[6 + a] * cz) - box[12 + a]
+        if e > 0:
+            gap += e * e
+    return max(math.sqrt(gap) - sphere[3], 0.0)
+
+
+def pair_depth(pose, verts, planes, bound, box, stop, m, u):
+    """How deep the hull (``verts``, ``planes`` in its frame ``pose``) is in ``box``: the least
+    overlap over the separating axes tested, negative when apart. ``bound`` (7,) is the
+    hull's bounding sphere (centre, radius) and half extents of its bounding box about that
+    centre, which settle most pairs cheaply. Returns early, with a value at most ``stop``, as
+    soon as the answer is known to be at most ``stop``; ``m`` (3, 3), ``u`` (3,) are scratch."""
+    gap = sphere_gap(pose, bound, box)
+    if gap > 0.0:
+        return -gap
+    _in_box(pose, box, m, u)
+    # The bounding box about the sphere's centre: its projection on each box axis.
+    depth = np.inf
+    for a in range(3):
+        c = m[a, 0] * bound[0] + m[a, 1] * bound[1] + m[a, 2] * bound[2] + u[a]
+        r = abs(m[a, 0]) * bound[4] + abs(m[a, 1]) * bound[5] + abs(m[a, 2]) * bound[6]
+        depth = min(depth, box[12 + a] - (c - r), (c + r) + box[12 + a])
+    if depth <= stop:
+        return depth
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2], m[2, 0], m[2, 1], m[2, 2]
+    lo0 = lo1 = lo2 = np.inf
+    hi0 = hi1 = hi2 = -np.inf
+    for v in range(verts.shape[0]):
+        x, y, z = verts[v, 0], verts[v, 1], verts[v, 2]
+        p0 = m00 * x + m01 * y + m02 * z
+        p1 = m10 * x + m11 * y + m12 * z
+        p2 = m20 * x + m21 * y + m22 * z
+        lo0, hi0 = min(lo0, p0), max(hi0, p0)
+        lo1, hi1 = min(lo1, p1), max(hi1, p1)
+        lo2, hi2 = min(lo2, p2), max(hi2, p2)
+    h0, h1, h2 = box[12], box[13], box[14]
+    depth = min(h0 - (lo0 + u[0]), hi0 + u[0] + h0, h1 - (lo1 + u[1]), hi1 + u[1] + h1,
+                h2 - (lo2 + u[2]), hi2 + u[2] + h2)
+    if depth <= stop:
+        return depth
+    for i in range(planes.shape[0]):
+        nx, ny, nz = planes[i, 0], planes[i, 1], planes[i, 2]
+        n0 = m00 * nx + m01 * ny + m02 * nz
+        n1 = m10 * nx + m11 * ny + m12 * nz
+        n2 = m20 * nx + m21 * ny + m22 * nz
+        reach = planes[i, 3] + n0 * u[0] + n1 * u[1] + n2 * u[2] + abs(n0) * h0 + abs(n1) * h1 + abs(n2) * h2
+        depth = min(depth, reach)
+        if depth <= stop:
+            return depth
+    return depth
+
+
+def _joint_values(q8, out):
+    for k in range(8):
+        out[COMMANDED[k]] = q8[k]
+    out[LOCKED] = 0.0
+
+
+def depths(q8, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes, out):
+    """Depth (P, B) of every piece in every box at pose ``q8``."""
+    n = ints.shape[0]
+    q = np.zeros(n)
+    _joint_values(q8, q)
+    com = np.empty((n, 3, 4))
+    frame = np.empty((n, 3, 4))
+    m = np.empty((3, 3))
+    u = np.empty(3)
+    link_frames(q, ints, floats, base, com, frame)
+    for k in range(links.shape[0]):
+        for b in range(boxes.shape[0]):
+            out[k, b] = pair_depth(com[links[k]], verts[vstart[k]:vstart[k + 1]], planes[pstart[k]:pstart[k + 1]],
+                                   spheres[k], boxes[b], -np.inf, m, u)
+
+
+def _free(q, com, frame, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes, thin, ref, tol,
+          m, u):
+    """Is the pose of joint values ``q`` free (every pair at most ``max(tol, ref)`` deep)? And
+    a lower bound of the distance from the arm to the ``thin`` boxes (0 where it cannot tell)."""
+    link_frames(q, ints, floats, base, com, frame)
+    clear = np.inf
+    for k in range(links.shape[0]):
+        for b in range(boxes.shape[0]):
+            stop = max(tol, ref[k, b]) + 1e-9
+            depth = pair_depth(com[links[k]], verts[vstart[k]:vstart[k + 1]], planes[pstart[k]:pstart[k + 1]],
+                               spheres[k], boxes[b], stop, m, u)
+            if depth > stop:
+                return False, 0.0
+            if thin[b]:
+                clear = min(clear, max(-depth, 0.0))  # a separating axis: the bodies are at least this apart
+    return True, clear
+
+
+def walk(start, goal, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes, thin, ref,
+         levers, tol, resolution, sweep_step):
+    """Go from ``start`` toward ``goal`` (eight positions) in a straight line in joint space.
+
+    Returns the fraction of the way to the last contact-free point (1.0: the goal) and
+    whether the line met something. ``levers`` bound how far (m) a unit of each joint moves
+    any point, so the line's length in metres bounds every point's path. It is checked in
+    steps of at most the distance to the ``thin`` boxes (no point can reach them within that:
+    conservative advancement) or ``sweep_step``, whichever is longer, so that no link passes
+    through a thin box between two checks; without thin boxes in reach, at its end only."""
+    n = ints.shape[0]
+    q = np.zeros(n)
+    _joint_values(start, q)
+    com = np.empty((n, 3, 4))
+    frame = np.empty((n, 3, 4))
+    m = np.empty((3, 3))
+    u = np.empty(3)
+    reach = 0.0
+    for k in range(8):
+        reach += abs(goal[k] - start[k]) * levers[k]
+    if reach == 0.0:
+        return 1.0, False
+    sweeping = sweep_step > 0.0 and reach > sweep_step
+    clear = np.inf
+    if sweeping:
+        _, clear = _free(q, com, frame, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes,
+                         thin, ref, np.inf, m, u)
+    lo = 0.0
+    while True:
+        hi = 1.0 if not sweeping else min(1.0, lo + max(clear, sweep_step) / reach)
+        for k in range(8):
+            q[COMMANDED[k]] = start[k] + hi * (goal[k] - start[k])
+        ok, clear = _free(q, com, frame, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes,
+                          thin, ref, tol, m, u)
+        if ok:
+            lo = hi
+            if hi >= 1.0:
+                return 1.0, False
+            continue
+        while (hi - lo) * reach > resolution:
+            mid = 0.5 * (lo + hi)
+            for k in range(8):
+                q[COMMANDED[k]] = start[k] + mid * (goal[k] - start[k])
+            ok, _ = _free(q, com, frame, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes,
+                          thin, ref, tol, m, u)
+            if ok:
+                lo = mid
+            else:
+                hi = mid
+        return lo, True
+
+
+def _contact(pose, verts, planes, box, margin, normal, points):
+    """The separating axis of least overlap between a hull and a box, as the contact normal
+    (world, from the box to the hull), and the points (world) of the deeper body within
+    ``margin`` of its deepest; returns how many points."""
+    m = np.empty((3, 3))
+    u = np.empty(3)
+    _in_box(pose, box, m, u)
+    nv = verts.shape[0]
+    xb = np.empty((nv, 3))
+    for v in range(nv):
+        for a in range(3):
+            xb[v, a] = m[a, 0] * verts[v, 0] + m[a, 1] * verts[v, 1] + m[a, 2] * verts[v, 2] + u[a]
+    best, axis, sign = np.inf, -1, 1.0
+    for a in range(3):
+        lo, hi = xb[:, a].min(), xb[:, a].max()
+        if box[12 + a] - lo < best:
+            best, axis, sign = box[12 + a] - lo, a, 1.0
+        if hi + box[12 + a] < best:
+            best, axis, sign = hi + box[12 + a], a, -1.0
+    nb = np.empty(3)
+    for i in range(planes.shape[0]):
+        reach = planes[i, 3]
+        for a in range(3):
+            n = m[a, 0] * planes[i, 0] + m[a, 1] * planes[i, 1] + m[a, 2] * planes[i, 2]
+            reach += n * u[a] + abs(n) * box[12 + a]
+        if reach < best:
+            best, axis, sign = reach, 3 + i, -1.0
+    count = 0
+    if axis < 3:
+        # The hull is pushed out along +-box axis: its points deepest along it touch.
+        for a in range(3):
+            normal[a] = sign * box[3 * a + axis]
+        key = np.empty(nv)
+        for v in range(nv):
+            key[v] = -sign * xb[v, axis]
+        deepest = key.max()
+        for v in range(nv):
+            if key[v] >= deepest - margin and count < MAX_POINTS:
+                for a in range(3):
+                    points[count, a] = (box[9 + a] + box[3 * a] * xb[v, 0] + box[3 * a + 1] * xb[v, 1]
+                                        + box[3 * a + 2] * xb[v, 2])
+                count += 1
+    else:
+        # A box corner is in the hull, under one of its facets: the box's corners deepest
+        # along that facet's normal touch; the hull is pushed back against the normal.
+        i = axis - 3
+        for a in range(3):
+            nb[a] = m[a, 0] * planes[i, 0] + m[a, 1] * planes[i, 1] + m[a, 2] * planes[i, 2]
+        for a in range(3):
+            normal[a] = -(box[3 * a] * nb[0] + box[3 * a + 1] * nb[1] + box[3 * a + 2] * nb[2])
+        corners = np.empty((8, 3))
+        key = np.empty(8)
+        for c in range(8):
+            for a in range(3):
+                corners[c, a] = box[12 + a] * (1.0 if (c >> a) & 1 else -1.0)
+            key[c] = corners[c, 0] * nb[0] + corners[c, 1] * nb[1] + corners[c, 2] * nb[2]
+        deepest = key.min()
+        for c in range(8):
+            if key[c] <= deepest + margin:
+                for a in range(3):
+                    points[count, a] = (box[9 + a] + box[3 * a] * corners[c, 0] + box[3 * a + 1] * corners[c, 1]
+                                        + box[3 * a + 2] * corners[c, 2])
+                count += 1
+    return count
+
+
+def pushing(q8, direction, active, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes,
+            touch, margin, rate, out):
+    """Which of the eight ``active`` joints, each moving along ``direction``, drive a link
+    into a box it touches (deeper than ``touch``) at pose ``q8``: the contact normal against
+    the velocity that the joint gives a contact point, by more than ``rate`` m per unit."""
+    n = ints.shape[0]
+    q = np.zeros(n)
+    _joint_values(q8, q)
+    com = np.empty((n, 3, 4))
+    frame = np.empty((n, 3, 4))
+    link_frames(q, ints, floats, base, com, frame)
+    normal = np.empty(3)
+    points = np.empty((MAX_POINTS, 3))
+    m = np.empty((3, 3))
+    u = np.empty(3)
+    for k in range(links.shape[0]):
+        link = links[k]
+        pv, pp = verts[vstart[k]:vstart[k + 1]], planes[pstart[k]:pstart[k + 1]]
+        for b in range(boxes.shape[0]):
+            if pair_depth(com[link], pv, pp, spheres[k], boxes[b], touch, m, u) <= touch:
+                continue
+            count = _contact(com[link], pv, pp, boxes[b], margin, normal, points)
+            for j in range(8):
+                joint = COMMANDED[j]
+                if not active[j] or direction[j] == 0.0:
+                    continue
+                f = floats[joint]
+                axis = np.empty(3)
+                for a in range(3):
+                    axis[a] = frame[joint, a, 0] * f[0] + frame[joint, a, 1] * f[1] + frame[joint, a, 2] * f[2]
+                if ints[joint, 1] == PRISMATIC:
+                    if link != joint:
+                        continue
+                elif link < joint:  # a rotary joint moves its own link and every one after it
+                    continue
+                for c in range(count):
+                    if ints[joint, 1] == PRISMATIC:
+                        vx, vy, vz = axis[0], axis[1], axis[2]
+                    else:
+                        rx = points[c, 0] - frame[joint, 0, 3]
+                        ry = points[c, 1] - frame[joint, 1, 3]
+                        rz = points[c, 2] - frame[joint, 2, 3]
+                        vx = axis[1] * rz - axis[2] * ry
+                        vy = axis[2] * rx - axis[0] * rz
+                        vz = axis[0] * ry - axis[1] * rx
+                    if direction[j] * (normal[0] * vx + normal[1] * vy + normal[2] * vz) < -rate:
+                        out[j] = True
+                        break
+
+
+def frames_at(q8, ints, floats, base, com, frame):
+    """:func:`link_frames` at the eight kinematic positions ``q8``."""
+    q = np.zeros(ints.shape[0])
+    _joint_values(q8, q)
+    link_frames(q, ints, floats, base, com, frame)
+
+
+def _solve(a, b):
+    """``a`` (n, n) x = ``b`` (n,) by Gaussian elimination with partial pivoting (in place)."""
+    n = b.shape[0]
+    for c in range(n):
+        p = c
+        for r in range(c + 1, n):
+            if abs(a[r, c]) > abs(a[p, c]):
+                p = r
+        for k in range(n):
+            a[c, k], a[p, k] = a[p, k], a[c, k]
+        b[c], b[p] = b[p], b[c]
+        for r in range(c + 1, n):
+            f = a[r, c] / a[c, c]
+            for k in range(c, n):
+                a[r, k] -= f * a[c, k]
+            b[r] -= f * b[c]
+    for c in range(n - 1, -1, -1):
+        for k in range(c + 1, n):
+            b[c] -= a[c, k] * b[k]
+        b[c] /= a[c, c]
+    return b
+
+
+def ik(target, q7, lower, upper, tcp, iters, ints, floats, base):
+    """The six rotary joints (the gripper kept) from ``q7`` that put link ``tcp``'s frame at
+    ``target`` (3,) with the hand pointing straight down (frame z along -z, x along +x):
+    damped least squares, steps clipped to the joint limits ``lower``, ``upper`` (6,)."""
+    n = ints.shape[0]
+    q = q7.copy()
+    full = np.zeros(n)
+    com = np.empty((n, 3, 4))
+    frame = np.empty((n, 3, 4))
+    down = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # Euler (pi, 0, 0)
+    err = np.empty(6)
+    jac = np.empty((6, 6))
+    for _ in range(iters):
+        _joint_values(np.array([q[0], q[1], q[2], q[3], q[4], q[5], q[6], q[6]]), full)
+        link_frames(full, ints, floats, base, com, frame)
+        for a in range(3):
+            err[a] = target[a] - frame[tcp, a, 3]
+            err[3 + a] = 0.0
+        for k in range(3):  # half the sum of cross products of the frame's axes with those wanted
+            r0, r1, r2 = frame[tcp, 0, k], frame[tcp, 1, k], frame[tcp, 2, k]
+            d0, d1, d2 = down[0, k], down[1, k], down[2, k]
+            err[3] += 0.5 * (r1 * d2 - r2 * d1)
+            err[4] += 0.5 * (r2 * d0 - r0 * d2)
+            err[5] += 0.5 * (r0 * d1 - r1 * d0)
+        if (math.sqrt(err[0] ** 2 + err[1] ** 2 + err[2] ** 2) < 1e-5
+                and math.sqrt(err[3] ** 2 + err[4] ** 2 + err[5] ** 2) < 1e-5):
+            break
+        for c in range(6):
+            joint = COMMANDED[c]
+            f = floats[joint]
+            ax = frame[joint, 0, 0] * f[0] + frame[joint, 0, 1] * f[1] + frame[joint, 0, 2] * f[2]
+            ay = frame[joint, 1, 0] * f[0] + frame[joint, 1, 1] * f[1] + frame[joint, 1, 2] * f[2]
+            az = frame[joint, 2, 0] * f[0] + frame[joint, 2, 1] * f[1] + frame[joint, 2, 2] * f[2]
+            rx = frame[tcp, 0, 3] - frame[joint, 0, 3]
+            ry = frame[tcp, 1, 3] - frame[joint, 1, 3]
+            rz = frame[tcp, 2, 3] - frame[joint, 2, 3]
+            jac[0, c], jac[1, c], jac[2, c] = ay * rz - az * ry, az * rx - ax * rz, ax * ry - ay * rx
+            jac[3, c], jac[4, c], jac[5, c] = ax, ay, az
+        gram = np.empty((6, 6))
+        for r in range(6):
+            for c in range(6):
+                acc = 1e-4 if r == c else 0.0
+                for k in range(6):
+                    acc += jac[r, k] * jac[c, k]
+                gram[r, c] = acc
+        y = _solve(gram, err.copy())
+        for c in range(6):
+            step = 0.0
+            for r in range(6):
+                step += jac[r, c] * y[r]
+            q[c] = min(max(q[c] + step, lower[c]), upper[c])
+    return q
+
+
+@functools.lru_cache(maxsize=1)
+def kernels():
+    """The kernels compiled (on first use; cached on disk beside this file)."""
+    import numba
+
+    jit = functools.partial(numba.njit, cache=True, nogil=True)
+    g = globals()
+    # Callees first: a compiled function calls the compiled versions of the ones it names.
+    for name in ("link_frames", "_in_box", "sphere_gap", "pair_depth", "_joint_values", "_free", "_contact",
+                 "depths", "walk", "pushing", "frames_at", "_solve", "ik"):
+        g[name] = jit(g[name])
+    return {name: g[name] for name in ("depths", "walk", "pushing", "frames_at", "pair_depth", "link_frames", "ik")}
