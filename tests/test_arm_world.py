@@ -1,4 +1,7 @@
-"""The arm world of section II.C (issue 3): channels, Gym contract, physics, curriculum, faults."""
+"""The arm world of section II.C: channels, Gym contract, contact, curriculum, faults.
+
+Most tests run in both motions (``ArmConfig.motion``): the paper's kinematic arm and the
+PyBullet-physics one; ``tests/test_arm_kinematic.py`` compares the two."""
 
 from __future__ import annotations
 
@@ -20,11 +23,12 @@ from slearn.shared.channels import arm_layout  # noqa: E402
 
 QUIET = dict(careless_rate=0.0, command_noise=0.0)
 CLOSE = 0  # the largest closing step of the gripper
+MOTIONS = ("kinematic", "dynamic")
 
 
-@pytest.fixture(scope="module")
-def world():
-    w = ArmWorld(ArmConfig(**QUIET), seed=0)
+@pytest.fixture(scope="module", params=MOTIONS)
+def world(request):
+    w = ArmWorld(ArmConfig(motion=request.param, **QUIET), seed=0)
     yield w
     w.close()
 
@@ -38,7 +42,9 @@ def command(world, **steps):
 
 
 def penetration(world, a, b):
-    return min([p[8] for p in world._client.getContactPoints(a, b)], default=0.0)
+    """How far body ``a`` is into body ``b`` (negative, m; 0 apart), by PyBullet's closest points."""
+    return min([p[8] for p in world._client.getClosestPoints(a, b, 0.0) if a != world.arm or p[3] >= 0],
+               default=0.0)  # the arm's fixed base rests on the table
 
 
 # -- channels and the Gym contract -------------------------------------------------------
@@ -76,10 +82,11 @@ def test_step_magnitudes_are_symmetric_with_zero_in_the_middle(world):
     assert world.action_space.nvec.tolist() == [33] * 7
 
 
-def test_gymnasium_env_checker_passes():
+@pytest.mark.parametrize("motion", MOTIONS)
+def test_gymnasium_env_checker_passes(motion):
     from gymnasium.utils.env_checker import check_env
 
-    w = ArmWorld(seed=0)
+    w = ArmWorld(ArmConfig(motion=motion), seed=0)
     try:
         check_env(w, skip_render_check=True)
     finally:
@@ -129,7 +136,7 @@ def test_empty_close_does_not_raise_the_goal(world):
 
 def test_pushing_into_the_table_does_not_penetrate_it(world):
     world.reset(seed=3)
-    world._client.resetBasePositionAndOrientation(world.block, [0.5, 0.45, 0.04], [0, 0, 0, 1])  # out of the way
+    world.put_block([0.5, 0.45, 0.04])  # out of the way
     for _ in range(4):  # shoulder forward, hard: the hand is driven down onto the table
         world.step(command(world, j1=32, j4=32))
         assert penetration(world, world.arm, world.table) > -0.003
@@ -160,7 +167,6 @@ def test_joint_limits_are_respected(world):
         limited.append(5 in info["limited"])
         assert world.joint_states()[0][5] <= world.upper[5] + 1e-3
     assert not limited[0] and all(limited[6:])  # the check says when it clipped
-    assert world._target[5] == pytest.approx(world.upper[5])
     assert world.joint_states()[0][5] == pytest.approx(world.upper[5], abs=2e-3)
     for _ in range(10):  # and all joints at once, both ways
         for a in (np.full(7, 32), np.full(7, 0)):
@@ -169,10 +175,11 @@ def test_joint_limits_are_respected(world):
             assert np.all(q >= world.lower - 0.01) and np.all(q <= world.upper + 0.01)
 
 
-def test_random_commands_from_p0_succeed_now_and_then():
+@pytest.mark.parametrize("motion", MOTIONS)
+def test_random_commands_from_p0_succeed_now_and_then(motion):
     # The learner starts from random exploration (section II): it must find the goal from
-    # the grasp-ready pose now and then, but not nearly always (about 5 % of episodes).
-    w = ArmWorld(seed=3)
+    # the grasp-ready pose now and then, but not nearly always (5 to 10 % of episodes).
+    w = ArmWorld(ArmConfig(motion=motion), seed=3)
     rng = np.random.default_rng(3)
     try:
         wins = 0
@@ -208,10 +215,12 @@ def test_steps_move_joints_by_their_magnitude(world):
 # -- noise, carelessness, determinism ---------------------------------------------------------------
 
 
-def test_careless_commands_are_executed_as_one():
-    w = ArmWorld(ArmConfig(careless_rate=1.0, command_noise=0.0), seed=0)
+@pytest.mark.parametrize("motion", MOTIONS)
+def test_careless_commands_are_executed_as_one(motion):
+    w = ArmWorld(ArmConfig(motion=motion, careless_rate=1.0, command_noise=0.0), seed=0)
     try:
         obs0, _ = w.reset(seed=0, options={"progress": 100})
+        w.put_block([0.5, 0.45, 0.04])  # out of the way of the hand
         q0 = w.joint_states()[0]
         obs1, _, _, _, info1 = w.step(command(w, j0=20))
         assert info1["careless"] and info1["careless_with"] == "next" and info1["moves"] == 0
@@ -224,12 +233,14 @@ def test_careless_commands_are_executed_as_one():
         w.close()
 
 
-def test_command_noise_perturbs_steps():
-    w = ArmWorld(ArmConfig(careless_rate=0.0, command_noise=0.1), seed=0)
+@pytest.mark.parametrize("motion", MOTIONS)
+def test_command_noise_perturbs_steps(motion):
+    w = ArmWorld(ArmConfig(motion=motion, careless_rate=0.0, command_noise=0.1), seed=0)
     try:
         moved = []
         for seed in range(3):
             w.reset(seed=seed, options={"progress": 100})
+            w.put_block([0.5, 0.45, 0.04])  # out of the way of the hand
             q0 = w.joint_states()[0][0]
             w.step(command(w, j0=28))
             moved.append(w.joint_states()[0][0] - q0)
@@ -249,10 +260,11 @@ def _episode(w, seed, progress, actions):
     return np.array(out), info
 
 
-def test_same_seed_same_states_in_fresh_and_used_worlds():
+@pytest.mark.parametrize("motion", MOTIONS)
+def test_same_seed_same_states_in_fresh_and_used_worlds(motion):
     rng = np.random.default_rng(0)
     actions = rng.integers(0, 33, (10, 7))
-    a, b = ArmWorld(seed=0), ArmWorld(seed=0)
+    a, b = ArmWorld(ArmConfig(motion=motion), seed=0), ArmWorld(ArmConfig(motion=motion), seed=0)
     try:
         first, _ = _episode(a, 11, 60, actions)
         for s in range(2):  # b has a history
@@ -323,7 +335,7 @@ def test_plan_view_kernel_matches_reference_and_rays(world):
     to[:, 2] = -1.0
     hits = np.array([r[0] for r in c.rayTestBatch(frm.tolist(), to.tolist())]).reshape(50, 50)
     mine, rays = np.isin(labels, [ARM, BLOCK]), np.isin(hits, [world.arm, world.block])
-    assert (mine != rays).sum() <= 0.03 * rays.sum()  # the same collision geometry, to the pixel
+    assert (mine != rays).sum() <= max(0.03 * rays.sum(), 6)  # the same collision geometry, to the edge pixels
     vm, pm = view.tiny_renderer_matrices()
     seg = np.reshape(c.getCameraImage(50, 50, vm, pm, renderer=pb.ER_TINY_RENDERER)[4], (50, 50))
     tiny = np.isin(seg, [world.arm, world.block])
@@ -398,9 +410,12 @@ def test_obstruction_blocks_and_occludes(world):
     labels = world.vision.capture(world._client)
     assert (labels == OBSTRUCTION).sum() > 200
     assert hidden[:2500].sum() < clean[:2500].sum()  # what is under the lid is not seen
+    # The forearm starts inside the lid: the physics pushes it out; the kinematic contact
+    # model lets no link go deeper than it started.
+    floor = -0.005 if world.config.motion == "dynamic" else penetration(world, world.arm, world._obstruction_body) - 0.002
     for _ in range(4):  # straight up: the hand is stopped by the lid
         world.step(command(world, j1=0, j3=16))
-        assert penetration(world, world.arm, world._obstruction_body) > -0.005
+        assert penetration(world, world.arm, world._obstruction_body) > floor
     assert world.tcp_position()[2] < 0.35
     seen, _ = world.reset(seed=12, options={"faults": [{**F.to_dict(obstruction), "visible": True}]})
     assert seen[:2500].sum() > clean[:2500].sum()
@@ -424,9 +439,12 @@ def test_render_writes_frames_and_channel_pictures(tmp_path):
 def test_bench_prints_json_last(capsys):
     from slearn.services.bench import world as bench
 
-    args = types.SimpleNamespace(moves=30, progress=0.0, seed=0, no_compare=True, json=True)
+    args = types.SimpleNamespace(moves=30, rounds=2, progress=0.0, seed=0, no_compare=True, json=True)
     assert bench.main(args) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
     figures = json.loads(last)
-    assert figures["channels"] == 4141 and figures["moves_per_s"] > 0
-    assert {"physics_ms", "vision_ms", "encode_ms"} <= set(figures)
+    assert figures["channels"] == 4141 and figures["moves_per_s"] > 0 and figures["motion"] == "kinematic"
+    assert {"physics_ms", "vision_ms", "encode_ms", "cpu_moves_per_s"} <= set(figures)
+    assert set(figures["motions"]) == {"kinematic", "dynamic"}
+    assert figures["motions"]["dynamic"]["physics_steps_per_move"] > 10
+    assert figures["motions"]["kinematic"]["physics_steps_per_move"] == 0

@@ -118,6 +118,18 @@ class ArmConfig:
     """Faults in force from the start (none by default); see ``services/world/faults.py``."""
 
 
+class _SyncedClient:
+    """A PyBullet client whose every call first brings PyBullet's copy of the arm's pose up to
+    date (see ``ArmWorld._client``)."""
+
+    def __init__(self, bullet, motion):
+        self._bullet, self._motion = bullet, motion
+
+    def __getattr__(self, name):
+        self._motion.sync()
+        return getattr(self._bullet, name)
+
+
 class ArmWorld(World):
     """The World of BECCA (section II.A.3) for the paper's arm simulation (section II.C).
 
@@ -145,7 +157,7 @@ class ArmWorld(World):
         groups = self.layout.groups[1 : 1 + N_CMD]
         self._joint_groups = (np.array([g.offset for g in groups]), np.array([g.size for g in groups]))
         self.counts = {"moves": 0, "resets": 0, "physics_steps": 0, "checks": 0}
-        self._bullet = None
+        self._bullet = self._synced = None
         self._obstruction_body = None
         self._build()
         self._faults: tuple = ()
@@ -206,16 +218,20 @@ class ArmWorld(World):
 
     @property
     def _client(self):
-        """The PyBullet client, its copy of the arm's pose brought up to date (the kinematic
-        motion updates that copy only when something reads it: pictures, IK, tests)."""
-        if self._bullet is not None:
-            self.motion.sync()
-        return self._bullet
+        """The PyBullet client for tools (pictures, tests): every call through it first brings
+        PyBullet's copy of the arm's pose up to date (the kinematic motion keeps its own and
+        updates that copy only when something reads it). The world's own hot paths use the
+        bare client, ``_bullet``."""
+        if self._bullet is None:
+            return None
+        if self._synced is None:
+            self._synced = _SyncedClient(self._bullet, self.motion)
+        return self._synced
 
     def close(self) -> None:
         if self._bullet is not None:
             self._bullet.disconnect()
-            self._bullet = None
+            self._bullet = self._synced = None
 
     # -- kinematics: the grasp-ready pose and the start path ------------------------------
 
@@ -377,11 +393,14 @@ class ArmWorld(World):
 
     # -- sensors ----------------------------------------------------------------------
 
+    def plan_view(self) -> np.ndarray:
+        """The overhead camera's labels (50, 50) now (``vision.py``)."""
+        frames = self.motion.piece_frames()
+        return self.vision.capture(self._bullet) if frames is None else self.vision.capture_at(*frames)
+
     def _observe(self) -> np.ndarray:
         t0 = time.perf_counter()
-        known = self.motion.link_poses()
-        known = {self.arm: known} if known is not None else None
-        labels = self.vision.capture(self._bullet if known else self._client, known)
+        labels = self.plan_view()
         t1 = time.perf_counter()
         obs = np.zeros(self.layout.size, dtype=np.int8)
         obs[:2500] = self._visible_lut[labels].ravel()
@@ -458,6 +477,12 @@ class ArmWorld(World):
     def tcp_position(self) -> np.ndarray:
         """Where the point between the fingertips is, m."""
         return np.asarray(self._client.getLinkState(self.arm, TCP_LINK, computeForwardKinematics=1)[4])
+
+    def put_block(self, position, orientation=(0, 0, 0, 1)) -> None:
+        """Move the block (a tool for tests and demonstrations; a reset puts it back)."""
+        self._bullet.resetBasePositionAndOrientation(self.block, list(position), list(orientation))
+        self._bullet.resetBaseVelocity(self.block, [0, 0, 0], [0, 0, 0])
+        self.motion.obstacles_changed()
 
     def block_pose(self):
         pos, orn = self._client.getBasePositionAndOrientation(self.block)

@@ -18,7 +18,7 @@ motion's questions (``motion.KinematicMotion``) without a PyBullet call:
   a few millimetres at edges (a test checks it against PyBullet's ``getClosestPoints``);
 - :func:`walk`: a straight joint-space move, checked at sub-steps where a thin box is within
   reach and bisected to its last contact-free point; :func:`pushing`: which joints drive a
-  touching link further in.
+  touching link further in; :func:`move`: a whole move, in rounds of both.
 
 A pose is free when every (hull, box) pair is at most ``max(tol, ref)`` deep, ``ref`` being
 the pair's depth at the start of the move: a link may rest up to ``tol`` deep, and one that
@@ -216,16 +216,48 @@ def _free(q, com, frame, ints, floats, base, links, vstart, pstart, verts, plane
     return True, clear
 
 
+def _reach(start, goal, com, frame, floats, links, spheres, levers):
+    """How far (m) any point of the arm can move on the straight line from ``start`` (whose
+    link frames are ``com``, ``frame``) to ``goal``: per rotary joint, its step times the
+    farthest any point it moves can get from its axis on the way: as far as now (bounding
+    spheres) plus what the joints after it can add, and never beyond its ``levers``."""
+    total = abs(goal[6] - start[6]) + abs(goal[7] - start[7])  # a finger moves its points 1 m per m
+    for j in range(5, -1, -1):
+        step = abs(goal[j] - start[j])
+        if step == 0.0:
+            continue
+        joint = COMMANDED[j]
+        f = floats[joint]
+        ax = frame[joint, 0, 0] * f[0] + frame[joint, 0, 1] * f[1] + frame[joint, 0, 2] * f[2]
+        ay = frame[joint, 1, 0] * f[0] + frame[joint, 1, 1] * f[1] + frame[joint, 1, 2] * f[2]
+        az = frame[joint, 2, 0] * f[0] + frame[joint, 2, 1] * f[1] + frame[joint, 2, 2] * f[2]
+        far = 0.0
+        for k in range(links.shape[0]):
+            if links[k] < joint:
+                continue
+            pose, sp = com[links[k]], spheres[k]
+            dx = pose[0, 0] * sp[0] + pose[0, 1] * sp[1] + pose[0, 2] * sp[2] + pose[0, 3] - frame[joint, 0, 3]
+            dy = pose[1, 0] * sp[0] + pose[1, 1] * sp[1] + pose[1, 2] * sp[2] + pose[1, 3] - frame[joint, 1, 3]
+            dz = pose[2, 0] * sp[0] + pose[2, 1] * sp[1] + pose[2, 2] * sp[2] + pose[2, 3] - frame[joint, 2, 3]
+            along = dx * ax + dy * ay + dz * az
+            off = math.sqrt(max(dx * dx + dy * dy + dz * dz - along * along, 0.0))
+            far = max(far, off + sp[3])
+        # The joints after this one move its links by at most ``total`` so far (summed from the tip).
+        total += step * min(levers[j], far + total)
+    return total
+
+
 def walk(start, goal, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes, thin, ref,
          levers, tol, resolution, sweep_step):
     """Go from ``start`` toward ``goal`` (eight positions) in a straight line in joint space.
 
-    Returns the fraction of the way to the last contact-free point (1.0: the goal) and
-    whether the line met something. ``levers`` bound how far (m) a unit of each joint moves
-    any point, so the line's length in metres bounds every point's path. It is checked in
-    steps of at most the distance to the ``thin`` boxes (no point can reach them within that:
-    conservative advancement) or ``sweep_step``, whichever is longer, so that no link passes
-    through a thin box between two checks; without thin boxes in reach, at its end only."""
+    Returns the fraction of the way to the last contact-free point (1.0: the goal), whether
+    the line met something, and how many poses it checked. ``levers`` bound how far (m) a unit of each joint moves
+    any point in any pose, and :func:`_reach` bounds how far any point can go along the line.
+    It is checked in steps of at most the distance to the ``thin`` boxes (no point can reach
+    them within that: conservative advancement) or ``sweep_step``, whichever is longer, so that
+    no link passes through a thin box between two checks; without thin boxes in reach, at its
+    end only."""
     n = ints.shape[0]
     q = np.zeros(n)
     _joint_values(start, q)
@@ -233,18 +265,19 @@ def walk(start, goal, ints, floats, base, links, vstart, pstart, verts, planes, 
     frame = np.empty((n, 3, 4))
     m = np.empty((3, 3))
     u = np.empty(3)
-    reach = 0.0
-    for k in range(8):
-        reach += abs(goal[k] - start[k]) * levers[k]
-    if reach == 0.0:
-        return 1.0, False
+    if np.all(goal == start):
+        return 1.0, False, 0
+    link_frames(q, ints, floats, base, com, frame)
+    reach = _reach(start, goal, com, frame, floats, links, spheres, levers)
     sweeping = sweep_step > 0.0 and reach > sweep_step
     clear = np.inf
+    checks = 0
     if sweeping:
         _, clear = _free(q, com, frame, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes,
                          thin, ref, np.inf, m, u)
     lo = 0.0
     while True:
+        checks += 1
         hi = 1.0 if not sweeping else min(1.0, lo + max(clear, sweep_step) / reach)
         for k in range(8):
             q[COMMANDED[k]] = start[k] + hi * (goal[k] - start[k])
@@ -253,9 +286,10 @@ def walk(start, goal, ints, floats, base, links, vstart, pstart, verts, planes, 
         if ok:
             lo = hi
             if hi >= 1.0:
-                return 1.0, False
+                return 1.0, False, checks
             continue
         while (hi - lo) * reach > resolution:
+            checks += 1
             mid = 0.5 * (lo + hi)
             for k in range(8):
                 q[COMMANDED[k]] = start[k] + mid * (goal[k] - start[k])
@@ -265,7 +299,7 @@ def walk(start, goal, ints, floats, base, links, vstart, pstart, verts, planes, 
                 lo = mid
             else:
                 hi = mid
-        return lo, True
+        return lo, True, checks
 
 
 def _contact(pose, verts, planes, box, margin, normal, points):
@@ -384,6 +418,69 @@ def pushing(q8, direction, active, ints, floats, base, links, vstart, pstart, ve
                         break
 
 
+def move(start, target, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes, thin, ref,
+         levers, tol, resolution, sweep_step, rate, max_rounds, com, frame, out_q, out_blocked, out_ref):
+    """One move of the kinematic arm from ``start`` toward ``target`` (eight positions each).
+
+    Rounds of :func:`walk`: all moving joints go in a straight line to the first contact;
+    there the joints that :func:`pushing` finds driving a link in stop, the others go on, and
+    so on; when the others are done, stopped joints that the arm moved since try again. Writes
+    the pose reached (``out_q``), the joints stopped there (``out_blocked``), the link frames
+    there (``com``, ``frame``) and the depths that are the next move's references
+    (``out_ref``); returns how many poses it checked."""
+    direction = np.sign(target - start)
+    active = direction != 0.0
+    blocked = np.zeros(8, dtype=np.bool_)
+    moved = np.zeros(8, dtype=np.bool_)  # stopped joints that the arm has moved since
+    stop = np.zeros(8, dtype=np.bool_)
+    q = start.copy()
+    goal = np.empty(8)
+    touch = tol - 2 * resolution
+    walks = 0
+    for _ in range(max_rounds):
+        if not active.any():
+            retry = blocked & moved
+            if not retry.any():
+                break
+            # The others moved on since these stopped: what held them may be gone.
+            active = retry
+            blocked &= ~retry
+            moved &= ~retry
+        for k in range(8):
+            goal[k] = target[k] if active[k] else q[k]
+        s, hit, checks = walk(q, goal, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes, thin,
+                              ref, levers, tol, resolution, sweep_step)
+        walks += checks
+        if s > 0.0:
+            for k in range(8):
+                q[k] = goal[k] if s >= 1.0 else q[k] + s * (goal[k] - q[k])
+            moved |= blocked
+        if not hit:
+            active[:] = False
+            continue
+        stop[:] = False
+        pushing(q, direction, active, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes,
+                touch, 2 * resolution, rate, stop)
+        if not stop.any():
+            stop[:] = active  # jammed: nothing moves on
+        blocked |= stop
+        active &= ~stop
+    out_q[:] = q
+    out_blocked[:] = blocked
+    n = ints.shape[0]
+    full = np.zeros(n)
+    _joint_values(q, full)
+    link_frames(full, ints, floats, base, com, frame)
+    m = np.empty((3, 3))
+    u = np.empty(3)
+    for k in range(links.shape[0]):
+        for b in range(boxes.shape[0]):
+            # Known only up to ``tol`` where it is no deeper: all the next move compares.
+            out_ref[k, b] = pair_depth(com[links[k]], verts[vstart[k]:vstart[k + 1]], planes[pstart[k]:pstart[k + 1]],
+                                       spheres[k], boxes[b], tol, m, u)
+    return walks
+
+
 def frames_at(q8, ints, floats, base, com, frame):
     """:func:`link_frames` at the eight kinematic positions ``q8``."""
     q = np.zeros(ints.shape[0])
@@ -476,7 +573,8 @@ def kernels():
     jit = functools.partial(numba.njit, cache=True, nogil=True)
     g = globals()
     # Callees first: a compiled function calls the compiled versions of the ones it names.
-    for name in ("link_frames", "_in_box", "sphere_gap", "pair_depth", "_joint_values", "_free", "_contact",
-                 "depths", "walk", "pushing", "frames_at", "_solve", "ik"):
+    for name in ("link_frames", "_in_box", "sphere_gap", "pair_depth", "_joint_values", "_free", "_contact", "_reach",
+                 "depths", "walk", "pushing", "move", "frames_at", "_solve", "ik"):
         g[name] = jit(g[name])
-    return {name: g[name] for name in ("depths", "walk", "pushing", "frames_at", "pair_depth", "link_frames", "ik")}
+    return {name: g[name] for name in ("depths", "walk", "_reach", "pushing", "move", "frames_at", "pair_depth", "link_frames",
+                                       "ik")}

@@ -23,12 +23,14 @@ import math
 import numpy as np
 
 from slearn.services.world import kinematics as C
+from slearn.services.world.vision import quat_matrix
 
 ARM_JOINTS = (0, 1, 3, 4, 5, 6)  # Panda joints 1, 2, 4, 5, 6, 7: the six commanded rotary joints
 LOCKED_JOINT = 2  # Panda joint 3, the redundant upper-arm roll, locked at 0
 FINGERS = (9, 10)  # one commanded DOF: both finger motors get the same target
 HAND_LINK = 8  # the links after it (fingers, grasp target) hang from the hand
 KIN_JOINTS = [0, 1, 2, 3, 4, 5, 6, 9, 10]  # every joint a kinematic pose sets, the locked one too
+MAX_ROUNDS = 24  # walks per move at most: each stops a joint, finishes, or retries stopped ones
 
 
 def _eight(q7: np.ndarray) -> np.ndarray:
@@ -50,8 +52,9 @@ class KinematicMotion:
     something (or deeper than it was at the start of the move), it is bisected to the last
     contact-free pose; there every joint that would drive a touching link further in (the
     contact normal against the joint's motion, through the arm's kinematics) stops, the
-    others go on toward their targets from there, and so on. A joint may always move away
-    from a contact. Fingers closing on the block stop at contact, and then push on it with
+    others go on toward their targets from there, and so on; when they are done, the stopped
+    joints try again from where the others took the arm (the contact may be gone). A joint
+    may always move away from a contact. Fingers closing on the block stop at contact, and then push on it with
     their full force: the gripper "trying to close, but couldn't" of section II.C.1.
     """
 
@@ -81,6 +84,7 @@ class KinematicMotion:
         self._com = np.empty((len(self.chain[0]), 3, 4))
         self._frame = np.empty_like(self._com)
         self.boxes = np.zeros((0, 15))
+        self._shapes: dict[int, tuple] = {}
         self.thin = np.zeros(0, dtype=np.bool_)
         self._ref = np.zeros((len(pieces), 0))
 
@@ -118,17 +122,17 @@ class KinematicMotion:
 
     def _set_boxes(self) -> None:
         """The boxes the arm may touch, where they are now: the table, the block, an obstruction."""
-        from slearn.services.world.vision import quat_matrix
-
         w, c = self.world, self.world._bullet
         bodies = [w.table, w.block] + ([w._obstruction_body] if w._obstruction_body is not None else [])
         boxes = []
         for body in bodies:
-            shape = c.getCollisionShapeData(body, -1)[0]
+            if body not in self._shapes:  # a body's shape never changes; an obstruction is a new body
+                shape = c.getCollisionShapeData(body, -1)[0]
+                self._shapes[body] = (quat_matrix(shape[6]), np.asarray(shape[5]), np.asarray(shape[3]) / 2)
+            local_rot, local_pos, half = self._shapes[body]
             pos, orn = c.getBasePositionAndOrientation(body)
             rot = quat_matrix(orn)
-            boxes.append(np.r_[(rot @ quat_matrix(shape[6])).ravel(), rot @ np.asarray(shape[5]) + pos,
-                               np.asarray(shape[3]) / 2])
+            boxes.append(np.concatenate([(rot @ local_rot).ravel(), rot @ local_pos + pos, half]))
         self.boxes = np.array(boxes)
         self.thin = np.array([body != w.table for body in bodies], dtype=np.bool_)
 
@@ -146,6 +150,36 @@ class KinematicMotion:
         """Where every link is at ``q8``; PyBullet's copy follows when something reads it."""
         self.kernels["frames_at"](q8, *self.chain, self._com, self._frame)
         self._stale = True
+        self._update_pieces()
+
+    def _map_pieces(self) -> None:
+        """Where the plan view's pieces take their frames from: the arm's links (moving), or
+        the arm's base and the other bodies (still until the next reset or fault)."""
+        w, c = self.world, self.world._bullet
+        pieces = w.vision.pieces
+        self._piece_rot = np.empty((len(pieces), 3, 3))
+        self._piece_pos = np.empty((len(pieces), 3))
+        rows, links = [], []
+        for k, pc in enumerate(pieces):
+            if pc.body == self.arm and pc.link >= 0:
+                rows.append(k)
+                links.append(pc.link)
+            elif pc.body == self.arm:
+                self._piece_rot[k], self._piece_pos[k] = self.chain[2][:, :3], self.chain[2][:, 3]
+            else:
+                pos, orn = c.getBasePositionAndOrientation(pc.body)
+                self._piece_rot[k], self._piece_pos[k] = quat_matrix(orn), pos
+        self._piece_rows, self._piece_links = np.array(rows, dtype=np.int64), np.array(links, dtype=np.int64)
+        self._update_pieces()
+
+    def _update_pieces(self) -> None:
+        if hasattr(self, "_piece_rows"):
+            self._piece_rot[self._piece_rows] = self._com[self._piece_links, :, :3]
+            self._piece_pos[self._piece_rows] = self._com[self._piece_links, :, 3]
+
+    def piece_frames(self) -> tuple[np.ndarray, np.ndarray]:
+        """Rotation (P, 3, 3) and position (P, 3) of the frame of each of the plan view's pieces."""
+        return self._piece_rot, self._piece_pos
 
     def sync(self) -> None:
         """Bring PyBullet's copy of the pose up to date, for the tools that read it (pictures,
@@ -157,16 +191,13 @@ class KinematicMotion:
                 physicsClientId=self._cid)
             self._stale = False
 
-    def link_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """Rotation (L, 3, 3) and position (L, 3) of every link's centre-of-mass frame now."""
-        return self._com[:, :, :3], self._com[:, :, 3]
-
     # -- the motion interface ------------------------------------------------------------
 
     def obstacles_changed(self) -> None:
         """The block or an obstruction was moved, came or went: what the arm touches now is
         the new reference."""
         self._set_boxes()
+        self._map_pieces()
         self._ref = self.depths()
 
     def place(self, q7: np.ndarray) -> None:
@@ -183,36 +214,18 @@ class KinematicMotion:
 
     def go(self, target7: np.ndarray) -> None:
         """Move toward ``target7`` (noised and limit-checked), stopped by the contact model."""
-        cfg, walk, pushing = self.config, self.kernels["walk"], self.kernels["pushing"]
-        geometry = self._geometry()
-        start = self.q
+        cfg = self.config
         target = _eight(target7)
-        direction = np.sign(target - start)
-        active = direction != 0.0
-        blocked = np.zeros(8, dtype=np.bool_)
-        q = start
-        touch = cfg.contact_tolerance - 2 * cfg.contact_resolution
-        for _ in range(9):  # at most one round per joint, and one to finish
-            if not active.any():
-                break
-            goal = np.where(active, target, q)
-            s, hit = walk(q, goal, *geometry, self.thin, self._ref, self.levers, cfg.contact_tolerance,
-                          cfg.contact_resolution, cfg.sweep_step)
-            self.world.counts["checks"] += 1
-            q = q + s * (goal - q) if s < 1.0 else goal
-            if not hit:
-                break
-            stop = np.zeros(8, dtype=np.bool_)
-            pushing(q, direction, active, *geometry, touch, 2 * cfg.contact_resolution, cfg.contact_rate, stop)
-            if not stop.any():
-                stop = active.copy()  # jammed: nothing moves on
-            blocked |= stop
-            active &= ~stop
-        self.q, self.blocked = q, blocked
-        self._pose(q)
-        self._ref = self.depths()
-        closing = direction[6:] < 0
-        self.effort = np.where(blocked[6:] & closing, -self.config.grip_force, 0.0)
+        q, blocked, ref = np.empty(8), np.empty(8, dtype=np.bool_), np.empty_like(self._ref)
+        self.world.counts["checks"] += self.kernels["move"](
+            self.q, target, *self._geometry(), self.thin, self._ref, self.levers, cfg.contact_tolerance,
+            cfg.contact_resolution, cfg.sweep_step, cfg.contact_rate, MAX_ROUNDS, self._com, self._frame,
+            q, blocked, ref)
+        self._stale = True
+        closing = target[6:] < self.q[6:]
+        self.q, self.blocked, self._ref = q, blocked, ref
+        self.effort = np.where(blocked[6:] & closing, -cfg.grip_force, 0.0)
+        self._update_pieces()
 
     def joint_states(self):
         """Positions (7,: the gripper as the mean finger travel), speeds (8,, all zero) and
@@ -239,8 +252,9 @@ class DynamicMotion:
     """
 
     def __init__(self, world):
-        self.world, self.config = world, cfg = world.config
-        c = world._client
+        self.world = world
+        self.config = cfg = world.config
+        c = world._bullet
         self._pb, self._client, self.arm = world._pb, c, world.arm
         self._forces = list(world.joint_forces[:6]) + [cfg.grip_force]
         self._target = np.zeros(7)
@@ -260,8 +274,8 @@ class DynamicMotion:
     def sync(self) -> None:
         """PyBullet holds the pose itself."""
 
-    def link_poses(self) -> None:
-        """The link frames are PyBullet's to tell."""
+    def piece_frames(self) -> None:
+        """The plan view reads the link frames from PyBullet."""
 
     def base(self) -> np.ndarray:
         """Step from the last target while the joint tracks it, from where it is when something

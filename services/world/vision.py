@@ -207,7 +207,6 @@ class PlanView:
         self.pieces: list[Piece] = []
         self._packed = None
         self._index = None
-        self._bases: dict[int, tuple] = {}
         self.set_misalignment()
 
     # -- the scene -------------------------------------------------------------------
@@ -237,45 +236,34 @@ class PlanView:
             )
         return self._packed
 
-    def poses(self, client, known: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """World rotation (P, 3, 3) and position (P, 3) of each piece's link frame.
-
-        ``known`` maps a body to the rotations (L, 3, 3) and positions (L, 3) of its links'
-        centre-of-mass frames, where the caller has them already (the kinematic arm's own
-        forward kinematics); the other frames are read from PyBullet."""
+    def poses(self, client) -> tuple[np.ndarray, np.ndarray]:
+        """World rotation (P, 3, 3) and position (P, 3) of each piece's link frame, from PyBullet."""
         if self._index is None:
             index: dict[int, tuple] = {}
             for k, pc in enumerate(self.pieces):
                 index.setdefault(pc.body, ([], []))[0 if pc.link < 0 else 1].append(k)
             self._index = {body: (np.array(base, dtype=np.int64), np.array(moving, dtype=np.int64),
-                                  np.array([self.pieces[k].link for k in moving], dtype=np.int64))
+                                  [self.pieces[k].link for k in moving])
                            for body, (base, moving) in index.items()}
         rots = np.empty((len(self.pieces), 3, 3))
         pos = np.empty((len(self.pieces), 3))
         for body, (base, moving, links) in self._index.items():
             if len(base):
-                pose = client.getBasePositionAndOrientation(body)
-                seen = self._bases.get(body)
-                if seen is None or seen[0] != pose:  # bases seldom move: their matrices are kept
-                    seen = self._bases[body] = (pose, quat_matrix(pose[1]), np.asarray(pose[0]))
-                rots[base], pos[base] = seen[1], seen[2]
-            if not len(moving):
-                continue
-            if known is not None and body in known:
-                r, t = known[body]
-                rots[moving], pos[moving] = r[links], t[links]
-            else:
-                wanted = sorted(set(links.tolist()))
-                states = client.getLinkStates(body, wanted, computeForwardKinematics=1)
-                at = {link: k for k, link in enumerate(wanted)}
-                rows = [at[link] for link in links]
-                rots[moving] = quat_matrices(np.array([states[k][1] for k in rows]))
-                pos[moving] = [states[k][0] for k in rows]
+                p, q = client.getBasePositionAndOrientation(body)
+                rots[base], pos[base] = quat_matrix(q), p
+            if len(moving):
+                wanted = sorted(set(links))
+                states = dict(zip(wanted, client.getLinkStates(body, wanted, computeForwardKinematics=1)))
+                rots[moving] = quat_matrices(np.array([states[link][1] for link in links]))
+                pos[moving] = [states[link][0] for link in links]
         return rots, pos
 
     # -- the camera ------------------------------------------------------------------
 
     def set_misalignment(self, shift=(0.0, 0.0), rotation: float = 0.0) -> None:
+        if getattr(self, "_aim", None) == (tuple(shift), rotation):
+            return  # as it is (every reset restates it)
+        self._aim = (tuple(shift), rotation)
         self.shift = np.asarray(shift, dtype=np.float64)
         self.rotation = float(rotation)
         n, s = self.resolution, self.size
@@ -289,10 +277,13 @@ class PlanView:
         self.pixel_y = self._origin[1] + up[:, None] * self._up_axis[1] + right[None, :] * self._right_axis[1]
         self._frame = np.r_[self._origin, self._up_axis, self._right_axis, s].astype(np.float64)
 
-    def capture(self, client, known: dict | None = None) -> np.ndarray:
-        """Labels (n, n) of the top-most body at each pixel centre (the fast kernel);
-        ``known`` as in :meth:`poses`."""
-        rots, pos = self.poses(client, known)
+    def capture(self, client) -> np.ndarray:
+        """Labels (n, n) of the top-most body at each pixel centre (the fast kernel)."""
+        return self.capture_at(*self.poses(client))
+
+    def capture_at(self, rots: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """:meth:`capture` with the pieces' frames given (rotations (P, 3, 3), positions (P, 3)),
+        where the caller has them (the kinematic arm's own forward kinematics)."""
         out = np.zeros((self.resolution, self.resolution), dtype=np.int8)
         _kernel()(*self._pack(), rots, pos, self.pixel_x, self.pixel_y, self._frame, out)
         return out

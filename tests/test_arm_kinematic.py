@@ -1,0 +1,207 @@
+"""The kinematic arm (section II.C): its kinematics and contact geometry against PyBullet's, its
+contact model, and the two motions (``ArmConfig.motion``) against each other."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from slearn.services.world import faults as F  # noqa: E402
+from slearn.services.world.arm import TCP_LINK, ArmConfig, ArmWorld  # noqa: E402
+from slearn.services.world.vision import quat_matrix  # noqa: E402
+
+QUIET = dict(careless_rate=0.0, command_noise=0.0)
+ASIDE = [0.5, 0.45, 0.04]  # a place for the block out of the hand's way
+
+
+@pytest.fixture(scope="module")
+def pair():
+    worlds = {m: ArmWorld(ArmConfig(motion=m, **QUIET), seed=0) for m in ("kinematic", "dynamic")}
+    yield worlds
+    for w in worlds.values():
+        w.close()
+
+
+@pytest.fixture(scope="module")
+def kin(pair):
+    return pair["kinematic"]
+
+
+def command(world, **steps):
+    a = world.null_command.copy()
+    for name, idx in steps.items():
+        a[int(name[1:])] = idx
+    return a
+
+
+def random_pose(world, rng):
+    """Eight kinematic positions within the limits, near a curriculum start."""
+    q = world.motion.q.copy()
+    q[:6] += rng.normal(0, 0.15, 6)
+    q[6:] = rng.uniform(0, world.upper[6], 2)
+    return np.clip(q, np.r_[world.lower, world.lower[6]], np.r_[world.upper, world.upper[6]])
+
+
+def set_pose(world, q8):
+    world.motion.q = q8
+    world.motion._pose(q8)
+
+
+# -- kinematics and contact geometry against PyBullet ------------------------------------------
+
+
+def test_forward_kinematics_match_pybullet(kin):
+    rng = np.random.default_rng(0)
+    kin.reset(seed=0)
+    c = kin._client
+    n = c.getNumJoints(kin.arm)
+    for _ in range(10):
+        set_pose(kin, random_pose(kin, rng))
+        com, frame = kin.motion._com, kin.motion._frame
+        for i, st in enumerate(c.getLinkStates(kin.arm, list(range(n)), computeForwardKinematics=1)):
+            assert np.allclose(com[i, :, 3], st[0], atol=1e-6) and np.allclose(com[i, :, :3], quat_matrix(st[1]), atol=1e-6)
+            assert np.allclose(frame[i, :, 3], st[4], atol=1e-6) and np.allclose(frame[i, :, :3], quat_matrix(st[5]), atol=1e-6)
+        assert np.allclose(kin.tcp_position(), frame[TCP_LINK, :, 3], atol=1e-6)  # PyBullet's copy follows
+
+
+def test_contact_depths_agree_with_pybullet(kin):
+    # Separating axes over box and facet normals: never less deep than PyBullet's closest
+    # points say (beyond its 1 mm margin), and apart where PyBullet sees a gap.
+    rng = np.random.default_rng(1)
+    m, c = kin.motion, kin._client
+    seen = {"deep": 0, "apart": 0}
+    for t in range(60):
+        kin.reset(seed=t, options={"progress": float(rng.uniform(0, 100))})
+        set_pose(kin, random_pose(kin, rng))
+        depth = m.depths()
+        for b, body in enumerate((kin.table, kin.block)):
+            for p in c.getClosestPoints(kin.arm, body, 0.02):
+                if p[3] < 0:
+                    continue
+                mine = depth[list(m.links).index(p[3]), b]
+                assert mine + p[8] > -0.0015
+                if p[8] < -0.003:
+                    assert mine > kin.config.contact_tolerance
+                    seen["deep"] += 1
+                if p[8] > 0.004:
+                    assert mine < 0
+                    seen["apart"] += 1
+    assert seen["deep"] > 5 and seen["apart"] > 5
+
+
+def test_ik_puts_the_hand_down_at_the_point(kin):
+    kin.reset(seed=0)
+    target = np.array([0.45, 0.1, 0.12])
+    q = kin.ik(target, np.array([0.0, 0.45, -2.35, 0.0, 2.8, 0.785, 0.03]))
+    kin._set_q(q)
+    st = kin._client.getLinkState(kin.arm, TCP_LINK, computeForwardKinematics=1)
+    assert np.allclose(st[4], target, atol=2e-5)
+    assert np.allclose(quat_matrix(st[5]) @ [0, 0, 1], [0, 0, -1], atol=1e-4)  # pointing down
+    kin.reset(seed=0)
+
+
+def test_plan_view_from_own_kinematics_equals_pybullets(kin):
+    rng = np.random.default_rng(2)
+    kin.reset(seed=3, options={"progress": 60})
+    for _ in range(8):
+        kin.step(rng.integers(0, 33, 7))
+        assert np.array_equal(kin.plan_view(), kin.vision.capture(kin._client))  # link frames read from PyBullet
+
+
+# -- the contact model ------------------------------------------------------------------------
+
+
+def test_no_link_passes_through_the_block():
+    # The base turns the open fingers sideways into the block: the sweep stops them at it;
+    # checked at the end pose only, they would jump through.
+    for sweep, through in ((0.03, False), (0.0, True)):
+        w = ArmWorld(ArmConfig(sweep_step=sweep, **QUIET), seed=0)
+        try:
+            w.reset(seed=2)
+            q0 = w.joint_states()[0]
+            w.step(command(w, j0=32))
+            turned = w.joint_states()[0][0] - q0[0]
+            assert (turned > 0.3) == through and turned > 0.0
+            assert w.motion.depths().max() <= w.config.contact_tolerance + 1e-6
+        finally:
+            w.close()
+
+
+def test_goals_are_fingers_held_apart_by_the_block(kin):
+    rng = np.random.default_rng(4)
+    world = ArmWorld(seed=4)  # noise and carelessness on, as the learner sees it
+    try:
+        goals = 0
+        fingers = [k for k, link in enumerate(world.motion.links) if link in (9, 10)]
+        for _ in range(150):
+            world.reset(options={"progress": 0})
+            for _ in range(10):
+                _, _, terminated, truncated, _ = world.step(rng.integers(0, 33, 7))
+                if terminated:
+                    goals += 1
+                    depth = world.motion.depths()[fingers, 1]  # each finger in the block box
+                    assert np.all(depth > -0.001)  # both touch it
+                    assert world.motion.q[6:].min() >= world.config.goal_min_opening
+                if terminated or truncated:
+                    break
+        assert goals >= 2
+    finally:
+        world.close()
+
+
+def test_an_arm_started_inside_an_obstruction_can_move_out(kin):
+    lid = F.Obstruction(position=(0.35, 0.0, 0.35), half_extents=(0.1, 0.1, 0.02))  # through the forearm
+    kin.reset(seed=5, options={"faults": [lid]})
+    start = kin.motion.depths()[:, 2].max()
+    assert start > 0.01
+    kin.step(command(kin, j1=0))  # shoulder back: out and up
+    assert kin.motion.depths()[:, 2].max() <= start + 1e-6
+    kin.reset(options={"faults": []})
+
+
+def test_an_unknown_motion_is_refused():
+    with pytest.raises(ValueError):
+        ArmWorld(ArmConfig(motion="teleport"))
+
+
+# -- the two motions against each other ----------------------------------------------------------
+
+
+def test_both_motions_grasp_from_the_grasp_ready_pose(pair):
+    openings = []
+    for world in pair.values():
+        world.reset(seed=2, options={"progress": 0})
+        _, reward, terminated, _, info = world.step(command(world, j6=0))  # close
+        assert info["goal"] and terminated and reward == 1.0
+        openings.append(world.joint_states()[0][6])
+        world.reset(seed=2)
+        world.step(command(world, j6=10))  # a small closing step reaches nothing
+        assert not world.step(world.null_command)[4]["goal"]
+    assert all(o > 0.01 for o in openings) and abs(openings[0] - openings[1]) < 0.004
+
+
+def test_both_motions_stop_the_hand_at_the_table(pair):
+    ends = []
+    for world in pair.values():
+        world.reset(seed=3)
+        world.put_block(ASIDE)
+        for _ in range(3):  # shoulder forward and wrist down, hard: the fingertips meet the table
+            world.step(command(world, j1=32, j4=32))
+        assert world.tcp_position()[2] > -0.003
+        ends.append(world.joint_states()[0])
+    assert ends[0][1] < world.magnitudes[1, 32] * 3 + 0.4  # the shoulder was stopped short
+    assert np.abs(ends[0] - ends[1]).max() < 0.02
+
+
+def test_both_motions_agree_where_nothing_is_touched(pair):
+    rng = np.random.default_rng(1)
+    commands = rng.integers(8, 25, (8, 7))
+    commands[:, 6] = 16
+    paths = []
+    for world in pair.values():
+        world.reset(seed=5, options={"progress": 100})
+        world.put_block(ASIDE)
+        paths.append(np.array([world.step(a)[0] is not None and world.joint_states()[0] for a in commands]))
+    assert np.abs(paths[0] - paths[1]).max() < 0.005
