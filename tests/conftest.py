@@ -21,7 +21,8 @@ def warm_numba_cache():
     index.add_many(states)
     index.query(states[0])
     index.overlaps(states[0], np.arange(10))
-    world = make_world("arm", seed=0)  # the plan-view rasteriser
+    world = make_world("arm", seed=0)  # the plan-view rasteriser and the kinematic arm's kernels
     world.reset()
+    world.step(world.null_command)
     world.close()
     yield

@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from slearn.services.world import kinematics as C
+from slearn.services.world import contact as C
 from slearn.services.world.vision import quat_matrix
 
 ARM_JOINTS = (0, 1, 3, 4, 5, 6)  # Panda joints 1, 2, 4, 5, 6, 7: the six commanded rotary joints
@@ -46,7 +46,7 @@ class KinematicMotion:
 
     The state is eight positions: the six rotary joints and each finger. A move goes in a
     straight line in joint space from where the arm is to the target, checked against the
-    table, the block and any obstruction (``kinematics.py``): at sub-steps where something thin
+    table, the block and any obstruction (``contact.py``): at sub-steps where something thin
     (the block, an obstruction) is within reach, so that no link passes through it, and at
     its end. Where the line first takes a link deeper than ``contact_tolerance`` into
     something (or deeper than it was at the start of the move), it is bisected to the last
