@@ -73,7 +73,9 @@ def pair_depth(pose, verts, planes, bound, box, stop, m, u):
         depth = min(depth, box[12 + a] - (c - r), (c + r) + box[12 + a])
     if depth <= stop:
         return depth
-    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m[0, 0], m[0, 1], m[0, 2], m[1, 0], m[1, 1], m[1, 2], m[2, 0], m[2, 1], m[2, 2]
+    m00, m01, m02 = m[0, 0], m[0, 1], m[0, 2]
+    m10, m11, m12 = m[1, 0], m[1, 1], m[1, 2]
+    m20, m21, m22 = m[2, 0], m[2, 1], m[2, 2]
     lo0 = lo1 = lo2 = np.inf
     hi0 = hi1 = hi2 = -np.inf
     for v in range(verts.shape[0]):
@@ -101,15 +103,17 @@ def pair_depth(pose, verts, planes, bound, box, stop, m, u):
     return depth
 
 
-def depths(q8, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes, out):
-    """Depth (P, B) of every piece in every box at pose ``q8``."""
-    n = ints.shape[0]
+def _scratch(q8, n):
+    """The kernels' working arrays: the joint values (n,) of pose ``q8``, room for the link
+    frames (n, 3, 4) twice, and for a map into a box (3, 3), (3,)."""
     q = np.zeros(n)
     _joint_values(q8, q)
-    com = np.empty((n, 3, 4))
-    frame = np.empty((n, 3, 4))
-    m = np.empty((3, 3))
-    u = np.empty(3)
+    return q, np.empty((n, 3, 4)), np.empty((n, 3, 4)), np.empty((3, 3)), np.empty(3)
+
+
+def depths(q8, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes, out):
+    """Depth (P, B) of every piece in every box at pose ``q8``."""
+    q, com, frame, m, u = _scratch(q8, ints.shape[0])
     link_frames(q, ints, floats, base, com, frame)
     for k in range(links.shape[0]):
         for b in range(boxes.shape[0]):
@@ -171,19 +175,13 @@ def walk(start, goal, ints, floats, base, links, vstart, pstart, verts, planes, 
     """Go from ``start`` toward ``goal`` (eight positions) in a straight line in joint space.
 
     Returns the fraction of the way to the last contact-free point (1.0: the goal), whether
-    the line met something, and how many poses it checked. ``levers`` bound how far (m) a unit of each joint moves
-    any point in any pose, and :func:`_reach` bounds how far any point can go along the line.
-    It is checked in steps of at most the distance to the ``thin`` boxes (no point can reach
-    them within that: conservative advancement) or ``sweep_step``, whichever is longer, so that
-    no link passes through a thin box between two checks; without thin boxes in reach, at its
-    end only."""
-    n = ints.shape[0]
-    q = np.zeros(n)
-    _joint_values(start, q)
-    com = np.empty((n, 3, 4))
-    frame = np.empty((n, 3, 4))
-    m = np.empty((3, 3))
-    u = np.empty(3)
+    the line met something, and how many poses it checked. ``levers`` bound how far (m) a
+    unit of each joint moves any point in any pose, and :func:`_reach` bounds how far any
+    point can go along the line. It is checked in steps of at most the distance to the
+    ``thin`` boxes (no point can reach them within that: conservative advancement) or
+    ``sweep_step``, whichever is longer, so that no link passes through a thin box between two
+    checks; without thin boxes in reach, at its end only."""
+    q, com, frame, m, u = _scratch(start, ints.shape[0])
     if np.all(goal == start):
         return 1.0, False, 0
     link_frames(q, ints, floats, base, com, frame)
@@ -292,16 +290,10 @@ def pushing(q8, direction, active, ints, floats, base, links, vstart, pstart, ve
     """Which of the eight ``active`` joints, each moving along ``direction``, drive a link
     into a box it touches (deeper than ``touch``) at pose ``q8``: the contact normal against
     the velocity that the joint gives a contact point, by more than ``rate`` m per unit."""
-    n = ints.shape[0]
-    q = np.zeros(n)
-    _joint_values(q8, q)
-    com = np.empty((n, 3, 4))
-    frame = np.empty((n, 3, 4))
+    q, com, frame, m, u = _scratch(q8, ints.shape[0])
     link_frames(q, ints, floats, base, com, frame)
     normal = np.empty(3)
     points = np.empty((MAX_POINTS, 3))
-    m = np.empty((3, 3))
-    u = np.empty(3)
     for k in range(links.shape[0]):
         link = links[k]
         pv, pp = verts[vstart[k]:vstart[k + 1]], planes[pstart[k]:pstart[k + 1]]
@@ -386,12 +378,8 @@ def move(start, target, ints, floats, base, links, vstart, pstart, verts, planes
         active &= ~stop
     out_q[:] = q
     out_blocked[:] = blocked
-    n = ints.shape[0]
-    full = np.zeros(n)
-    _joint_values(q, full)
+    full, _, _, m, u = _scratch(q, ints.shape[0])
     link_frames(full, ints, floats, base, com, frame)
-    m = np.empty((3, 3))
-    u = np.empty(3)
     for k in range(links.shape[0]):
         for b in range(boxes.shape[0]):
             # Known only up to ``tol`` where it is no deeper: all the next move compares.
@@ -409,7 +397,7 @@ def kernels():
     g = globals()
     compiled = K.kernels()
     g["link_frames"], g["_joint_values"] = compiled["link_frames"], compiled["_joint_values"]
-    for name in ("_in_box", "sphere_gap", "pair_depth", "depths", "_free", "_reach", "walk", "_contact", "pushing",
-                 "move"):  # callees first
+    for name in ("_in_box", "sphere_gap", "pair_depth", "_scratch", "depths", "_free", "_reach", "walk", "_contact",
+                 "pushing", "move"):  # callees first
         g[name] = numba.njit(cache=True, nogil=True)(g[name])
     return {**compiled, **{name: g[name] for name in ("pair_depth", "depths", "walk", "pushing", "move")}}

@@ -18,8 +18,6 @@ See ``docs/world.md``.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from slearn.services.world import contact as C
@@ -28,7 +26,6 @@ from slearn.services.world.vision import quat_matrix
 ARM_JOINTS = (0, 1, 3, 4, 5, 6)  # Panda joints 1, 2, 4, 5, 6, 7: the six commanded rotary joints
 LOCKED_JOINT = 2  # Panda joint 3, the redundant upper-arm roll, locked at 0
 FINGERS = (9, 10)  # one commanded DOF: both finger motors get the same target
-HAND_LINK = 8  # the links after it (fingers, grasp target) hang from the hand
 KIN_JOINTS = [0, 1, 2, 3, 4, 5, 6, 9, 10]  # every joint a kinematic pose sets, the locked one too
 MAX_ROUNDS = 24  # walks per move at most: each stops a joint, finishes, or retries stopped ones
 
@@ -54,8 +51,9 @@ class KinematicMotion:
     contact normal against the joint's motion, through the arm's kinematics) stops, the
     others go on toward their targets from there, and so on; when they are done, the stopped
     joints try again from where the others took the arm (the contact may be gone). A joint
-    may always move away from a contact. Fingers closing on the block stop at contact, and then push on it with
-    their full force: the gripper "trying to close, but couldn't" of section II.C.1.
+    may always move away from a contact. Fingers closing on the block stop at contact, and
+    then push on it with their full force: the gripper "trying to close, but couldn't" of
+    section II.C.1. The block does not move.
     """
 
     def __init__(self, world):
@@ -87,6 +85,8 @@ class KinematicMotion:
         self._shapes: dict[int, tuple] = {}
         self.thin = np.zeros(0, dtype=np.bool_)
         self._ref = np.zeros((len(pieces), 0))
+        self._piece_rows = self._piece_links = np.zeros(0, dtype=np.int64)
+        self._piece_rot, self._piece_pos = np.zeros((0, 3, 3)), np.zeros((0, 3))
 
     # -- geometry ----------------------------------------------------------------------
 
@@ -173,9 +173,8 @@ class KinematicMotion:
         self._update_pieces()
 
     def _update_pieces(self) -> None:
-        if hasattr(self, "_piece_rows"):
-            self._piece_rot[self._piece_rows] = self._com[self._piece_links, :, :3]
-            self._piece_pos[self._piece_rows] = self._com[self._piece_links, :, 3]
+        self._piece_rot[self._piece_rows] = self._com[self._piece_links, :, :3]
+        self._piece_pos[self._piece_rows] = self._com[self._piece_links, :, 3]
 
     def piece_frames(self) -> tuple[np.ndarray, np.ndarray]:
         """Rotation (P, 3, 3) and position (P, 3) of the frame of each of the plan view's pieces."""
@@ -183,7 +182,7 @@ class KinematicMotion:
 
     def sync(self) -> None:
         """Bring PyBullet's copy of the pose up to date, for the tools that read it (pictures,
-        IK, tests); a move costs a third less without it."""
+        IK, tests): done at every move, it cost about 35 us, a fifth of the contact model's."""
         if self._stale:
             v = [float(x) for x in self.q]
             self._pb.resetJointStatesMultiDof(
