@@ -139,6 +139,15 @@ def _free(q, com, frame, ints, floats, base, links, vstart, pstart, verts, plane
     return True, clear
 
 
+def _free_at(s, start, goal, q, com, frame, ints, floats, base, links, vstart, pstart, verts, planes, spheres,
+             boxes, thin, ref, tol, m, u):
+    """:func:`_free` at the point ``s`` of the way from ``start`` to ``goal`` (joint values into ``q``)."""
+    for k in range(8):
+        q[COMMANDED[k]] = start[k] + s * (goal[k] - start[k])
+    return _free(q, com, frame, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes, thin, ref, tol,
+                 m, u)
+
+
 def _reach(start, goal, com, frame, floats, links, spheres, levers):
     """How far (m) any point of the arm can move on the straight line from ``start`` (whose
     link frames are ``com``, ``frame``) to ``goal``: per rotary joint, its step times the
@@ -196,10 +205,8 @@ def walk(start, goal, ints, floats, base, links, vstart, pstart, verts, planes, 
     while True:
         checks += 1
         hi = 1.0 if not sweeping else min(1.0, lo + max(clear, sweep_step) / reach)
-        for k in range(8):
-            q[COMMANDED[k]] = start[k] + hi * (goal[k] - start[k])
-        ok, clear = _free(q, com, frame, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes,
-                          thin, ref, tol, m, u)
+        ok, clear = _free_at(hi, start, goal, q, com, frame, ints, floats, base, links, vstart, pstart, verts, planes,
+                             spheres, boxes, thin, ref, tol, m, u)
         if ok:
             lo = hi
             if hi >= 1.0:
@@ -208,10 +215,8 @@ def walk(start, goal, ints, floats, base, links, vstart, pstart, verts, planes, 
         while (hi - lo) * reach > resolution:
             checks += 1
             mid = 0.5 * (lo + hi)
-            for k in range(8):
-                q[COMMANDED[k]] = start[k] + mid * (goal[k] - start[k])
-            ok, _ = _free(q, com, frame, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes,
-                          thin, ref, tol, m, u)
+            ok, _ = _free_at(mid, start, goal, q, com, frame, ints, floats, base, links, vstart, pstart, verts, planes,
+                             spheres, boxes, thin, ref, tol, m, u)
             if ok:
                 lo = mid
             else:
@@ -397,7 +402,7 @@ def kernels():
     g = globals()
     compiled = K.kernels()
     g["link_frames"], g["_joint_values"] = compiled["link_frames"], compiled["_joint_values"]
-    for name in ("_in_box", "sphere_gap", "pair_depth", "_scratch", "depths", "_free", "_reach", "walk", "_contact",
-                 "pushing", "move"):  # callees first
+    for name in ("_in_box", "sphere_gap", "pair_depth", "_scratch", "depths", "_free", "_free_at", "_reach", "walk",
+                 "_contact", "pushing", "move"):  # callees first
         g[name] = numba.njit(cache=True, nogil=True)(g[name])
     return {**compiled, **{name: g[name] for name in ("pair_depth", "depths", "walk", "pushing", "move")}}
