@@ -16,6 +16,9 @@ physics uses:
   block, obstruction), so occlusion is real: what lies under the table, or under an opaque
   obstruction, is not seen.
 
+That is :meth:`PlanView.rasterise`, the readable version; :meth:`PlanView.capture` runs the
+fast one (``raster.py``, compiled by Numba), which gives the same image with less work.
+
 The camera is orthographic (a camera far above the table, looking straight down), which is
 what "plan view" means; :meth:`PlanView.tiny_renderer_matrices` gives the same camera to
 TinyRenderer so that a test can compare the two images. Image convention: row 0 is the far
@@ -31,19 +34,22 @@ import numpy as np
 
 BACKGROUND, TABLE, ARM, BLOCK, OBSTRUCTION = 0, 1, 2, 3, 4
 LABEL_NAMES = {BACKGROUND: "background", TABLE: "table", ARM: "arm", BLOCK: "block", OBSTRUCTION: "obstruction"}
+EPS_NZ = 1e-9  # a facet whose normal's z is within this of 0 is vertical: it bounds the line sideways
 
 
 @dataclass(frozen=True)
 class Hull:
-    """A convex body in its own frame: vertices (V, 3) and facet planes ``normals . x <= offsets``."""
+    """A convex body in its own frame: vertices (V, 3), facet planes ``normals . x <= offsets``
+    and edges (E, 4): two vertex indices and the two facet planes that meet there."""
 
     vertices: np.ndarray
     normals: np.ndarray
     offsets: np.ndarray
+    edges: np.ndarray
 
     def transformed(self, rot: np.ndarray, pos: np.ndarray) -> "Hull":
         normals = self.normals @ rot.T
-        return Hull(self.vertices @ rot.T + pos, normals, self.offsets + normals @ pos)
+        return Hull(self.vertices @ rot.T + pos, normals, self.offsets + normals @ pos, self.edges)
 
 
 def convex_hull(points: np.ndarray, eps: float = 1e-7) -> Hull:
@@ -99,16 +105,33 @@ def convex_hull(points: np.ndarray, eps: float = 1e-7) -> Hull:
     offsets = np.array([pl[1] for pl in planes])
     # Coplanar triangles share one plane: keep each plane once (fewer planes, faster raster).
     key = np.round(np.c_[normals, offsets], 6)
-    _, keep = np.unique(key, axis=0, return_index=True)
+    _, keep, group = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    kept = np.sort(keep)
+    plane_of = np.searchsorted(kept, keep)[group.ravel()]  # each triangle's plane, among those kept
     used = np.unique(np.array(faces).ravel())
-    return Hull(pts[used], normals[np.sort(keep)], offsets[np.sort(keep)])
+    vertex_of = {int(v): k for k, v in enumerate(used)}
+    sides: dict[tuple[int, int], list[int]] = {}
+    for f, face in enumerate(faces):
+        for k in range(3):
+            e = (min(face[k], face[(k + 1) % 3]), max(face[k], face[(k + 1) % 3]))
+            sides.setdefault(e, []).append(int(plane_of[f]))
+    edges = [(vertex_of[e[0]], vertex_of[e[1]], pa, pb) for e, (pa, pb) in sides.items() if pa != pb]
+    return Hull(pts[used], normals[kept], offsets[kept], np.array(edges, dtype=np.int64).reshape(-1, 4))
 
 
 def box_hull(half_extents) -> Hull:
     h = np.asarray(half_extents, dtype=np.float64)
     corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h
-    normals = np.vstack([np.eye(3), -np.eye(3)])
-    return Hull(corners, normals, np.r_[h, h])
+    normals = np.vstack([np.eye(3), -np.eye(3)])  # planes +x, +y, +z, -x, -y, -z
+    bits = (4, 2, 1)  # corner index bit of each axis
+    edges = []
+    for a in range(3):
+        others = [b for b in range(3) if b != a]
+        for c in range(8):
+            if not c & bits[a]:
+                pa, pb = (b if c & bits[b] else 3 + b for b in others)
+                edges.append((c, c | bits[a], pa, pb))
+    return Hull(corners, normals, np.r_[h, h], np.array(edges, dtype=np.int64))
 
 
 @functools.lru_cache(maxsize=64)
@@ -119,6 +142,16 @@ def _obj_hull(path: str, scale: tuple) -> Hull:
             if line.startswith("v "):
                 verts.append([float(x) for x in line.split()[1:4]])
     return convex_hull(np.array(verts) * np.asarray(scale))
+
+
+def quat_matrices(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) of PyBullet quaternions (N, 4) (x, y, z, w)."""
+    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    out = np.empty((len(q), 3, 3))
+    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)
+    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = 2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)
+    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = 2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)
+    return out
 
 
 def quat_matrix(q) -> np.ndarray:
@@ -177,56 +210,64 @@ class PlanView:
         self.size = float(size)
         self.pieces: list[Piece] = []
         self._packed = None
+        self._index = None
         self.set_misalignment()
 
     # -- the scene -------------------------------------------------------------------
 
     def add_body(self, client, body: int, label: int) -> None:
         self.pieces.extend(body_pieces(client, body, label))
-        self._packed = None
+        self._packed = self._index = None
 
     def remove_body(self, body: int) -> None:
         self.pieces = [pc for pc in self.pieces if pc.body != body]
-        self._packed = None
+        self._packed = self._index = None
 
     def _pack(self):
         """All pieces' planes and vertices in flat arrays, the form the kernel reads."""
         if self._packed is None:
             planes = [np.c_[pc.hull.normals, pc.hull.offsets] for pc in self.pieces]
             verts = [pc.hull.vertices for pc in self.pieces]
+            edges = [pc.hull.edges for pc in self.pieces]
             self._packed = (
                 np.ascontiguousarray(np.vstack(planes)),
                 np.r_[0, np.cumsum([len(p) for p in planes])].astype(np.int64),
                 np.ascontiguousarray(np.vstack(verts)),
                 np.r_[0, np.cumsum([len(v) for v in verts])].astype(np.int64),
                 np.array([pc.label for pc in self.pieces], dtype=np.int8),
+                np.ascontiguousarray(np.vstack(edges)),
+                np.r_[0, np.cumsum([len(e) for e in edges])].astype(np.int64),
             )
         return self._packed
 
     def poses(self, client) -> tuple[np.ndarray, np.ndarray]:
-        """World rotation (P, 3, 3) and position (P, 3) of each piece's link frame."""
-        frames: dict[tuple[int, int], tuple] = {}
-        by_body: dict[int, set[int]] = {}
-        for pc in self.pieces:
-            by_body.setdefault(pc.body, set()).add(pc.link)
-        for body, links in by_body.items():
-            if -1 in links:
-                frames[body, -1] = client.getBasePositionAndOrientation(body)
-            moving = sorted(link for link in links if link >= 0)
-            if moving:
-                for link, st in zip(moving, client.getLinkStates(body, moving, computeForwardKinematics=1)):
-                    frames[body, link] = (st[0], st[1])
+        """World rotation (P, 3, 3) and position (P, 3) of each piece's link frame, from PyBullet."""
+        if self._index is None:
+            index: dict[int, tuple] = {}
+            for k, pc in enumerate(self.pieces):
+                index.setdefault(pc.body, ([], []))[0 if pc.link < 0 else 1].append(k)
+            self._index = {body: (np.array(base, dtype=np.int64), np.array(moving, dtype=np.int64),
+                                  [self.pieces[k].link for k in moving])
+                           for body, (base, moving) in index.items()}
         rots = np.empty((len(self.pieces), 3, 3))
         pos = np.empty((len(self.pieces), 3))
-        for k, pc in enumerate(self.pieces):
-            p, q = frames[pc.body, pc.link]
-            rots[k] = quat_matrix(q)
-            pos[k] = p
+        for body, (base, moving, links) in self._index.items():
+            if len(base):
+                p, q = client.getBasePositionAndOrientation(body)
+                rots[base], pos[base] = quat_matrix(q), p
+            if len(moving):
+                wanted = sorted(set(links))
+                states = dict(zip(wanted, client.getLinkStates(body, wanted, computeForwardKinematics=1)))
+                rots[moving] = quat_matrices(np.array([states[link][1] for link in links]))
+                pos[moving] = [states[link][0] for link in links]
         return rots, pos
 
     # -- the camera ------------------------------------------------------------------
 
     def set_misalignment(self, shift=(0.0, 0.0), rotation: float = 0.0) -> None:
+        if getattr(self, "_aim", None) == (tuple(shift), rotation):
+            return  # as it is (every reset restates it)
+        self._aim = (tuple(shift), rotation)
         self.shift = np.asarray(shift, dtype=np.float64)
         self.rotation = float(rotation)
         n, s = self.resolution, self.size
@@ -242,11 +283,15 @@ class PlanView:
 
     def capture(self, client) -> np.ndarray:
         """Labels (n, n) of the top-most body at each pixel centre (the fast kernel)."""
-        rots, pos = self.poses(client)
-        planes, pstart, verts, vstart, labels = self._pack()
+        return self.capture_at(*self.poses(client))
+
+    def capture_at(self, rots: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """:meth:`capture` with the pieces' frames given (rotations (P, 3, 3), positions (P, 3)),
+        where the caller has them (the kinematic arm's own forward kinematics)."""
+        from slearn.services.world.raster import kernel
+
         out = np.zeros((self.resolution, self.resolution), dtype=np.int8)
-        top = np.full((self.resolution, self.resolution), -np.inf)
-        _kernel()(planes, pstart, verts, vstart, labels, rots, pos, self.pixel_x, self.pixel_y, self._frame, out, top)
+        kernel()(*self._pack(), rots, pos, self.pixel_x, self.pixel_y, self._frame, out)
         return out
 
     def capture_reference(self, client) -> tuple[np.ndarray, np.ndarray]:
@@ -329,69 +374,3 @@ def _look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     m[:3, 3] = -m[:3, :3] @ eye
     return m
 
-
-EPS_NZ = 1e-9
-
-
-def _raster(planes, pstart, verts, vstart, labels, rots, pos, pixel_x, pixel_y, frame, out, top):
-    """The fast version of :meth:`PlanView.rasterise` (compiled by Numba; same arithmetic).
-
-    Per piece: move its vertices and planes to the world, bound the pixels under it, and clip
-    the vertical line through each pixel centre against its planes, stopping at the first
-    plane that shows the line misses the body.
-    """
-    n = out.shape[0]
-    ox, oy, ux, uy, rx, ry, size = frame[0], frame[1], frame[2], frame[3], frame[4], frame[5], frame[6]
-    for k in range(labels.shape[0]):
-        r = rots[k]
-        t = pos[k]
-        umin, umax, rmin, rmax = np.inf, -np.inf, np.inf, -np.inf
-        for v in range(vstart[k], vstart[k + 1]):
-            wx = r[0, 0] * verts[v, 0] + r[0, 1] * verts[v, 1] + r[0, 2] * verts[v, 2] + t[0] - ox
-            wy = r[1, 0] * verts[v, 0] + r[1, 1] * verts[v, 1] + r[1, 2] * verts[v, 2] + t[1] - oy
-            u = wx * ux + wy * uy
-            w = wx * rx + wy * ry
-            umin, umax, rmin, rmax = min(umin, u), max(umax, u), min(rmin, w), max(rmax, w)
-        r0 = max(int(np.floor((size / 2 - umax) * n / size - 0.5)), 0)
-        r1 = min(int(np.ceil((size / 2 - umin) * n / size - 0.5)), n - 1)
-        c0 = max(int(np.floor((rmin + size / 2) * n / size - 0.5)), 0)
-        c1 = min(int(np.ceil((rmax + size / 2) * n / size - 0.5)), n - 1)
-        if r0 > r1 or c0 > c1:
-            continue
-        m = pstart[k + 1] - pstart[k]
-        wp = np.empty((m, 4))
-        for i in range(m):
-            p = planes[pstart[k] + i]
-            for a in range(3):
-                wp[i, a] = r[a, 0] * p[0] + r[a, 1] * p[1] + r[a, 2] * p[2]
-            wp[i, 3] = p[3] + wp[i, 0] * t[0] + wp[i, 1] * t[1] + wp[i, 2] * t[2]
-        lab = labels[k]
-        for row in range(r0, r1 + 1):
-            for col in range(c0, c1 + 1):
-                x = pixel_x[row, col]
-                y = pixel_y[row, col]
-                z_top, z_bot = np.inf, -np.inf
-                hit = True
-                for i in range(m):
-                    rest = wp[i, 3] - wp[i, 0] * x - wp[i, 1] * y
-                    nz = wp[i, 2]
-                    if nz > EPS_NZ:
-                        z_top = min(z_top, rest / nz)
-                    elif nz < -EPS_NZ:
-                        z_bot = max(z_bot, rest / nz)
-                    elif rest < -1e-9:
-                        hit = False
-                        break
-                    if z_bot > z_top:
-                        hit = False
-                        break
-                if hit and z_top > top[row, col]:
-                    top[row, col] = z_top
-                    out[row, col] = lab
-
-
-@functools.lru_cache(maxsize=1)
-def _kernel():
-    import numba  # compiled on first use, cached on disk beside this file
-
-    return numba.njit(cache=True, nogil=True)(_raster)
