@@ -18,6 +18,8 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -231,10 +233,14 @@ def main(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2, default=str))
     runner = make_runner(cfg, out, ProgressPrinter(quiet=args.quiet))
+    # Ctrl-C (or SIGTERM) ends the run at the next task boundary, as the services stop: an
+    # interrupt raised in the middle of a move or of the library's ingest could leave either
+    # half done. The figures so far are timed from the run's start.
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     try:
-        summary = runner.run()
-    except KeyboardInterrupt:  # Ctrl-C: the figures so far, timed from the run's start
-        summary = runner.summary(runner.record())
+        summary = runner.run(stop=stop.is_set)
     finally:
         runner.close()
     plot_progress({cfg.learner: runner.metrics.rows}, out / "progress.png",
