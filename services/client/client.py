@@ -60,10 +60,14 @@ class ProtocolClient:
             msg["goals"] = goals
         return self.get(self._engine_key(keys.ENGINE_MATCH), msg, S.Limit.PLAN)
 
+    @staticmethod
+    def since_request(version: int, epoch: str | None = None) -> dict[str, Any]:
+        """The question for the library changes after ``version`` of ``epoch``."""
+        return {"t": "since", "version": version, **({"epoch": epoch} if epoch else {})}
+
     def since(self, version: int, epoch: str | None = None) -> dict[str, Any]:
         """The library changes after ``version`` of ``epoch`` (some of them while ``more``)."""
-        msg = {"t": "since", "version": version, **({"epoch": epoch} if epoch else {})}
-        return self.get(self._engine_key(keys.ENGINE_SINCE), msg, S.Limit.CHANGES)
+        return self.get(self._engine_key(keys.ENGINE_SINCE), self.since_request(version, epoch), S.Limit.CHANGES)
 
     def snapshot(self, tries: int = 5) -> dict[str, Any]:
         """The whole library: every page of one frozen version, joined into one page.

@@ -146,7 +146,7 @@ class LibraryReplica:
                 return step == "done"
 
     def since_request(self) -> dict:
-        return {"t": "since", "version": self.library.version, **({"epoch": self.epoch} if self.epoch else {})}
+        return self.engine.since_request(self.library.version, self.epoch)
 
     def apply_since_async(self, reply: dict) -> bool:
         """Apply a catch-up reply that may be older than our version; False when it resynced."""
