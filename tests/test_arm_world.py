@@ -344,6 +344,43 @@ def test_plan_view_kernel_matches_reference_and_rays(world):
     assert (mine & tiny).sum() / tiny.sum() > 0.9
 
 
+def test_stick_drawing_matches_reference_follows_the_links_and_shows_the_block(world):
+    view = world.vision
+    world.reset(seed=8, options={"progress": 80})
+    world.step(np.array([20, 22, 12, 16, 25, 10, 16]))
+    sticks = world.sticks()
+    hull = view.capture(world._client)
+    drawn = view.capture(world._client, sticks)
+    armless = view.capture(world._client, np.zeros((0, 2, 3)))
+    assert not (armless == ARM).any()
+    assert np.array_equal(drawn, view.draw_sticks_reference(armless, sticks))
+    near_hull = np.zeros_like(hull, dtype=bool)  # the hulls' arm pixels and their 4-neighbours
+    arm = hull == ARM
+    near_hull[:] = arm
+    near_hull[1:] |= arm[:-1]
+    near_hull[:-1] |= arm[1:]
+    near_hull[:, 1:] |= arm[:, :-1]
+    near_hull[:, :-1] |= arm[:, 1:]
+    stick = drawn == ARM
+    assert 0 < stick.sum() < arm.sum() / 3
+    assert (stick & near_hull).sum() >= 0.9 * stick.sum()  # the lines run inside the links
+    world.reset(seed=8, options={"progress": 0})  # the grasp-ready pose: the hand over the block
+    assert (view.capture(world._client) == BLOCK).sum() == 0
+    assert (view.capture(world._client, world.sticks()) == BLOCK).sum() >= 3
+
+
+def test_both_motions_draw_the_same_sticks():
+    worlds = [ArmWorld(ArmConfig(motion=m, arm_drawing="stick", **QUIET), seed=0) for m in MOTIONS]
+    try:
+        for w in worlds:
+            w.reset(seed=4, options={"progress": 60})
+        assert np.allclose(worlds[0].sticks(), worlds[1].sticks(), atol=1e-6)
+        assert np.array_equal(worlds[0].plan_view(), worlds[1].plan_view())
+    finally:
+        for w in worlds:
+            w.close()
+
+
 # -- faults ----------------------------------------------------------------------------------------
 
 

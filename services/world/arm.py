@@ -24,6 +24,10 @@ from slearn.shared.channels import arm_layout
 from slearn.shared.world import World
 
 TCP_LINK = 11  # panda_grasptarget: between the fingertips
+ARM_BASE = (0.0, 0.0, 0.0)  # where the arm's base stands (its URDF origin)
+STICK_CHAIN = (0, 2, 3, 4, 6, 7)
+"""Links whose joint frames the stick drawing joins after the base: shoulder (joints 1, 2 share
+an origin), elbow, forearm, wrist (joints 5, 6 share one), flange; 7 is where the hand sits."""
 N_CMD = 7
 
 
@@ -113,6 +117,10 @@ class ArmConfig:
     """Dynamic motion: joint speed limit during a move, rad/s (links nearly inertia-free, as in the paper)."""
     joint_code_width: int = 1
     """Active channels per joint position (1 in the paper); >1 turns on that many neighbours."""
+    arm_drawing: str = "hull"
+    """How the plan view draws the arm: "hull" (the Panda's collision hulls, seen from above)
+    or "stick" (its links as lines between the joints, as the paper's display drew its arm:
+    the block stays in view under the hand)."""
     view_center: tuple[float, float] = (0.5, 0.0)
     """Centre of the overhead camera's window on the table, m."""
     view_size: float = 0.8
@@ -151,6 +159,8 @@ class ArmWorld(World):
             raise ValueError("n_magnitudes must be odd, so that the middle one is no step")
         if cfg.motion not in MOTIONS:
             raise ValueError(f"motion must be one of {sorted(MOTIONS)}, got {cfg.motion!r}")
+        if cfg.arm_drawing not in ("hull", "stick"):
+            raise ValueError(f"arm_drawing must be 'hull' or 'stick', got {cfg.arm_drawing!r}")
         self._declare_spaces()
         self.render_mode = render_mode
         half = cfg.n_magnitudes // 2
@@ -190,7 +200,7 @@ class ArmWorld(World):
             0, c.createCollisionShape(pb.GEOM_BOX, halfExtents=half),
             c.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=[0.75, 0.6, 0.45, 1]), [0.35, 0, -0.025],
         )
-        self.arm = c.loadURDF("franka_panda/panda.urdf", [0, 0, 0], useFixedBase=True)
+        self.arm = c.loadURDF("franka_panda/panda.urdf", list(ARM_BASE), useFixedBase=True)
         bh = np.asarray(cfg.block_size) / 2
         self.block = c.createMultiBody(
             cfg.block_mass, c.createCollisionShape(pb.GEOM_BOX, halfExtents=bh.tolist()),
@@ -399,7 +409,23 @@ class ArmWorld(World):
     def plan_view(self) -> np.ndarray:
         """The overhead camera's labels (50, 50) now (``vision.py``)."""
         frames = self.motion.piece_frames()
-        return self.vision.capture(self._bullet) if frames is None else self.vision.capture_at(*frames)
+        sticks = self.sticks() if self.config.arm_drawing == "stick" else None
+        if frames is None:
+            return self.vision.capture(self._bullet, sticks)
+        return self.vision.capture_at(*frames, sticks=sticks)
+
+    def sticks(self) -> np.ndarray:
+        """The arm as line segments (S, 2, 3): base, shoulder, elbow, wrist and flange joints
+        in a chain, the flange to the middle of the fingers, a bar across the fingers' roots
+        and each finger down to its tip (beside the point between the fingertips)."""
+        o = self.motion.link_origins()
+        chain = np.vstack([ARM_BASE, o[list(STICK_CHAIN)]])
+        left, right, target = o[FINGERS[0]], o[FINGERS[1]], o[TCP_LINK]
+        middle = 0.5 * (left + right)
+        return np.stack([
+            *np.stack([chain[:-1], chain[1:]], axis=1),
+            (chain[-1], middle), (left, right), (left, left + target - middle), (right, right + target - middle),
+        ])
 
     def _observe(self) -> np.ndarray:
         t0 = time.perf_counter()

@@ -180,6 +180,10 @@ class KinematicMotion:
         """Rotation (P, 3, 3) and position (P, 3) of the frame of each of the plan view's pieces."""
         return self._piece_rot, self._piece_pos
 
+    def link_origins(self) -> np.ndarray:
+        """Where each link's joint (URDF) frame is now, (L, 3): the stick drawing's points."""
+        return self._frame[:, :, 3]
+
     def sync(self) -> None:
         """Bring PyBullet's copy of the pose up to date, for the tools that read it (pictures,
         IK, tests): done at every move, it cost about 35 us, a fifth of the contact model's."""
@@ -261,6 +265,7 @@ class DynamicMotion:
         # are bound once (a measurable share of a move otherwise).
         self._step_sim, self._joint_states = c.stepSimulation, c.getJointStates
         self._contacts, self._motor = c.getContactPoints, c.setJointMotorControl2
+        self._n_links = c.getNumJoints(self.arm)
 
     def place(self, q7: np.ndarray) -> None:
         self.world._set_q(q7)
@@ -275,6 +280,11 @@ class DynamicMotion:
 
     def piece_frames(self) -> None:
         """The plan view reads the link frames from PyBullet."""
+
+    def link_origins(self) -> np.ndarray:
+        """Where each link's joint (URDF) frame is now, (L, 3), from PyBullet."""
+        states = self._client.getLinkStates(self.arm, list(range(self._n_links)), computeForwardKinematics=1)
+        return np.array([st[4] for st in states])
 
     def base(self) -> np.ndarray:
         """Step from the last target while the joint tracks it, from where it is when something

@@ -209,7 +209,7 @@ class PlanView:
         self.center = np.asarray(center, dtype=np.float64)
         self.size = float(size)
         self.pieces: list[Piece] = []
-        self._packed = None
+        self._packed: dict = {}
         self._index = None
         self.set_misalignment()
 
@@ -217,28 +217,31 @@ class PlanView:
 
     def add_body(self, client, body: int, label: int) -> None:
         self.pieces.extend(body_pieces(client, body, label))
-        self._packed = self._index = None
+        self._packed, self._index = {}, None
 
     def remove_body(self, body: int) -> None:
         self.pieces = [pc for pc in self.pieces if pc.body != body]
-        self._packed = self._index = None
+        self._packed, self._index = {}, None
 
-    def _pack(self):
-        """All pieces' planes and vertices in flat arrays, the form the kernel reads."""
-        if self._packed is None:
-            planes = [np.c_[pc.hull.normals, pc.hull.offsets] for pc in self.pieces]
-            verts = [pc.hull.vertices for pc in self.pieces]
-            edges = [pc.hull.edges for pc in self.pieces]
-            self._packed = (
+    def _pack(self, skip: int | None = None):
+        """The planes and vertices of every piece (but those labelled ``skip``) in flat arrays,
+        the form the kernel reads, and which pieces they are."""
+        if skip not in self._packed:
+            keep = np.array([k for k, pc in enumerate(self.pieces) if pc.label != skip], dtype=np.int64)
+            pieces = [self.pieces[k] for k in keep]
+            planes = [np.c_[pc.hull.normals, pc.hull.offsets] for pc in pieces]
+            verts = [pc.hull.vertices for pc in pieces]
+            edges = [pc.hull.edges for pc in pieces]
+            self._packed[skip] = keep, (
                 np.ascontiguousarray(np.vstack(planes)),
                 np.r_[0, np.cumsum([len(p) for p in planes])].astype(np.int64),
                 np.ascontiguousarray(np.vstack(verts)),
                 np.r_[0, np.cumsum([len(v) for v in verts])].astype(np.int64),
-                np.array([pc.label for pc in self.pieces], dtype=np.int8),
+                np.array([pc.label for pc in pieces], dtype=np.int8),
                 np.ascontiguousarray(np.vstack(edges)),
                 np.r_[0, np.cumsum([len(e) for e in edges])].astype(np.int64),
             )
-        return self._packed
+        return self._packed[skip]
 
     def poses(self, client) -> tuple[np.ndarray, np.ndarray]:
         """World rotation (P, 3, 3) and position (P, 3) of each piece's link frame, from PyBullet."""
@@ -281,17 +284,46 @@ class PlanView:
         self.pixel_y = self._origin[1] + up[:, None] * self._up_axis[1] + right[None, :] * self._right_axis[1]
         self._frame = np.r_[self._origin, self._up_axis, self._right_axis, s].astype(np.float64)
 
-    def capture(self, client) -> np.ndarray:
+    def capture(self, client, sticks: np.ndarray | None = None) -> np.ndarray:
         """Labels (n, n) of the top-most body at each pixel centre (the fast kernel)."""
-        return self.capture_at(*self.poses(client))
+        return self.capture_at(*self.poses(client), sticks=sticks)
 
-    def capture_at(self, rots: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    def capture_at(self, rots: np.ndarray, pos: np.ndarray, sticks: np.ndarray | None = None) -> np.ndarray:
         """:meth:`capture` with the pieces' frames given (rotations (P, 3, 3), positions (P, 3)),
-        where the caller has them (the kinematic arm's own forward kinematics)."""
-        from slearn.services.world.raster import kernel
+        where the caller has them (the kinematic arm's own forward kinematics).
+
+        With ``sticks`` (S, 2, 3), the arm is drawn as those line segments (world end points)
+        instead of its hulls, as the paper's display drew its arm: a pixel whose centre is
+        within half a pixel of a segment's plan is arm, unless it is block (a line has no
+        width to hide a body with)."""
+        from slearn.services.world.raster import draw_sticks, kernel
 
         out = np.zeros((self.resolution, self.resolution), dtype=np.int8)
-        kernel()(*self._pack(), rots, pos, self.pixel_x, self.pixel_y, self._frame, out)
+        keep, packed = self._pack(None if sticks is None else ARM)
+        kernel()(*packed, rots[keep], pos[keep], self.pixel_x, self.pixel_y, self._frame, out)
+        if sticks is not None:
+            draw_sticks()(self.stick_pixels(sticks), out, ARM, BLOCK)
+        return out
+
+    def stick_pixels(self, sticks: np.ndarray) -> np.ndarray:
+        """Segments (S, 2, 3) in world coordinates as (S, 4): row and column of each end, in
+        pixel units (pixel (r, c) has its centre at (r, c))."""
+        rel = np.asarray(sticks, dtype=np.float64)[:, :, :2] - self._origin
+        n, s = self.resolution, self.size
+        rows = (s / 2 - rel @ self._up_axis) * n / s - 0.5
+        cols = (rel @ self._right_axis + s / 2) * n / s - 0.5
+        return np.ascontiguousarray(np.c_[rows[:, 0], cols[:, 0], rows[:, 1], cols[:, 1]])
+
+    def draw_sticks_reference(self, labels: np.ndarray, sticks: np.ndarray) -> np.ndarray:
+        """:meth:`capture_at`'s stick drawing by plain NumPy over every pixel: the readable
+        version, for tests."""
+        out = labels.copy()
+        rr, cc = np.mgrid[0 : self.resolution, 0 : self.resolution].astype(np.float64)
+        for r0, c0, r1, c1 in self.stick_pixels(sticks):
+            dr, dc = r1 - r0, c1 - c0
+            t = np.clip(((rr - r0) * dr + (cc - c0) * dc) / max(dr * dr + dc * dc, 1e-12), 0.0, 1.0)
+            near = (rr - r0 - t * dr) ** 2 + (cc - c0 - t * dc) ** 2 <= 0.25
+            out[near & (out != BLOCK)] = ARM
         return out
 
     def capture_reference(self, client) -> tuple[np.ndarray, np.ndarray]:
