@@ -437,7 +437,10 @@ class ArmWorld(World):
         width = self.config.joint_code_width
         offsets, sizes = self._joint_groups
         frac = (q - self.lower) / (self.upper - self.lower)
-        bins = np.minimum(np.maximum((frac * sizes).astype(np.int64), 0), sizes - 1)  # int() truncates alike
+        # Bins are centred on the multiples of the bin width from the lower limit, so that the middle of a
+        # joint's range (0 rad for the symmetric ones, where the start poses hold joints 1 and 5) is the
+        # middle of a bin, not an edge that a rounding error would flip.
+        bins = np.minimum(np.maximum(np.floor(frac * sizes + 0.5).astype(np.int64), 0), sizes - 1)
         if width == 1:
             obs[offsets + bins] = 1
         else:

@@ -277,7 +277,11 @@ class PlanView:
         c, si = np.cos(self.rotation), np.sin(self.rotation)
         self._up_axis = np.array([c, si])  # image "up": +x (away from the robot), rotated
         self._right_axis = np.array([si, -c])  # image "right": -y, rotated likewise
-        self._origin = self.center + self.shift
+        # The window's centre is the centre of pixel (n/2, n/2), not a pixel corner: the block's
+        # nominal place and the symmetric start pose then lie mid-pixel, where a rounding error
+        # in the pose cannot flip a whole line of pixels from one side of an edge to the other.
+        # (+x up, -y right, before any rotation: a turned camera turns about the same point.)
+        self._origin = self.center + self.shift + 0.5 * (s / n) * np.array([1.0, 1.0]) * (n % 2 == 0)
         up = s / 2 - (np.arange(n) + 0.5) * s / n
         right = (np.arange(n) + 0.5) * s / n - s / 2
         self.pixel_x = self._origin[0] + up[:, None] * self._up_axis[0] + right[None, :] * self._right_axis[0]
