@@ -121,6 +121,8 @@ class ArmConfig:
     """How the plan view draws the arm: "hull" (the Panda's collision hulls, seen from above)
     or "stick" (its links as lines between the joints, as the paper's display drew its arm:
     the block stays in view under the hand)."""
+    stick_radius: float = 0.5
+    """Stick drawing: a pixel is arm when its centre is within this many pixels of a link's line."""
     view_center: tuple[float, float] = (0.5, 0.0)
     """Centre of the overhead camera's window on the table, m."""
     view_size: float = 0.8
@@ -410,9 +412,10 @@ class ArmWorld(World):
         """The overhead camera's labels (50, 50) now (``vision.py``)."""
         frames = self.motion.piece_frames()
         sticks = self.sticks() if self.config.arm_drawing == "stick" else None
+        radius = self.config.stick_radius
         if frames is None:
-            return self.vision.capture(self._bullet, sticks)
-        return self.vision.capture_at(*frames, sticks=sticks)
+            return self.vision.capture(self._bullet, sticks, radius)
+        return self.vision.capture_at(*frames, sticks=sticks, radius=radius)
 
     def sticks(self) -> np.ndarray:
         """The arm as line segments (S, 2, 3): base, shoulder, elbow, wrist and flange joints

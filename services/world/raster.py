@@ -250,21 +250,21 @@ def _world_planes(planes, pstart, k, r, t, world):
         world[i, 3] = p[3] + world[i, 0] * t[0] + world[i, 1] * t[1] + world[i, 2] * t[2]
 
 
-def _sticks(seg, out, label, keep):
-    """Mark ``label`` at every pixel whose centre lies within half a pixel of a segment of
+def _sticks(seg, radius, out, label, keep):
+    """Mark ``label`` at every pixel whose centre lies within ``radius`` pixels of a segment of
     ``seg`` (S, 4: row and column of both ends), except where ``out`` holds ``keep``."""
     n_rows, n_cols = out.shape
     for s in range(seg.shape[0]):
         r0, c0, r1, c1 = seg[s, 0], seg[s, 1], seg[s, 2], seg[s, 3]
         dr, dc = r1 - r0, c1 - c0
         length2 = max(dr * dr + dc * dc, 1e-12)
-        lo_r, hi_r = max(int(math.floor(min(r0, r1) - 0.5)), 0), min(int(math.ceil(max(r0, r1) + 0.5)), n_rows - 1)
-        lo_c, hi_c = max(int(math.floor(min(c0, c1) - 0.5)), 0), min(int(math.ceil(max(c0, c1) + 0.5)), n_cols - 1)
+        lo_r, hi_r = max(int(math.floor(min(r0, r1) - radius)), 0), min(int(math.ceil(max(r0, r1) + radius)), n_rows - 1)
+        lo_c, hi_c = max(int(math.floor(min(c0, c1) - radius)), 0), min(int(math.ceil(max(c0, c1) + radius)), n_cols - 1)
         for row in range(lo_r, hi_r + 1):
             for col in range(lo_c, hi_c + 1):
                 t = min(max(((row - r0) * dr + (col - c0) * dc) / length2, 0.0), 1.0)
                 er, ec = row - r0 - t * dr, col - c0 - t * dc
-                if er * er + ec * ec <= 0.25 and out[row, col] != keep:
+                if er * er + ec * ec <= radius * radius and out[row, col] != keep:
                     out[row, col] = label
 
 

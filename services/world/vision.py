@@ -288,25 +288,26 @@ class PlanView:
         self.pixel_y = self._origin[1] + up[:, None] * self._up_axis[1] + right[None, :] * self._right_axis[1]
         self._frame = np.r_[self._origin, self._up_axis, self._right_axis, s].astype(np.float64)
 
-    def capture(self, client, sticks: np.ndarray | None = None) -> np.ndarray:
+    def capture(self, client, sticks: np.ndarray | None = None, radius: float = 0.5) -> np.ndarray:
         """Labels (n, n) of the top-most body at each pixel centre (the fast kernel)."""
-        return self.capture_at(*self.poses(client), sticks=sticks)
+        return self.capture_at(*self.poses(client), sticks=sticks, radius=radius)
 
-    def capture_at(self, rots: np.ndarray, pos: np.ndarray, sticks: np.ndarray | None = None) -> np.ndarray:
+    def capture_at(self, rots: np.ndarray, pos: np.ndarray, sticks: np.ndarray | None = None,
+                   radius: float = 0.5) -> np.ndarray:
         """:meth:`capture` with the pieces' frames given (rotations (P, 3, 3), positions (P, 3)),
         where the caller has them (the kinematic arm's own forward kinematics).
 
         With ``sticks`` (S, 2, 3), the arm is drawn as those line segments (world end points)
         instead of its hulls, as the paper's display drew its arm: a pixel whose centre is
-        within half a pixel of a segment's plan is arm, unless it is block (a line has no
-        width to hide a body with)."""
+        within ``radius`` pixels of a segment's plan is arm, unless it is block (a drawn line
+        hides no body)."""
         from slearn.services.world.raster import draw_sticks, kernel
 
         out = np.zeros((self.resolution, self.resolution), dtype=np.int8)
         keep, packed = self._pack(None if sticks is None else ARM)
         kernel()(*packed, rots[keep], pos[keep], self.pixel_x, self.pixel_y, self._frame, out)
         if sticks is not None:
-            draw_sticks()(self.stick_pixels(sticks), out, ARM, BLOCK)
+            draw_sticks()(self.stick_pixels(sticks), float(radius), out, ARM, BLOCK)
         return out
 
     def stick_pixels(self, sticks: np.ndarray) -> np.ndarray:
@@ -318,7 +319,7 @@ class PlanView:
         cols = (rel @ self._right_axis + s / 2) * n / s - 0.5
         return np.ascontiguousarray(np.c_[rows[:, 0], cols[:, 0], rows[:, 1], cols[:, 1]])
 
-    def draw_sticks_reference(self, labels: np.ndarray, sticks: np.ndarray) -> np.ndarray:
+    def draw_sticks_reference(self, labels: np.ndarray, sticks: np.ndarray, radius: float = 0.5) -> np.ndarray:
         """:meth:`capture_at`'s stick drawing by plain NumPy over every pixel: the readable
         version, for tests."""
         out = labels.copy()
@@ -326,7 +327,7 @@ class PlanView:
         for r0, c0, r1, c1 in self.stick_pixels(sticks):
             dr, dc = r1 - r0, c1 - c0
             t = np.clip(((rr - r0) * dr + (cc - c0) * dc) / max(dr * dr + dc * dc, 1e-12), 0.0, 1.0)
-            near = (rr - r0 - t * dr) ** 2 + (cc - c0 - t * dc) ** 2 <= 0.25
+            near = (rr - r0 - t * dr) ** 2 + (cc - c0 - t * dc) ** 2 <= radius * radius
             out[near & (out != BLOCK)] = ARM
         return out
 
