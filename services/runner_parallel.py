@@ -4,7 +4,8 @@ The parallel runner of the system (Sample Factory's ``runner_parallel``): the sa
 a user starts by hand on several machines, started here on one, talking over a local Zenoh
 router on loopback with multicast scouting off. It shows one live progress line (moves,
 moves/s, p per world and overall, success rate over the last 100 moves, library size,
-restarts), stops cleanly after ``--moves`` or ``--minutes`` or on Ctrl-C / SIGTERM (the
+restarts; under the pool's curriculum, the default, p is the pool's one p and n_s its
+successes in the last 100 moves of all Worlds), stops cleanly after ``--moves`` or ``--minutes`` or on Ctrl-C / SIGTERM (the
 engine saves the library), and writes into the run folder ``metrics.jsonl``,
 ``progress.png`` (the paper's Fig. 4: progress p against moves, overall and per world),
 ``summary.json`` and the logs of every process (``logs/``). The library stays in
@@ -141,6 +142,9 @@ class Monitor:
                 pid, moves = S.field(msg, "planner", str), S.integer(msg, "moves", 0, 2**62)
                 for w in S.field(msg, "worlds", dict).values():
                     S.number(w, "p", 0, 100), S.number(w, "success_rate", 0, 1)
+                pool = S.field(msg, "pool", (dict, type(None)), None)
+                if pool is not None:
+                    S.decode_curriculum(pool)
             except (S.ProtocolError, AttributeError, TypeError) as e:
                 self.rejected += 1
                 log.warning("a progress message rejected: %s", e)
@@ -170,9 +174,14 @@ class Monitor:
         moves = self.moves()
         elapsed = time.monotonic() - t0
         library = max([int(m.get("library", 0)) for m in self.latest.values()] or [0])
+        # The pool's curriculum as the planner that heard the most of it reports it.
+        pool = max((m["pool"] for m in self.latest.values() if m.get("pool")), key=lambda c: c["moves"], default=None)
+        p = pool["p"] if pool else (sum(ps) / len(ps) if ps else 0.0)
         return {"moves": self.moves_before + moves, "seconds": round(self.seconds_before + elapsed, 2),
                 "moves_per_s": moves / max(elapsed, 1e-9),
-                "p": sum(ps) / len(ps) if ps else 0.0, "p_workers": ps, "p_by_world": dict(zip(ids, ps)),
+                "p": p, "p_workers": ps, "p_by_world": dict(zip(ids, ps)),
+                "pool": pool is not None, "pool_n_s": pool["n_s"] if pool else None,
+                "pool_moves": pool["moves"] if pool else None,
                 "success_rate": sum(rates) / len(rates) if rates else 0.0, "library": library,
                 "pending_episodes": sum(int(m.get("pending_episodes", 0)) for m in self.latest.values())}
 

@@ -5,6 +5,12 @@
 n_s is the number of successful target reaches in the last 100 moves, n_t = 5 a threshold,
 alpha = 0.0025 an adaptation rate. p is updated after every move and clamped to [0, 100].
 The World draws each task start uniformly from [0, p] (the World's ``reset`` does it).
+
+Whose moves: with ``scope = "pool"`` (the default) every World of a run is one body of one
+robot, and Eq. 2 runs once over the pooled stream of moves, in the order the S-Learning
+Engine ingests their episodes (:meth:`Curriculum.update_episode`); every World draws its
+starts from that one p. With ``scope = "world"`` each World keeps its own p, as the paper's
+single arm does. One World alone is the same under both.
 """
 
 from __future__ import annotations
@@ -28,6 +34,15 @@ class CurriculumConfig:
     p_max: float = 100.0
     p_start: float = 0.0
     """Progress at the first move."""
+    scope: str = "pool"
+    """Whose moves Eq. 2 counts: "pool" (every World's, one p for all) or "world" (each its own p)."""
+
+    def __post_init__(self):
+        if self.scope not in SCOPES:
+            raise ValueError(f"[curriculum] scope must be one of {SCOPES}, got {self.scope!r}")
+
+
+SCOPES = ("pool", "world")
 
 
 class Curriculum:
@@ -51,6 +66,34 @@ class Curriculum:
         self.p = step(self.p, self.n_s, c.alpha, c.n_t, c.p_min, c.p_max)
         return self.p
 
+    def update_episode(self, moves: int, reached: bool) -> float:
+        """Record the moves of one episode in order: each but the last missed the goals, the last
+        reached them when ``reached``; the new p."""
+        for i in range(moves):
+            self.update(reached and i == moves - 1)
+        return self.p
+
+    def state(self) -> dict:
+        """What restores this curriculum (:meth:`restore`): p, the moves counted, the window."""
+        return {"p": self.p, "moves": self.moves, "window": bytes(self._window)}
+
+    @classmethod
+    def restore(cls, config: CurriculumConfig | None, state: dict | None) -> Curriculum:
+        """The curriculum :meth:`state` described (a fresh one for None); ValueError when malformed."""
+        cur = cls(config)
+        if state is None:
+            return cur
+        p, moves, window = state.get("p"), state.get("moves"), state.get("window")
+        c = cur.config
+        if (not isinstance(p, (int, float)) or isinstance(p, bool) or not c.p_min <= p <= c.p_max
+                or not isinstance(moves, int) or isinstance(moves, bool) or moves < 0
+                or not isinstance(window, bytes) or len(window) > c.window or set(window) - {0, 1}):
+            raise ValueError(f"not a curriculum state: {state!r:.200}")
+        cur.p, cur.moves = float(p), moves
+        cur._window.extend(bool(b) for b in window)
+        cur.n_s = sum(window)
+        return cur
+
     @property
     def success_rate(self) -> float:
         """Successes per move over the window (n_s / window length so far)."""
@@ -61,3 +104,43 @@ def step(p: float, n_s: int, alpha: float = 0.0025, n_t: int = 5, p_min: float =
     """One application of Eq. 2, clamped to [p_min, p_max]."""
     p_hat = p + alpha * (min(n_s, 2 * n_t) - n_t)
     return min(max(p_hat, p_min), p_max)
+
+
+@dataclass
+class PoolProgress:
+    """The pool's curriculum (Eq. 2 over every World's moves) as last heard from where it runs."""
+
+    p: float | None = None
+    """The pool's p; None until first heard."""
+    n_s: int = 0
+    """Successes in the pool's last ``window`` moves."""
+    moves: int = 0
+    """Moves the pool's Eq. 2 has counted."""
+
+
+class PoolShare:
+    """One World's part in the pooled curriculum (scope "pool", section II.C.2 over the pool).
+
+    Its starts are drawn from the pool's p, which Eq. 2 moves where the moves are pooled; the
+    World's own moves fill only its own window of successes (``success_rate``), not p.
+    """
+
+    def __init__(self, pool: PoolProgress, config: CurriculumConfig | None = None):
+        self.pool = pool
+        self._own = Curriculum(config)
+
+    @property
+    def p(self) -> float:
+        return self._own.config.p_start if self.pool.p is None else self.pool.p
+
+    def update(self, success: bool) -> float:
+        self._own.update(success)
+        return self.p
+
+    @property
+    def n_s(self) -> int:
+        return self._own.n_s
+
+    @property
+    def success_rate(self) -> float:
+        return self._own.success_rate

@@ -26,6 +26,7 @@ PLANNER_ALIVE = "planner/{id}/alive"
 # Engine.
 ENGINE_INGEST = "engine/{id}/ingest"  # queryable: an episode in, an acknowledgement out
 ENGINE_CHANGES = "engine/{id}/changes"  # Engine publishes library changes
+ENGINE_CURRICULUM = "engine/{id}/curriculum"  # Engine publishes the pool's p (Eq. 2 over every World)
 ENGINE_SINCE = "engine/{id}/since"  # queryable: changes after a version (replica catch-up)
 ENGINE_MATCH = "engine/{id}/match"  # queryable: state(s) and goals in, a plan out
 ENGINE_STATS = "engine/{id}/stats"  # queryable

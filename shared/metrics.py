@@ -44,7 +44,9 @@ def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
 
 def progress_line(row: dict[str, Any]) -> str:
     parts = [f"moves {row['moves']:>9,}", f"moves/s {row.get('moves_per_s', 0):>7,.0f}", f"p {row['p']:6.2f}"]
-    if "p_workers" in row:
+    if row.get("pool"):  # one p for every World: theirs would repeat it
+        parts.append(f"(pool: n_s {row['pool_n_s']:>3} of the last 100 moves)")
+    elif "p_workers" in row:
         parts.append("[" + " ".join(f"{p:5.1f}" for p in row["p_workers"]) + "]")
     parts.append(f"success {row.get('success_rate', 0) * 100:5.1f}%")
     if "library" in row:

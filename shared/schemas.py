@@ -46,6 +46,8 @@ class Limit:
     """``planner/<id>/goals``."""
     PROGRESS = 256 * KB
     """``planner/<id>/progress``."""
+    CURRICULUM = 4 * KB
+    """``engine/<id>/curriculum``: the pool's p."""
     EPISODE = 4 * MB
     """An ingest request: one episode or a batch of them."""
     ACK = 256 * KB
@@ -267,6 +269,14 @@ def decode_episode(msg: dict, layout: ChannelLayout, n_actuators: int, n_magnitu
                             + ("" if "goals" in msg else " (the goal flag: the episode names no goals)"))
     ep = Episode(states, commands, goal, plans, worker, number(msg, "progress", 0, 100, 0.0))
     return ep_id, ep
+
+
+# -- the pool's curriculum (Engine -> Planners) ----------------------------------------
+
+
+def decode_curriculum(msg: dict) -> tuple[float, int, int]:
+    """The (p, n_s, moves) of a publication on ``engine/<id>/curriculum`` (Eq. 2 over the pool)."""
+    return (number(msg, "p", 0.0, 100.0), integer(msg, "n_s", 0, 2**31), integer(msg, "moves", 0, 2**62))
 
 
 # -- library changes (Engine -> replicas) -------------------------------------------------

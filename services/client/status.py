@@ -46,12 +46,17 @@ def render(st: dict) -> str:
         lines.append(f"library: {lib['sequences']} sequences ({lib['success_sequences']} success, "
                      f"{lib['failure_sequences']} failure), {lib['states']} states, version {lib['version']}, "
                      f"{lib['episodes']} episodes; errors {e['errors_total']}")
+        c = e.get("curriculum")
+        if c:
+            lines.append(f"pool curriculum: p {c['p']:.2f}, n_s {c['n_s']} of the last 100 moves, "
+                         f"{c['moves']:,} moves counted (Eq. 2 over every World)")
     for pid, ps in st["planner_stats"].items():
         if "error" in ps:
             lines.append(f"planner {pid}: {ps['error']}")
             continue
+        scope = "the pool's p" if ps.get("scope", "world") == "pool" else "a p per world"
         lines.append(f"planner {pid}: {ps['moves']} moves, library replica {ps['library']} (version {ps['version']}), "
-                     f"{ps['pending_episodes']} episodes pending")
+                     f"{ps['pending_episodes']} episodes pending, {scope}")
         for wid, w in ps["worlds"].items():
             lines.append(f"  world {wid}: p {w['p']:.2f}, {w['moves']} moves, success {w['success_rate'] * 100:.0f}% "
                          f"of the last 100, {'alive' if w['alive'] else 'GONE'}")

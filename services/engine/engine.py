@@ -10,6 +10,8 @@ capacity benchmark drive it directly. It
 - keeps the last ``history`` changes so a replica that missed some catches up (``since``)
   and serves a frozen, paged copy of the whole library to a replica that starts (``snapshot``);
 - answers match queries for any client (``match``) and stats (``stats``);
+- runs the pool's curriculum, Eq. 2 over every World's moves in the order their episodes
+  are ingested, journaled with them (``curriculum``; docs/design.md says why here);
 - counts every malformed request by kind and code; none of them touches the library.
 """
 
@@ -29,6 +31,7 @@ from slearn.services.engine.epochs import Epochs
 from slearn.services.engine.storage import Storage
 from slearn.shared import schemas as S
 from slearn.shared.channels import ChannelLayout
+from slearn.shared.curriculum import Curriculum, CurriculumConfig
 from slearn.shared.goals import GoalSet, flag_goal
 from slearn.shared.library import LibraryConfig, SequenceLibrary
 from slearn.shared.plans import SELECT_RULES, GoalView, select_plan
@@ -60,6 +63,8 @@ class EngineConfig:
     storage_retry_s: float = 5.0
     """Seconds between two tries of a journal or snapshot write that failed (a full disk)."""
     library: LibraryConfig = field(default_factory=LibraryConfig)
+    curriculum: CurriculumConfig = field(default_factory=CurriculumConfig)
+    """Eq. 2 of the pool's curriculum (the [curriculum] settings every service shares)."""
 
 
 class Engine:
@@ -75,6 +80,8 @@ class Engine:
         # World holds a command and executes it with the next one (services/world/arm.py).
         self.max_commands = 2 * int(world.get("max_moves", 10))
         self.library = SequenceLibrary(self.layout.size, cfg.library)
+        self.curriculum = Curriculum(cfg.curriculum)
+        """The pool's Eq. 2: one update per move of every ingested episode, in ingest order."""
         self.history: deque[tuple[int, dict]] = deque(maxlen=cfg.history)
         self.seen: OrderedDict[str, None] = OrderedDict()
         self.errors: dict[str, int] = {}
@@ -105,6 +112,7 @@ class Engine:
 
     def _install(self, state) -> None:
         self.library, self.seen, self.history = state.library, state.seen, state.history
+        self.curriculum = state.curriculum
         self._views.clear()
         self._frozen = None
 
@@ -124,6 +132,7 @@ class Engine:
             "sequences": self._frozen_copy(),
             "counters": vars(self.library.counters),
             "episode_ids": list(self.seen),
+            "curriculum": self.curriculum.state(),
         }
 
     def write_snapshot(self) -> Path | None:
@@ -243,8 +252,11 @@ class Engine:
             self.history.append((self.library.version - len(changes) + 1 + i, enc))
         self._remember(ep_id)
         self.counts["episodes"] += 1
+        moves = len(episode.states) - 1
+        self.curriculum.update_episode(moves, episode.goal_reached)
         if self.storage:
-            self.storage.append({"t": "episode", "id": ep_id, "changes": changes, "version": self.library.version})
+            self.storage.append({"t": "episode", "id": ep_id, "changes": changes, "version": self.library.version,
+                                 "moves": moves, "goal": bool(episode.goal_reached)})
         return changes
 
     # -- queries ------------------------------------------------------------------------
@@ -344,10 +356,20 @@ class Engine:
             "requests": dict(self.counts),
             "errors": dict(self.errors),
             "errors_total": sum(self.errors.values()),
+            "curriculum": self.curriculum_dict(),
             "world": self.world,
             "config": {k: v for k, v in asdict(self.config).items() if k != "library"},
             "library_config": asdict(self.config.library),
         }
+
+    def curriculum_dict(self) -> dict[str, Any]:
+        """The pool's curriculum: p, n_s of the last window, moves counted."""
+        c = self.curriculum
+        return {"p": c.p, "n_s": c.n_s, "moves": c.moves}
+
+    def curriculum_message(self) -> bytes:
+        """The publication on ``engine/<id>/curriculum`` (planners draw every start from its p)."""
+        return S.pack({"t": "curriculum", "engine": self.config.id, **self.curriculum_dict()})
 
     def stats(self, payload: bytes) -> bytes:
         try:

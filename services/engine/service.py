@@ -1,7 +1,8 @@
 """`slearn engine`: the S-Learning Engine as a Zenoh service, the library's single writer.
 
 It declares the queryables ``engine/<id>/{ingest,match,stats,snapshot,since}``, publishes
-``engine/<id>/changes`` and holds the liveliness token ``engine/<id>/alive`` (keys under
+``engine/<id>/changes`` and the pool's curriculum ``engine/<id>/curriculum`` (after every
+ingest batch and each second), and holds the liveliness token ``engine/<id>/alive`` (keys under
 ``slearn/<namespace>/``, see docs/protocol.md). Zenoh callbacks only enqueue; one worker
 thread handles the queue, so the library has one writer and no locks, and ingest requests
 that arrive together are journaled with one fsync (group commit) before they are answered.
@@ -22,6 +23,7 @@ from slearn.services.engine.engine import Engine, EngineConfig
 from slearn.shared import config as configfile
 from slearn.shared import keys
 from slearn.shared import schemas as S
+from slearn.shared.curriculum import CurriculumConfig
 from slearn.shared.library import LibraryConfig
 
 log = logging.getLogger("slearn.engine")
@@ -31,6 +33,8 @@ REQUEST_TOPICS = {"ingest": keys.ENGINE_INGEST, "match": keys.ENGINE_MATCH, "sta
 MAX_QUEUE = 10_000
 MAX_GROUP = 256
 """Most queued requests handled together (their ingests journaled with one fsync)."""
+CURRICULUM_EVERY_S = 1.0
+"""The pool's curriculum is published at least this often (for a planner that just started)."""
 
 
 class EngineService:
@@ -48,6 +52,8 @@ class EngineService:
         ]
         self.changes = session.declare_publisher(keys.key(ns, keys.ENGINE_CHANGES, eid))
         self.token = session.liveliness().declare_token(keys.key(ns, keys.ENGINE_ALIVE, eid))
+        self.curriculum = session.declare_publisher(keys.key(ns, keys.ENGINE_CURRICULUM, eid))
+        self._curriculum_at = 0.0  # when the pool's curriculum was last published
         # The queries answered one by one (ingest is answered in batches, in _dispatch).
         self._answers = {"match": engine.match, "snapshot": engine.snapshot, "since": engine.since,
                          "stats": lambda payload: _with_service_counts(engine.stats(payload), self)}
@@ -64,6 +70,8 @@ class EngineService:
     def serve(self, stop: threading.Event) -> None:
         while not stop.is_set():
             self.engine.tick()  # storage retries and due snapshots run on this thread too: one writer
+            if time.monotonic() - self._curriculum_at >= CURRICULUM_EVERY_S:
+                self._publish_curriculum()
             try:
                 first = self.inbox.get(timeout=0.2)
             except queue.Empty:
@@ -94,15 +102,21 @@ class EngineService:
                 self.changes.put(pub)
             for q, reply in zip(ingest, replies):
                 _answer(q, reply)
+            self._publish_curriculum()
         for kind, q in batch:
             if kind != "ingest":
                 _answer(q, self._answers[kind](_payload(q)))
+
+    def _publish_curriculum(self) -> None:
+        self._curriculum_at = time.monotonic()
+        self.curriculum.put(self.engine.curriculum_message())
 
     def close(self) -> None:
         self.token.undeclare()
         for d in self._decls:
             d.undeclare()
         self.changes.undeclare()
+        self.curriculum.undeclare()
 
 
 def _payload(query) -> bytes:
@@ -146,6 +160,7 @@ def config_from_args(args) -> EngineConfig:
     data = configfile.load(args.settings)
     cfg = configfile.build(EngineConfig, {k: v for k, v in data.get("engine", {}).items()}, "engine")
     cfg.library = configfile.build(LibraryConfig, data.get("library"), "library")
+    cfg.curriculum = configfile.build(CurriculumConfig, data.get("curriculum"), "curriculum")
     cfg.id = keys.check_id(args.id)
     if args.data:
         cfg.data_dir = args.data

@@ -35,6 +35,7 @@ from typing import Any, Callable
 from slearn.services.engine.epochs import Epochs
 from slearn.services.engine.journal import Journal, Stored
 from slearn.shared import schemas as S
+from slearn.shared.curriculum import Curriculum
 from slearn.shared.library import SequenceLibrary
 
 log = logging.getLogger("slearn.engine")
@@ -53,6 +54,8 @@ class Rebuilt:
     lost_records: int = 0
     """Acknowledged records that could not be read back (at least 1 where the count is unknown)."""
     lost_ids: list[str] = field(default_factory=list)
+    curriculum: Curriculum = field(default_factory=Curriculum)
+    """The pool's Eq. 2 after the snapshot's state and every replayed episode's moves."""
 
 
 def rebuild(stored: Stored, layout, n_actuators: int, n_magnitudes: int, config) -> Rebuilt:
@@ -70,6 +73,7 @@ def rebuild(stored: Stored, layout, n_actuators: int, n_magnitudes: int, config)
         for i in snap.get("episode_ids", []):
             out.seen[i] = None
         out.epochs = Epochs(snap.get("epochs", []))
+    out.curriculum = restore_curriculum(snap, config.curriculum)
     first_lost = stored.first_lost
     for rec in stored.records:
         if first_lost is not None and out.good_version is None and rec["n"] > first_lost:
@@ -94,6 +98,8 @@ def rebuild(stored: Stored, layout, n_actuators: int, n_magnitudes: int, config)
             out.history.append((lib.version, enc))
         lib.counters.episodes += 1
         out.seen[rec["id"]] = None
+        if isinstance(rec.get("moves"), int) and rec["moves"] >= 0:  # records written before the pool's curriculum lack it
+            out.curriculum.update_episode(rec["moves"], rec.get("goal") is True)
         if out.good_version is None and lib.version != rec.get("version"):
             log.error("journal record %d ends at version %d, not %s: the history differs from here",
                       rec["n"], lib.version, rec.get("version"))
@@ -105,6 +111,16 @@ def rebuild(stored: Stored, layout, n_actuators: int, n_magnitudes: int, config)
     out.lost_records += sum((b - a) if b is not None else 1 for a, b in stored.lost)
     out.lost_ids = [i for i in stored.lost_ids if i not in out.seen] + out.lost_ids
     return out
+
+
+def restore_curriculum(snap: dict | None, config) -> Curriculum:
+    """The pool's curriculum a snapshot holds; a fresh one when it holds none or a malformed one."""
+    try:
+        return Curriculum.restore(config, None if snap is None else snap.get("curriculum"))
+    except ValueError as e:
+        log.error("the snapshot's curriculum is unreadable (%s): the pool's p starts again at %s", e,
+                  config.p_start)
+        return Curriculum(config)
 
 
 class Storage:

@@ -1,11 +1,14 @@
 """`slearn planner`: Planner + Agent (sections II.A.1, II.A.2) for one or more Worlds.
 
-For every World it drives (discovered by their liveliness tokens) it keeps a Planner with
-its own curriculum p (Eq. 2) and runs the move loop: a state arrives, one control step
+For every World it drives (discovered by their liveliness tokens) it keeps a Planner and
+runs the move loop: a state arrives, one control step
 (``shared/control.py``, the serial runner's too) has the Planner match it against the local
 library replica (or explore), the command goes back; at the end of a task the episode goes
 to the Engine, retried until acknowledged, and the World is reset with a start drawn from
-[0, p]. A World silent for ``STALL_S`` seconds is reset; the episode it was in is discarded
+[0, p]. p is the pool's (``[curriculum] scope = "pool"``, the default): Eq. 2 over every
+World's moves, which the Engine runs as it ingests their episodes and publishes on
+``engine/<id>/curriculum``; until it is first heard (at most ``POOL_WAIT_S``) resets wait.
+With ``scope = "world"`` each World keeps its own p here. A World silent for ``STALL_S`` seconds is reset; the episode it was in is discarded
 (``Control.cut``). The Agent's goals (default: the goal flag) are replaced or extended at
 run time by a message on ``planner/<id>/goals``. Progress (moves, p per World, success
 rate, library size) is published on ``planner/<id>/progress`` every second.
@@ -36,7 +39,7 @@ from slearn.shared import keys
 from slearn.shared import schemas as S
 from slearn.shared.agent import Agent
 from slearn.shared.control import Control
-from slearn.shared.curriculum import Curriculum, CurriculumConfig
+from slearn.shared.curriculum import Curriculum, CurriculumConfig, PoolProgress, PoolShare
 from slearn.shared.goals import GoalSet, flag_goal
 from slearn.shared.library import LibraryConfig
 from slearn.shared.planner import Planner, PlannerConfig
@@ -46,6 +49,8 @@ from slearn.shared.world import combine_commands
 log = logging.getLogger("slearn.planner")
 STALL_S = 5.0
 CATCH_UP_S = 10.0
+POOL_WAIT_S = 3.0
+"""How long resets wait for the pool's p after the planner starts; then they go at p_start."""
 
 
 class WorldPublishers(NamedTuple):
@@ -70,6 +75,8 @@ class Slot:
     generation: int = -1
     first_plan_episode: int | None = None
     """The episode (1-based) in which this World's Planner first found a plan."""
+    reset_waits: bool = False
+    """A reset is due but waits for the pool's p."""
 
 
 class PlannerService:
@@ -85,6 +92,9 @@ class PlannerService:
         self.wanted = None if worlds is None else set(worlds)
         self.planner_cfg = planner_cfg or PlannerConfig()
         self.curriculum_cfg = curriculum_cfg or CurriculumConfig()
+        self.pool = PoolProgress()
+        """The pool's curriculum as the Engine last published it (scope "pool")."""
+        self.started = time.monotonic()
         self.replica = LibraryReplica(world, session, ns, engine_id, library_cfg)
         self.layout = self.replica.layout
         self.n_actuators, self.n_magnitudes = self.replica.n_actuators, self.replica.n_magnitudes
@@ -100,6 +110,8 @@ class PlannerService:
             session.declare_subscriber(keys.key(ns, keys.WORLD_STATE), lambda s: put(("state", s.payload.to_bytes()))),
             session.declare_subscriber(keys.key(ns, keys.ENGINE_CHANGES, engine_id),
                                        lambda s: put(("changes", s.payload.to_bytes()))),
+            session.declare_subscriber(keys.key(ns, keys.ENGINE_CURRICULUM, engine_id),
+                                       lambda s: put(("curriculum", s.payload.to_bytes()))),
             session.declare_subscriber(keys.key(ns, keys.PLANNER_GOALS, self.pid),
                                        lambda s: put(("goals", s.payload.to_bytes()))),
             session.liveliness().declare_subscriber(keys.key(ns, keys.WORLD_ALIVE),
@@ -113,7 +125,7 @@ class PlannerService:
         self._asking: dict[str, float] = {}  # world id -> when its info query went out
         self._handlers = {"state": self._on_state, "changes": self._on_changes, "since": self._on_since,
                           "goals": self._on_goals, "alive": self._on_alive, "info": self._on_info,
-                          "stats": self._on_stats}
+                          "stats": self._on_stats, "curriculum": self._on_curriculum}
         self._next = {"sync": 0.0, "report": 0.0, "check": 0.0}  # when each periodic task is due
 
     # -- the loop ------------------------------------------------------------------------
@@ -216,27 +228,51 @@ class PlannerService:
             return
         planner = Planner(self.replica.library, self.agent, self.n_actuators, self.n_magnitudes, self.planner_cfg,
                           seed=int(self.rng.integers(2**31)), worker=wid, combine=self._combine)
-        slot = self.slots[wid] = Slot(wid, planner, Control(planner, Curriculum(self.curriculum_cfg)))
+        slot = self.slots[wid] = Slot(wid, planner, Control(planner, self._curriculum()))
         print(f"planner {self.pid}: driving world {wid}", flush=True)
         self._reset(slot)
 
     def _combine(self, a, b):
         return combine_commands(a, b, self.world["magnitudes"])
 
+    def _curriculum(self):
+        """A new World's curriculum: its share of the pool's, or one of its own (scope "world")."""
+        if self.curriculum_cfg.scope == "pool":
+            return PoolShare(self.pool, self.curriculum_cfg)
+        return Curriculum(self.curriculum_cfg)
+
     def _reset(self, slot: Slot) -> None:
         """Start a task on the World; the episode in progress, if any, is discarded."""
         if slot.control.cut():
             log.warning("world %s: episode cut by a reset, discarded", slot.wid)
         slot.last_seen = time.monotonic()
+        slot.reset_waits = self._pool_unknown()
+        if slot.reset_waits:
+            return  # sent when the pool's p is heard, or at POOL_WAIT_S (see _unstall)
         self._publisher(slot.wid).reset.put(S.pack({"t": "reset", "progress": slot.control.curriculum.p}))
 
+    def _pool_unknown(self) -> bool:
+        return (self.curriculum_cfg.scope == "pool" and self.pool.p is None
+                and time.monotonic() - self.started < POOL_WAIT_S)
+
+    def _on_curriculum(self, payload: bytes) -> None:
+        self.pool.p, self.pool.n_s, self.pool.moves = S.decode_curriculum(S.unpack(payload, S.Limit.CURRICULUM,
+                                                                                   "curriculum"))
+        self._send_waiting()
+
+    def _send_waiting(self) -> None:
+        for slot in self.slots.values():
+            if slot.reset_waits and slot.alive and not self._pool_unknown():
+                self._reset(slot)
+
     def _unstall(self, now: float) -> None:
+        self._send_waiting()
         for wid, since in list(self._asking.items()):
             if now - since > 10.0:
                 log.warning("world %s did not answer its info query; waiting for it to come again", wid)
                 del self._asking[wid]
         for slot in self.slots.values():
-            if slot.alive and now - slot.last_seen > STALL_S:
+            if slot.alive and not slot.reset_waits and now - slot.last_seen > STALL_S:
                 log.warning("world %s silent for %.0f s: resetting it", slot.wid, now - slot.last_seen)
                 self._reset(slot)
 
@@ -328,7 +364,9 @@ class PlannerService:
                     "plans": s.planner.plans_found, "first_plan_episode": s.first_plan_episode}
             for s in self.slots.values()
         }
+        pool = None if self.curriculum_cfg.scope == "world" or self.pool.p is None else vars(self.pool).copy()
         return {"t": "progress", "planner": self.pid, "time": time.time(), "moves": self.moves, "worlds": worlds,
+                "scope": self.curriculum_cfg.scope, "pool": pool,
                 "library": len(self.replica.library), "version": self.replica.library.version,
                 "synced": self.replica.synced, "pending_episodes": self.sender.pending(),
                 "errors_total": sum(self.errors.values())}
