@@ -1,19 +1,21 @@
-"""Pooling: 1, 2 and 4 workers sharing one engine, p against total moves and against wall time.
+"""Pooling: 1, 2, 4 and 8 Worlds on one engine and one curriculum, p against total moves and wall time.
 
 Real services as `slearn up` starts them (:func:`slearn.services.runner_parallel.run`): a
-router, the Engine with the one library, one Planner and N World processes on loopback,
-each World with its own curriculum (p is their mean, as `slearn up` reports it). Pooling
-works if the total moves to a given p stay close to the single worker's while the wall
-time falls with the workers the cores can run. Eq. 2 lets each World's p grow by at most
-5 alpha = 0.0125 per move of its own, so on a world learnt as fast as that ceiling allows
-(the planar one) N workers need N times the total moves for the same mean p, pooling or
-not; the plot therefore also shows p against moves per worker. On a 2-core machine
-(shared with the router, engine and planner processes) 4 workers cannot run faster than
-2; the result says what they did.
+router, the Engine with the one library, one Planner and N World processes on loopback.
+The curriculum is the pool's (``--scope pool``, the default): Eq. 2 runs once over every
+World's moves, so N Worlds are one robot with N bodies and p can rise by 5 alpha per move
+of the pool. Pooling works if N Worlds reach a given p in about the total moves one World
+needs (efficiency moves(1) / moves(N) near 1) while the wall time falls with the Worlds
+the cores can run. ``--scope world`` gives each World its own p (their mean is reported):
+each p then rises by at most 5 alpha per move of its own World, so N Worlds need N times
+the total moves for the same mean p whatever the library shares. On a 2-core machine
+(shared with the router, engine and planner processes) more than 2 Worlds cannot run
+faster than 2; the result says what they did.
 
-Budget: 100,000 moves in all per configuration on the arm world (1 worker about 10
-minutes; 2 and 4 workers share the same two cores, about 7 minutes each), capped at 38
-minutes in all (each configuration gets its share of the time left).
+The arm world runs in ``--motion kinematic`` (the paper's inertia-free arm, fast) by
+default. Budget: 60,000 moves in all per configuration, capped at 38 minutes in all (each
+configuration gets its share of the time left). Recorded per N: the moves and seconds to
+p = 25, 50 and 100 and the efficiency at each.
 """
 
 from __future__ import annotations
@@ -24,34 +26,56 @@ from types import SimpleNamespace
 from slearn.services.experiments.common import curve, first_reach, plot_panels
 from slearn.shared.metrics import read_jsonl
 
-FULL = {"world": "arm", "moves": 100_000, "workers": [1, 2, 4]}
+FULL = {"world": "arm", "moves": 60_000, "workers": [1, 2, 4, 8]}
 QUICK = {"world": "planar", "moves": 4_000, "workers": [1, 2]}
 TARGETS = (1, 2, 5, 10, 25, 50, 75, 100)
+MARKS = (25, 50, 100)
+"""The p at which moves, seconds and efficiency are reported."""
 
 
 def add_arguments(p) -> None:
     p.add_argument("--workers", type=lambda s: [int(x) for x in s.split(",")],
-                   help="worker counts to compare, comma separated (default: 1,2,4; --quick: 1,2)")
+                   help="World counts to compare, comma separated (default: 1,2,4,8; --quick: 1,2)")
+    p.add_argument("--scope", choices=("pool", "world"), default=None,
+                   help="the curriculum: one for the pool (default) or one per World")
+    p.add_argument("--motion", choices=("kinematic", "dynamic"), default=None,
+                   help="the arm world's motion (default: kinematic)")
 
 
-EXTRA_FLAGS = ("workers",)
+EXTRA_FLAGS = ("workers", "scope", "motion")
 
 
-def run_cluster(ctx, workers: int, minutes: float) -> dict:
+def settings_file(ctx) -> str:
+    """The settings every service of the runs gets: the curriculum's scope, the arm's motion."""
+    scope = getattr(ctx.args, "scope", None) or "pool"
+    text = f'[curriculum]\nscope = "{scope}"\n'
+    if ctx.world == "arm":
+        text += f'\n[world]\nmotion = "{getattr(ctx.args, "motion", None) or "kinematic"}"\n'
+    path = ctx.out / "settings.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def run_cluster(ctx, workers: int, minutes: float, settings: str) -> dict:
     """One `slearn up` run with ``workers`` Worlds; its metrics and summary."""
     from slearn.services import runner_parallel
 
     out = ctx.out / f"workers-{workers}"
     args = SimpleNamespace(world=ctx.world, workers=workers, planners=1, moves=ctx.moves, minutes=minutes, port=0,
-                           namespace=f"pool{workers}", seed=ctx.seed, settings=None, rematch=False, out=str(out),
+                           namespace=f"pool{workers}", seed=ctx.seed, settings=settings, rematch=False, out=str(out),
                            quiet=True)
     ctx.log(f"{workers} worker(s): {ctx.moves:,} moves, at most {minutes:.1f} min")
     summary = runner_parallel.run(args, threading.Event())
     rows = read_jsonl(out / "metrics.jsonl")
     res = {k: summary.get(k) for k in ("moves", "seconds", "moves_per_s", "p", "p_workers", "library", "exit_codes")}
     res["workers"] = workers
+    res["pool"] = bool(rows and rows[-1].get("pool"))
     res["max_p"] = max((r["p"] for r in rows), default=0.0)
     res["moves_to"] = first_reach(rows, TARGETS, "moves")
+    # The moves Eq. 2 had counted when p first reached a mark: the total moves above less those
+    # whose episodes were still on their way to the Engine (its lag behind the Worlds).
+    res["counted_moves_to"] = first_reach([r for r in rows if r.get("pool_moves") is not None], TARGETS,
+                                          "pool_moves") if res["pool"] else None
     res["moves_per_worker_to"] = {t: (m if m is None else m / workers) for t, m in res["moves_to"].items()}
     res["seconds_to"] = first_reach(rows, TARGETS, "seconds")
     res["curve"] = curve(rows, ("moves", "seconds", "p", "success_rate", "library"))
@@ -60,6 +84,22 @@ def run_cluster(ctx, workers: int, minutes: float) -> dict:
     ctx.log(f"{workers} worker(s): p {res['p']:.2f} (max {res['max_p']:.2f}) after {res['moves']:,} moves, "
             f"{res['seconds']:.0f} s, {res['moves_per_s']:.0f} moves/s")
     return res
+
+
+def efficiency(runs: dict[str, dict], one: dict) -> dict[str, dict]:
+    """Per N and mark: moves and seconds to reach it, and moves(1) / moves(N) (None where either never did)."""
+    out = {}
+    for n, r in runs.items():
+        out[n] = {}
+        for m in map(str, MARKS):
+            moves, base = r["moves_to"][m], one["moves_to"][m]
+            out[n][m] = {"moves": moves, "seconds": r["seconds_to"][m],
+                         "efficiency": None if moves is None or base is None else base / max(moves, 1)}
+            if r["counted_moves_to"] and one["counted_moves_to"]:
+                counted, base = r["counted_moves_to"][m], one["counted_moves_to"][m]
+                out[n][m]["counted_moves"] = counted
+                out[n][m]["counted_efficiency"] = None if counted is None or base is None else base / max(counted, 1)
+    return out
 
 
 def library_workers(data) -> dict[str, int]:
@@ -78,10 +118,11 @@ def run(ctx) -> dict:
 
     counts = ctx.args.workers if getattr(ctx.args, "workers", None) else ctx.params["workers"]
     ctx.params["workers"] = counts
+    settings = settings_file(ctx)
     runs = {}
     for k, n in enumerate(counts):
         left = (ctx.deadline - time.monotonic()) / 60.0 - 0.5
-        runs[str(n)] = run_cluster(ctx, n, max(left / (len(counts) - k), 0.5))
+        runs[str(n)] = run_cluster(ctx, n, max(left / (len(counts) - k), 0.5), settings)
     one = runs[str(counts[0])]
     # The highest target every configuration reached: the one to compare them at.
     common = [t for t in TARGETS if all(r["moves_to"][str(t)] is not None for r in runs.values())]
@@ -93,16 +134,21 @@ def run(ctx) -> dict:
                          "seconds": r["seconds_to"][str(at)] / max(one["seconds_to"][str(at)], 1e-9)}
     lines = lambda x: {f"{n} worker{'s' if n != '1' else ''}": (r["curve"][x], r["curve"]["p"]) for n, r in runs.items()}
     plot_panels(ctx.out / "pooling.png", [
-        {"title": "p against total moves", "xlabel": "moves (all workers)", "ylabel": "progress p (mean of workers)",
+        {"title": "p against total moves", "xlabel": "moves (all workers)", "ylabel": "progress p",
          "lines": lines("moves")},
-        {"title": "p against moves per worker", "xlabel": "moves / workers", "ylabel": "progress p (mean of workers)",
+        {"title": "p against moves per worker", "xlabel": "moves / workers", "ylabel": "progress p",
          "lines": lines("moves_per_worker")},
-        {"title": "p against wall time", "xlabel": "wall time (s)", "ylabel": "progress p (mean of workers)",
+        {"title": "p against wall time", "xlabel": "wall time (s)", "ylabel": "progress p",
          "lines": lines("seconds")},
-    ], title=f"Pooling: workers sharing one engine, {ctx.world} world (seed {ctx.seed})")
+    ], title=f"Pooling: Worlds sharing one engine, {ctx.world} world, curriculum per "
+             f"{'pool' if one['pool'] else 'World'} (seed {ctx.seed})")
     head = ", ".join(f"{n}w: max p {r['max_p']:.1f}, {r['moves_per_s']:.0f} moves/s" for n, r in runs.items())
     if at is not None:
         head += f"; to p {at}: " + ", ".join(
             f"{n}w {runs[n]['moves_to'][str(at)]:,} moves / {runs[n]['seconds_to'][str(at)]:.0f} s" for n in runs)
+    marks = efficiency(runs, one)
+    head += "; efficiency moves(1)/moves(N) at p " + ", ".join(
+        f"{m}: " + " ".join(f"{n}w {e[m]['efficiency']:.2f}" if e[m]["efficiency"] is not None else f"{n}w -"
+                            for n, e in marks.items()) for m in map(str, MARKS))
     return {"runs": runs, "compare_at_p": at, "ratios_to_one_worker": ratios, "targets": list(TARGETS),
-            "headline": head}
+            "marks": marks, "scope": "pool" if one["pool"] else "world", "headline": head}
