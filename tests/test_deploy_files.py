@@ -539,6 +539,7 @@ def test_every_router_enforces_the_message_size_limits_of_shared_schemas():
         "query": ({"query"}, {any_key(t) for t in (keys.ENGINE_STATS, keys.ENGINE_SNAPSHOT, keys.ENGINE_SINCE,
                                                    keys.PLANNER_STATS, keys.WORLD_INFO)}, Limit.REQUEST),
         "changes": ({"put"}, {any_key(keys.ENGINE_CHANGES)}, Limit.CHANGES),
+        "curriculum": ({"put"}, {any_key(keys.ENGINE_CURRICULUM)}, Limit.CURRICULUM),
     }
     routers = [f for f in ZENOH.rglob("*.json5") if zenoh_json(f, "mode") == "router"]
     assert len(routers) == 3

@@ -44,8 +44,8 @@ def matrix_keys(ns: str = K.DEFAULT_NAMESPACE) -> list[str]:
     out = [K.key(ns, t, w) for w in WORLDS for t in (K.WORLD_STATE, K.WORLD_COMMAND, K.WORLD_RESET, K.WORLD_INFO,
                                                        K.WORLD_ALIVE)]
     out += [K.key(ns, t, PLANNER) for t in (K.PLANNER_GOALS, K.PLANNER_PROGRESS, K.PLANNER_STATS, K.PLANNER_ALIVE)]
-    out += [K.key(ns, t, ENGINE) for t in (K.ENGINE_INGEST, K.ENGINE_CHANGES, K.ENGINE_SINCE, K.ENGINE_MATCH,
-                                           K.ENGINE_STATS, K.ENGINE_SNAPSHOT, K.ENGINE_ALIVE)]
+    out += [K.key(ns, t, ENGINE) for t in (K.ENGINE_INGEST, K.ENGINE_CHANGES, K.ENGINE_CURRICULUM, K.ENGINE_SINCE,
+                                           K.ENGINE_MATCH, K.ENGINE_STATS, K.ENGINE_SNAPSHOT, K.ENGINE_ALIVE)]
     return out
 
 

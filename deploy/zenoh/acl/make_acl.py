@@ -118,7 +118,8 @@ def access_control(namespaces=(K.DEFAULT_NAMESPACE,), engines=DEFAULT_ENGINES, p
                                                             K.ENGINE_STATS, K.ENGINE_MATCH)]
         for p in planners:
             me = username(ns, "planner", p)
-            subs = [k(K.WORLD_STATE), *(k(K.ENGINE_CHANGES, e) for e in engines), k(K.PLANNER_GOALS, p)]
+            subs = [k(K.WORLD_STATE), *(k(t, e) for e in engines for t in (K.ENGINE_CHANGES, K.ENGINE_CURRICULUM)),
+                    k(K.PLANNER_GOALS, p)]
             pubs = [k(K.WORLD_COMMAND), k(K.WORLD_RESET), k(K.PLANNER_PROGRESS, p)]
             asks = [k(K.WORLD_INFO), *engine_reads]
             watches = [k(K.WORLD_ALIVE), *(k(K.ENGINE_ALIVE, e) for e in engines)]
@@ -138,15 +139,17 @@ def access_control(namespaces=(K.DEFAULT_NAMESPACE,), engines=DEFAULT_ENGINES, p
             served = [k(t, e) for t in (K.ENGINE_INGEST, K.ENGINE_MATCH, K.ENGINE_STATS, K.ENGINE_SNAPSHOT, K.ENGINE_SINCE)]
             acl.allow(me, "serve", ["declare_queryable", "reply"], IN, served)
             acl.allow(me, "asked", ["query"], OUT, served)
-            acl.allow(me, "publish-changes", ["put"], IN, [k(K.ENGINE_CHANGES, e)])
-            acl.allow(me, "changes-subscribers", ["declare_subscriber"], OUT, [k(K.ENGINE_CHANGES, e), k(K.ENGINE_CHANGES)])
+            acl.allow(me, "publish-changes", ["put"], IN, [k(K.ENGINE_CHANGES, e), k(K.ENGINE_CURRICULUM, e)])
+            acl.allow(me, "changes-subscribers", ["declare_subscriber"], OUT, [k(K.ENGINE_CHANGES, e), k(K.ENGINE_CHANGES),
+                                                                              k(K.ENGINE_CURRICULUM, e),
+                                                                              k(K.ENGINE_CURRICULUM)])
             acl.allow(me, "alive", ["liveliness_token"], IN, [k(K.ENGINE_ALIVE, e)])
         me = username(ns, "client")
         # `slearn status` and `slearn query` read everything and change nothing: no
         # engine/<id>/ingest, no goals, no puts at all.
         asks = [k(K.ENGINE_MATCH), k(K.ENGINE_STATS), k(K.ENGINE_SNAPSHOT), k(K.ENGINE_SINCE),
                 k(K.PLANNER_STATS), k(K.WORLD_INFO)]
-        subs = [k(K.PLANNER_PROGRESS), k(K.ENGINE_CHANGES)]
+        subs = [k(K.PLANNER_PROGRESS), k(K.ENGINE_CHANGES), k(K.ENGINE_CURRICULUM)]
         watches = [k(K.WORLD_ALIVE), k(K.PLANNER_ALIVE), k(K.ENGINE_ALIVE), f"{K.ROOT}/{ns}/*/*/alive"]
         acl.allow(me, "query", ["query"], IN, asks)
         acl.allow(me, "answers", ["reply", "declare_queryable"], OUT, asks)
@@ -195,6 +198,7 @@ _ROUTER_COMMON = """\
       key_exprs: ["slearn/*/engine/*/stats", "slearn/*/engine/*/snapshot", "slearn/*/engine/*/since",
                   "slearn/*/planner/*/stats", "slearn/*/world/*/info"] },
     { id: "changes", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/engine/*/changes"], size_limit: 16777216 },
+    { id: "curriculum", messages: ["put"], flows: ["ingress"], key_exprs: ["slearn/*/engine/*/curriculum"], size_limit: 4096 },
   ],
 
   transport: {
