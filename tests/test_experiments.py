@@ -124,3 +124,6 @@ def test_pooling(tmp_path):
     # One engine, one library, fed by both workers.
     assert set(r["runs"]["2"]["library_workers"]) == {"w0", "w1"}
     assert r["compare_at_p"] is None or str(r["compare_at_p"]) in r["runs"]["1"]["moves_to"]
+    # The pool's curriculum by default: one p, and the moves it had counted at each mark.
+    assert r["scope"] == "pool" and all(run["pool"] for run in r["runs"].values())
+    assert set(r["marks"]["2"]) == {"25", "50", "100"} and r["marks"]["1"]["25"]["efficiency"] in (None, 1.0)

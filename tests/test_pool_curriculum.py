@@ -22,9 +22,8 @@ from slearn.shared import keys
 from slearn.shared import schemas as S
 from slearn.shared.curriculum import Curriculum, CurriculumConfig, PoolProgress, PoolShare
 from slearn.shared.metrics import read_jsonl
-from services_harness import local_cluster
 from storage_helpers import WORLD, episode, ingest
-from test_bad_input import Blocking, bad_payloads, counted
+from test_bad_input import Blocking, bad_payloads, counted, services  # noqa: F401 (services: the fixture)
 
 FAST = CurriculumConfig(alpha=0.5)
 """Eq. 2 fast enough that a few dozen episodes move p far from 0."""
@@ -123,13 +122,6 @@ def test_a_snapshot_with_an_unreadable_curriculum_starts_p_again_and_keeps_the_l
 
 
 # -- real services ------------------------------------------------------------------------
-
-
-@pytest.fixture
-def services(tmp_path):
-    s = local_cluster(tmp_path)
-    yield s
-    s.close()
 
 
 def test_two_planners_of_two_worlds_learn_on_one_p(tmp_path):
