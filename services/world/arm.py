@@ -35,13 +35,11 @@ N_CMD = 7
 class ArmConfig:
     """Every knob of the arm world; defaults are the paper's numbers where it gives them."""
 
-    motion: str = "dynamic"
+    motion: str = "kinematic"
     """How a move is executed: "kinematic" (the paper's: no inertia, joint positions set
     directly, a contact model of collision queries stops joints; 1,801 moves/s against 125 in one bench run)
     or "dynamic" (PyBullet's physics with position-controlled motors and a contact-torque
-    guard). The default stays "dynamic" until the experiments of docs/results.md, all measured
-    in it, are re-run in the kinematic motion, so that every figure there still comes from
-    its command; `[world] motion = "kinematic"` selects the fast one."""
+    guard; `[world] motion = "dynamic"` selects it)."""
     n_magnitudes: int = 33
     """Step magnitudes per joint (section II.C): a symmetric set, index 16 is no step."""
     max_step: tuple[float, ...] = (0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.02)
