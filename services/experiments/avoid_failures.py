@@ -16,13 +16,12 @@ plateau after 42,000 moves); 10-11 minutes measured, capped at 38.
 from __future__ import annotations
 
 from slearn.services.experiments.common import compare, per_variant
-from slearn.shared.planner import PlannerConfig
 
 FULL = {"world": "arm", "moves": 70_000}
 QUICK = {"world": "planar", "moves": 8_000}
 VARIANTS = {
-    "replay": {"planner": PlannerConfig(), "name": "replay predicted failures (default)"},
-    "avoid": {"planner": PlannerConfig(avoid_predicted_failures=True), "name": "explore instead"},
+    "replay": {"planner": {"avoid_predicted_failures": False}, "name": "replay predicted failures (default)"},
+    "avoid": {"planner": {"avoid_predicted_failures": True}, "name": "explore instead"},
 }
 
 

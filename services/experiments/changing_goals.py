@@ -29,7 +29,6 @@ import numpy as np
 from slearn.services.experiments.common import clone_learner, eval_progress, phase, plot_panels, run_result, train
 from slearn.services.runner_serial import make_learner
 from slearn.shared.goals import ChannelGoal, GoalSet
-from slearn.shared.planner import PlannerConfig
 
 FULL = {"world": "arm", "moves": 100_000, "phase_moves": 5_000, "min_distance": 3}
 QUICK = {"world": "planar", "moves": 6_000, "phase_moves": 1_500, "min_distance": 1}
@@ -78,7 +77,7 @@ def run(ctx) -> dict:
         goal, goal_info = region_goal(s_run.library, s_run.world, p, P["min_distance"])
         new = GoalSet([goal])
         ctx.log(f"new goal: {goal.name} (in {goal_info['stored_state_fraction']:.1%} of stored states), p {p}")
-        chained = clone_learner(s_run, ctx.seed + 8, PlannerConfig(daisy_chain=True))  # before the library learns on
+        chained = clone_learner(s_run, ctx.seed + 8, {"daisy_chain": True})  # before the library learns on
         learners = {"slearn": (s_run, s_run.learner), "slearn_chain": (s_run, chained), "qlearn": (q_run, q_run.learner),
                     "random": (q_run, make_learner("random", q_run.world, q_run.agent, None, q_run.cfg, ctx.seed + 7))}
         phases = {"new_goal": {}, "grasp_again": {}}

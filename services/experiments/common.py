@@ -3,6 +3,9 @@
 Training is :class:`slearn.services.runner_serial.SerialRunner` (the same Engine library, Planner,
 curriculum and World as `slearn learn`), one move budget per run and a wall-clock cap so a
 command always ends in time (a run cut by the cap says so in the result: ``stopped_early``).
+Every run starts from the command's settings (``--settings FILE``, the sections of
+`slearn learn --settings`; none: the defaults), and a variant's overrides (a Planner field,
+the learner, the World) go on top of them.
 A *phase* measures a trained learner at a fixed progress p (Eq. 2 with alpha = 0, so the
 start distribution stays put) while it goes on learning, as it would in service: successes,
 the move of the first success and the move at which the curriculum's threshold (n_t = 5
@@ -13,6 +16,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -26,7 +30,6 @@ from slearn.shared.control import Control
 from slearn.shared.curriculum import Curriculum, CurriculumConfig
 from slearn.shared.library import SequenceLibrary
 from slearn.shared.metrics import ProgressPrinter, save_figure
-from slearn.shared.planner import PlannerConfig
 
 MARKS = (25, 50, 75, 100)
 PAPER_MOVES_TO_100 = 280_000
@@ -50,6 +53,10 @@ class Context:
     quiet: bool = True
     args: Any = None
     """The parsed command line (for an experiment's own flags)."""
+    settings: LearnConfig = field(default_factory=LearnConfig)
+    """The settings file's library, planner, curriculum, qlearn and world sections (or the
+    defaults): every learning run of the command starts from them."""
+    settings_file: str | None = None
     t0: float = field(default_factory=time.monotonic)
 
     @property
@@ -69,6 +76,14 @@ class Context:
         end = time.monotonic() + max(share * (self.deadline - time.monotonic() - reserve), 1.0)
         return lambda: time.monotonic() >= end
 
+    def learn_config(self, **overrides) -> LearnConfig:
+        """A copy of the settings with ``overrides`` (LearnConfig fields) on top; the
+        ``[world]`` section (the arm World's) applies to the arm world only."""
+        cfg = dataclasses.replace(copy.deepcopy(self.settings), **overrides)
+        if "world_config" not in overrides and cfg.world != "arm":
+            cfg.world_config = {}
+        return cfg
+
     def log(self, msg: str) -> None:
         if not self.quiet:
             print(f"[{self.name} {time.monotonic() - self.t0:7.0f}s] {msg}", file=sys.stderr, flush=True)
@@ -78,15 +93,18 @@ class Context:
 
 
 def train(ctx: Context, learner: str = "slearn", label: str | None = None, moves: int | None = None,
-          planner: PlannerConfig | None = None, share: float = 1.0, seed: int | None = None,
+          planner: dict[str, Any] | None = None, share: float = 1.0, seed: int | None = None,
           world: str | None = None) -> tuple[SerialRunner, dict[str, Any]]:
     """A seeded learning run from scratch (empty library / table), its metrics in ``out/label``.
 
-    The runner is returned open (its World, learner and library can go on); close it after.
+    It starts from the command's settings; ``planner`` holds PlannerConfig fields that this
+    run sets on top of them (a variant). The runner is returned open (its World, learner and
+    library can go on); close it after.
     """
     budget = ctx.moves if moves is None else int(moves)
-    cfg = LearnConfig(world=world or ctx.world, learner=learner, moves=budget, seed=ctx.seed if seed is None else seed,
-                      log_every=max(100, budget // 500), planner=planner or PlannerConfig())
+    cfg = ctx.learn_config(world=world or ctx.world, learner=learner, moves=budget,
+                           seed=ctx.seed if seed is None else seed, log_every=max(100, budget // 500))
+    cfg.planner = with_fields(cfg.planner, planner)
     label = label or learner
     runner = SerialRunner(cfg, ctx.out / label, ctx.printer())
     ctx.log(f"{label}: {learner} on {cfg.world}, {budget:,} moves, seed {cfg.seed}")
@@ -96,6 +114,11 @@ def train(ctx: Context, learner: str = "slearn", label: str | None = None, moves
     ctx.log(f"{label}: p {summary['p']:.2f} (max {summary['max_p']:.2f}) after {summary['moves']:,} moves, "
             f"{summary['seconds']:.0f} s")
     return runner, summary
+
+
+def with_fields(config, fields: dict[str, Any] | None):
+    """A copy of a config dataclass with ``fields`` set (the same object when there are none)."""
+    return dataclasses.replace(config, **fields) if fields else config
 
 
 def run_result(runner: SerialRunner, summary: dict[str, Any]) -> dict[str, Any]:
@@ -127,12 +150,32 @@ def first_reach(rows: list[dict], marks=MARKS, x: str = "moves") -> dict[str, An
     return out
 
 
+def commit() -> str | None:
+    """The commit of the code that runs (None outside a git checkout)."""
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                              cwd=Path(__file__).resolve().parent).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def json_default(o):
+    """JSON for the numpy scalars and arrays and the paths that results hold."""
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o))
+
+
 # -- trained learners: copies, and phases at a fixed progress ---------------------------------
 
-def clone_learner(runner: SerialRunner, seed: int, planner: PlannerConfig | None = None):
+def clone_learner(runner: SerialRunner, seed: int, planner: dict[str, Any] | None = None):
     """A fresh learner with the trained one's knowledge (library copy or Q-table copy),
-    optionally with another Planner configuration."""
-    cfg = runner.cfg if planner is None else dataclasses.replace(runner.cfg, planner=planner)
+    optionally with some PlannerConfig fields changed."""
+    cfg = dataclasses.replace(runner.cfg, planner=with_fields(runner.cfg.planner, planner))
     if cfg.learner == "slearn":
         lib = runner.library
         library = SequenceLibrary.from_snapshot(lib.snapshot(), lib.n_channels, lib.config)
@@ -202,13 +245,15 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
 
     A panel is ``{"title", "xlabel", "ylabel", "lines": {label: (xs, ys)}}`` or, for grouped
     bars, ``{"title", "ylabel", "groups": [names], "bars": {label: [value per group]}}``;
-    optional ``"ylim"``, ``"logy"``, ``"colors"`` (one per bar series) and ``"hlines": {label: y}``.
+    optional ``"ylim"``, ``"logy"``, ``"colors"`` (one per bar series), ``"hlines": {label: y}``,
+    ``"vlines": {label: x}`` and ``"styles": {line label: matplotlib keyword arguments}``.
     A bar whose value is None is marked "none".
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import EngFormatter
 
     fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 3.8), dpi=90, squeeze=False)
     for ax, panel in zip(axes[0], panels):
@@ -224,11 +269,16 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
                     if v is None:  # no value (an event that did not happen): say so on the axis
                         ax.text(x, 0, "none", ha="center", va="bottom", fontsize=6, rotation=90)
             ax.set_xticks(np.arange(len(groups)), groups, rotation=15, fontsize=8)
+        styles = panel.get("styles", {})
         for label, (xs, ys) in panel.get("lines", {}).items():
-            ax.plot(xs, ys, label=label, lw=1.3)
+            ax.plot(xs, ys, label=label, **{"lw": 1.3, **styles.get(label, {})})
         for label, y in panel.get("hlines", {}).items():
             ax.axhline(y, ls="--", lw=0.9, color="grey")
             ax.text(ax.get_xlim()[0], y, f" {label}", va="bottom", fontsize=7, color="grey")
+        for label, x in panel.get("vlines", {}).items():
+            ax.axvline(x, ls="--", lw=0.9, color="grey", label=label)
+        if "lines" in panel:  # moves run to 10^5 and more: 100k, not 100000 run together
+            ax.xaxis.set_major_formatter(EngFormatter(sep=""))
         if panel.get("logy"):
             ax.set_yscale("log")
         if "ylim" in panel:

@@ -19,7 +19,6 @@ import time
 from contextlib import contextmanager
 
 from slearn.services.experiments.common import compare, per_variant
-from slearn.shared.planner import PlannerConfig
 
 FULL = {"world": "arm", "moves": 200_000}
 QUICK = {"world": "planar", "moves": 12_000}
@@ -53,8 +52,8 @@ def counted_chains():
 
 def run(ctx) -> dict:
     with counted_chains() as stats:
-        runs = compare(ctx, {"single": {"planner": PlannerConfig(daisy_chain=False), "name": "single sequences"},
-                             "chained": {"planner": PlannerConfig(daisy_chain=True), "name": "daisy-chained"}},
+        runs = compare(ctx, {"single": {"planner": {"daisy_chain": False}, "name": "single sequences"},
+                             "chained": {"planner": {"daisy_chain": True}, "name": "daisy-chained"}},
                        "daisy-chain.png", f"Daisy-chaining on the {ctx.world} world (seed {ctx.seed})")
     stats["ms_per_search"] = 1000 * stats["seconds"] / max(stats["searches"], 1)
     stats["mean_jumps"] = stats["jumps"] / max(stats["found"], 1)

@@ -6,17 +6,31 @@ one Planner, one library, from nothing. It reports the moves at which p first re
 50, 75 and 100 (or the p reached within the budget) beside the paper's ~280,000 moves to
 p = 100.
 
+With ``--seeds``, ``fig4.png`` draws every seed's curve (thin) and their median (thick: the
+median of p over the seeds at common move points, up to the shortest run's end) and a
+vertical line at the paper's 280,000 moves (named in the title instead when the runs end
+before a tenth of that), and ``fig4-seeds.json`` lists each seed's milestones beside their median and range.
+
 Budget: 300,000 moves (the arm world makes 150-230 moves/s on one shared core, so this is
 about 25-35 minutes), capped at 38 minutes of wall time.
 """
 
 from __future__ import annotations
 
-from slearn.services.experiments.common import PAPER_MOVES_TO_100, run_result, train
+import json
+from pathlib import Path
+
+import numpy as np
+
+from slearn.services.experiments.common import MARKS, PAPER_MOVES_TO_100, json_default, plot_panels, run_result, train
+from slearn.services.experiments.seeds import RUN_FIGURES
 from slearn.shared.metrics import plot_progress
 
 FULL = {"world": "arm", "moves": 300_000}
 QUICK = {"world": "planar", "moves": 20_000}
+SUMMARY = {**RUN_FIGURES, "moves_per_s": "value"}
+RECORD = ("moves", "max_p", "p", "seconds", "moves_per_s")
+"""A seed's figures in fig4-seeds.json, beside its seed, commit and first_reach."""
 
 
 def milestones_text(res: dict) -> str:
@@ -41,3 +55,39 @@ def run(ctx) -> dict:
                             f"max p {res['max_p']:.1f}")
     res["headline"] = milestones_text(res)
     return res
+
+
+def aggregate(out: Path, doc: dict) -> str:
+    """Several seeds (``doc``: the multi-seed result): fig4-seeds.json, fig4.png, a headline."""
+    ran = [r for r in doc["seeds"] if r["ok"]]
+    records = [{"seed": r["seed"], "commit": r["commit"], "first_reach": r["results"]["first_reach"],
+                **{k: r["results"][k] for k in RECORD}} for r in ran]
+    failed = [{k: r[k] for k in ("seed", "exit_code", "stderr_tail")} for r in doc["seeds"] if not r["ok"]]
+    (out / "fig4-seeds.json").write_text(json.dumps(
+        {"experiment": "fig4", "command": doc["command"], "settings": doc.get("settings"), "seeds": records,
+         "failed": failed, "summary": doc["summary"], "paper_moves_to_100": PAPER_MOVES_TO_100},
+        indent=1, default=json_default))
+    curves = {r["seed"]: r["results"]["curve"] for r in ran}
+    grid = np.linspace(0, min(c["moves"][-1] for c in curves.values()), 200)
+    median = np.median([np.interp(grid, c["moves"], c["p"]) for c in curves.values()], axis=0)
+    lines = {f"seed {s}": (c["moves"], c["p"]) for s, c in curves.items()}
+    lines[f"median of {len(curves)} seeds"] = (grid, median)
+    styles = {label: {"lw": 0.7, "alpha": 0.6} for label in lines}
+    styles[f"median of {len(curves)} seeds"] = {"lw": 2.6, "color": "black"}
+    # A quick run ends far before the paper's mark; its line would squeeze the curves to the left.
+    paper = f"paper: p = 100 after {PAPER_MOVES_TO_100:,}"
+    far = max(c["moves"][-1] for c in curves.values()) < PAPER_MOVES_TO_100 / 10
+    plot_panels(out / "fig4.png", [{
+        "title": f"Fig. 4 on the {ran[0]['results']['world']} world" + (f" ({paper} moves)" if far else ""),
+        "xlabel": "moves", "ylabel": "progress p", "ylim": (0, 100), "lines": lines, "styles": styles,
+        "vlines": {} if far else {paper: PAPER_MOVES_TO_100}}])
+    summary = doc["summary"]
+    marks = []
+    for m in MARKS:
+        s = summary.get(f"first_reach.{m}")
+        if s and s["reached"]:
+            where = f"{s['median']:,.0f}" if s["median"] is not None else "none"
+            marks.append(f"p {m} at median {where} moves ({s['min']:,} - {s['max']:,}, {s['reached']} of {s['n']} seeds)")
+    mp = summary["max_p"]
+    return (", ".join(marks) or "p 25 reached by no seed") + \
+        f"; max p median {mp['median']:.1f} ({mp['min']:.1f} - {mp['max']:.1f})"

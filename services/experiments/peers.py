@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from slearn.services.baselines import available as sb3_available
-from slearn.services.runner_serial import SB3_LEARNERS, LearnConfig, make_runner
+from slearn.services.runner_serial import SB3_LEARNERS, make_runner
 from slearn.shared.curriculum_env import EpisodeLog
 
 TASKS = {
@@ -46,14 +46,15 @@ LATE = 0.2
 FULL = {"world": "tasks", "moves": 6_000, "seeds": 3,
         "tasks": ["frozenlake", "frozenlake-slippery", "cliffwalking", "taxi", "grid1d"]}
 QUICK = {"world": "tasks", "moves": 1_000, "seeds": 1, "tasks": ["frozenlake", "grid1d"]}
-EXTRA_FLAGS = ("tasks", "learners", "seeds", "arm_moves")
+EXTRA_FLAGS = ("tasks", "learners", "n_seeds", "arm_moves")
 
 
 def add_arguments(p) -> None:
     p.add_argument("--tasks", help=f"tasks, comma separated, of {', '.join(TASKS)} "
                                    f"(default: {','.join(FULL['tasks'])}; --quick: {','.join(QUICK['tasks'])})")
     p.add_argument("--learners", help=f"learners, comma separated (default: {','.join(LEARNERS)})")
-    p.add_argument("--seeds", type=int, help="seeds per task and learner: seed, seed + 1, ... (default: 3; --quick: 1)")
+    p.add_argument("--n-seeds", type=int,
+                   help="seeds per task and learner in this command: seed, seed + 1, ... (default: 3; --quick: 1)")
     p.add_argument("--arm-moves", type=int, help="also run every learner on the arm world for this many moves")
 
 
@@ -68,8 +69,9 @@ def late_figures(outcomes: list[tuple[int, bool]], share: float = LATE) -> dict:
 
 def one_run(ctx, task: str, learner: str, seed: int, moves: int, share: float) -> dict:
     spec = TASKS[task]
-    cfg = LearnConfig(world=spec["world"], learner=learner, moves=moves, seed=seed,
-                      log_every=max(100, moves // 200), world_config=dict(spec["world_config"]))
+    world_config = {**(ctx.settings.world_config if spec["world"] == "arm" else {}), **spec["world_config"]}
+    cfg = ctx.learn_config(world=spec["world"], learner=learner, moves=moves, seed=seed,
+                           log_every=max(100, moves // 200), world_config=world_config)
     runner = make_runner(cfg, ctx.out / task / f"{learner}-seed{seed}", ctx.printer())
     if learner in SB3_LEARNERS:
         log = runner.env
@@ -101,7 +103,7 @@ def run(ctx) -> dict:
     args = ctx.args
     tasks = _list(getattr(args, "tasks", None), ctx.params["tasks"])
     learners = _list(getattr(args, "learners", None), LEARNERS)
-    n_seeds = getattr(args, "seeds", None) or ctx.params["seeds"]
+    n_seeds = getattr(args, "n_seeds", None) or ctx.params["seeds"]
     arm_moves = getattr(args, "arm_moves", None)
     for name in (*tasks, *learners):
         if name not in TASKS and name not in LEARNERS:

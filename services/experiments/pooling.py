@@ -43,7 +43,7 @@ def run_cluster(ctx, workers: int, minutes: float) -> dict:
 
     out = ctx.out / f"workers-{workers}"
     args = SimpleNamespace(world=ctx.world, workers=workers, planners=1, moves=ctx.moves, minutes=minutes, port=0,
-                           namespace=f"pool{workers}", seed=ctx.seed, settings=None, rematch=False, out=str(out),
+                           namespace=f"pool{workers}", seed=ctx.seed, settings=ctx.settings_file, rematch=False, out=str(out),
                            quiet=True)
     ctx.log(f"{workers} worker(s): {ctx.moves:,} moves, at most {minutes:.1f} min")
     summary = runner_parallel.run(args, threading.Event())

@@ -13,15 +13,14 @@ all; each run gets half of the time left.
 from __future__ import annotations
 
 from slearn.services.experiments.common import compare, per_variant
-from slearn.shared.planner import PlannerConfig
 
 FULL = {"world": "arm", "moves": 120_000}
 QUICK = {"world": "planar", "moves": 12_000}
 
 
 def run(ctx) -> dict:
-    runs = compare(ctx, {"execute": {"planner": PlannerConfig(rematch=False), "name": "execute plans (paper)"},
-                         "rematch": {"planner": PlannerConfig(rematch=True), "name": "re-match every move"}},
+    runs = compare(ctx, {"execute": {"planner": {"rematch": False}, "name": "execute plans (paper)"},
+                         "rematch": {"planner": {"rematch": True}, "name": "re-match every move"}},
                    "rematch.png", f"Plan execution against re-matching, {ctx.world} world (seed {ctx.seed})")
     e, m = runs["execute"], runs["rematch"]
     fr = {k: r["first_reach"] for k, r in runs.items()}
