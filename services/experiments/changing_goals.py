@@ -27,11 +27,13 @@ from __future__ import annotations
 import numpy as np
 
 from slearn.services.experiments.common import clone_learner, eval_progress, phase, plot_panels, run_result, train
+from slearn.services.experiments.seeds import DEFAULT_SUMMARY
 from slearn.services.runner_serial import make_learner
 from slearn.shared.goals import ChannelGoal, GoalSet
 
 FULL = {"world": "arm", "moves": 100_000, "phase_moves": 5_000, "min_distance": 3}
 QUICK = {"world": "planar", "moves": 6_000, "phase_moves": 1_500, "min_distance": 1}
+SUMMARY = {**DEFAULT_SUMMARY, "phases.*.*.success_rate": "value", "phases.*.*.first_success": "reach"}
 NAMES = {"slearn": "S-Learning", "slearn_chain": "S-Learning + chains", "qlearn": "Q-learning", "random": "random"}
 
 

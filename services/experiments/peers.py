@@ -46,6 +46,7 @@ LATE = 0.2
 FULL = {"world": "tasks", "moves": 6_000, "seeds": 3,
         "tasks": ["frozenlake", "frozenlake-slippery", "cliffwalking", "taxi", "grid1d"]}
 QUICK = {"world": "tasks", "moves": 1_000, "seeds": 1, "tasks": ["frozenlake", "grid1d"]}
+SUMMARY = {"table.*.*.late_success_rate.mean": "value", "table.*.*.final_p.mean": "value"}
 EXTRA_FLAGS = ("tasks", "learners", "n_seeds", "arm_moves")
 
 

@@ -22,10 +22,12 @@ import threading
 from types import SimpleNamespace
 
 from slearn.services.experiments.common import curve, first_reach, plot_panels
+from slearn.services.experiments.seeds import DEFAULT_SUMMARY
 from slearn.shared.metrics import read_jsonl
 
 FULL = {"world": "arm", "moves": 100_000, "workers": [1, 2, 4]}
 QUICK = {"world": "planar", "moves": 4_000, "workers": [1, 2]}
+SUMMARY = {**DEFAULT_SUMMARY, "runs.*.moves_per_s": "value", "runs.*.moves_to.*": "reach"}
 TARGETS = (1, 2, 5, 10, 25, 50, 75, 100)
 
 

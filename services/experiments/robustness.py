@@ -23,10 +23,13 @@ at most); 17.8 minutes measured, capped at 38.
 from __future__ import annotations
 
 from slearn.services.experiments.common import clone_learner, eval_progress, phase, plot_panels, run_result, train
+from slearn.services.experiments.seeds import DEFAULT_SUMMARY
 from slearn.services.world import faults as F
 
 FULL = {"world": "arm", "moves": 100_000, "before": 1_000, "recover": 5_000}
 QUICK = {"world": "arm", "moves": 1_000, "before": 100, "recover": 300}
+SUMMARY = {**DEFAULT_SUMMARY, "results.*.*.before": "value", "results.*.*.right_after": "value",
+           "results.*.*.recovered_at": "reach"}
 FAULTS = {
     "frozen joint": F.FrozenJoint(joint=1),
     "failed sensor": F.SensorFailure(group="vision", mode="off"),
