@@ -9,7 +9,8 @@ p = 100.
 With ``--seeds``, ``fig4.png`` draws every seed's curve (thin) and their median (thick: the
 median of p over the seeds at common move points, up to the shortest run's end) and a
 vertical line at the paper's 280,000 moves (named in the title instead when the runs end
-before a tenth of that), and ``fig4-seeds.json`` lists each seed's milestones beside their median and range.
+before a tenth of that); ``fig4-seeds.json`` lists each seed's milestones and their median
+and range.
 
 Budget: 300,000 moves (the arm world makes 150-230 moves/s on one shared core, so this is
 about 25-35 minutes), capped at 38 minutes of wall time.

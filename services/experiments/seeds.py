@@ -212,10 +212,13 @@ def main(args, mod, flags: list[str], command: str, record: dict[str, Any]) -> i
     doc = {"experiment": args.experiment, "command": command, "seeds": runs, "quick": args.quick, **record,
            "jobs": jobs, "started": started, "seconds": round(time.monotonic() - t0, 1), "commit": code,
            "python": sys.version.split()[0], "failed": failed, "summary": summary, "table": table(summary)}
-    head = f"{len(ok)} of {len(seeds)} seeds ran" + (f" (failed: {', '.join(map(str, failed))})" if failed else "")
-    extra = mod.aggregate(out, doc) if hasattr(mod, "aggregate") and ok else None
-    doc["headline"] = head + (f"; {extra}" if extra else "")
-    (out / "result.json").write_text(json.dumps(doc, indent=1, default=json_default))
+    doc["headline"] = f"{len(ok)} of {len(seeds)} seeds ran" + (f" (failed: {', '.join(map(str, failed))})"
+                                                               if failed else "")
+    result = out / "result.json"
+    result.write_text(json.dumps(doc, indent=1, default=json_default))  # kept should aggregate fail
+    if hasattr(mod, "aggregate") and ok:
+        doc["headline"] += f"; {mod.aggregate(out, doc)}"
+        result.write_text(json.dumps(doc, indent=1, default=json_default))
     print(f"{args.experiment}: {doc['headline']}")
     for line in doc["table"]:
         print(f"  {line}")
