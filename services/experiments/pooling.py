@@ -24,10 +24,12 @@ import threading
 from types import SimpleNamespace
 
 from slearn.services.experiments.common import curve, first_reach, plot_panels
+from slearn.services.experiments.seeds import DEFAULT_SUMMARY
 from slearn.shared.metrics import read_jsonl
 
 FULL = {"world": "arm", "moves": 60_000, "workers": [1, 2, 4, 8]}
 QUICK = {"world": "planar", "moves": 4_000, "workers": [1, 2]}
+SUMMARY = {**DEFAULT_SUMMARY, "runs.*.moves_per_s": "value", "runs.*.moves_to.*": "reach"}
 TARGETS = (1, 2, 5, 10, 25, 50, 75, 100)
 MARKS = (25, 50, 100)
 """The p at which moves, seconds and efficiency are reported."""
@@ -46,7 +48,12 @@ EXTRA_FLAGS = ("workers", "scope", "motion")
 
 
 def settings_file(ctx) -> str:
-    """The settings every service of the runs gets: the curriculum's scope, the arm's motion."""
+    """The settings every service of the runs gets: the command's ``--settings`` file as it
+    is, or else one that sets the curriculum's scope and the arm's motion."""
+    if ctx.settings_file:
+        if getattr(ctx.args, "scope", None) or getattr(ctx.args, "motion", None):
+            raise SystemExit("pooling: give --scope and --motion in the --settings file, not beside it")
+        return ctx.settings_file
     scope = getattr(ctx.args, "scope", None) or "pool"
     text = f'[curriculum]\nscope = "{scope}"\n'
     if ctx.world == "arm":
