@@ -76,6 +76,17 @@ def test_avoid_failures(tmp_path):
         assert r["library"][variant]["success_sequences"] > 0
 
 
+def test_ablation(tmp_path):
+    r = run_quick("ablation", tmp_path, "--variants", "default,stick")
+    assert set(r["runs"]) == {"default", "stick"} and r["variants"]["stick"]["world_config"]["arm_drawing"] == "stick"
+    for variant in ("default", "stick"):
+        check_run(r["runs"][variant], "slearn")
+    # Another drawing of the arm is another state stream: the libraries differ.
+    assert r["runs"]["default"]["library"] != r["runs"]["stick"]["library"]
+    with pytest.raises(SystemExit, match="unknown variants"):
+        cli.main(["experiment", "ablation", "--quick", "--variants", "nope", "--out", str(tmp_path / "x"), "--quiet"])
+
+
 def test_daisy_chain(tmp_path):
     r = run_quick("daisy-chain", tmp_path)
     for variant in ("single", "chained"):

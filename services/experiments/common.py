@@ -94,17 +94,19 @@ class Context:
 
 def train(ctx: Context, learner: str = "slearn", label: str | None = None, moves: int | None = None,
           planner: dict[str, Any] | None = None, share: float = 1.0, seed: int | None = None,
-          world: str | None = None) -> tuple[SerialRunner, dict[str, Any]]:
+          world: str | None = None, world_config: dict[str, Any] | None = None) -> tuple[SerialRunner, dict[str, Any]]:
     """A seeded learning run from scratch (empty library / table), its metrics in ``out/label``.
 
-    It starts from the command's settings; ``planner`` holds PlannerConfig fields that this
-    run sets on top of them (a variant). The runner is returned open (its World, learner and
-    library can go on); close it after.
+    It starts from the command's settings; ``planner`` holds PlannerConfig fields and
+    ``world_config`` the arm World's that this run sets on top of them (a variant). The
+    runner is returned open (its World, learner and library can go on); close it after.
     """
     budget = ctx.moves if moves is None else int(moves)
     cfg = ctx.learn_config(world=world or ctx.world, learner=learner, moves=budget,
                            seed=ctx.seed if seed is None else seed, log_every=max(100, budget // 500))
     cfg.planner = with_fields(cfg.planner, planner)
+    if world_config:
+        cfg.world_config = {**cfg.world_config, **world_config}
     label = label or learner
     runner = SerialRunner(cfg, ctx.out / label, ctx.printer())
     ctx.log(f"{label}: {learner} on {cfg.world}, {budget:,} moves, seed {cfg.seed}")

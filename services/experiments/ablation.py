@@ -1,0 +1,48 @@
+"""The arm world's sensor and planner choices, each against the default: which of them lets Eq. 1 see the task.
+
+The paper fixes Table I's channel counts and Eq. 1 at 0.93, and leaves open how the camera
+draws the scene and how a joint position turns on its channels. Each variant here changes
+one such choice (or one Planner rule) from the command's settings, everything else equal:
+same seed, curriculum, budget, World motion. With ``--seeds`` every variant runs on every
+seed, and the summary gives each variant's median and range of the moves to p = 25, 50,
+75 and 100 and of its final p (docs/results.md, the ablation table).
+
+Budget: 200,000 moves per variant, the arm world in the kinematic motion; ``--variants``
+picks some of them (comma-separated names).
+"""
+
+from __future__ import annotations
+
+from slearn.services.experiments.common import compare, per_variant
+
+FULL = {"world": "arm", "moves": 200_000}
+QUICK = {"world": "arm", "moves": 1_500}
+EXTRA_FLAGS = ("variants",)
+
+VARIANTS = {
+    "default": {"name": "the settings as given"},
+    "window-0.6": {"world_config": {"view_size": 0.6},
+                   "name": "a 0.6 m window: the arm leaves the view at the far pose, the block stays"},
+    "stick": {"world_config": {"arm_drawing": "stick", "stick_radius": 1.5, "view_size": 0.65, "joint_code_width": 5},
+              "name": "the arm as lines (3 px), 0.65 m window, 5-channel joint bands"},
+    "joint-band-5": {"world_config": {"joint_code_width": 5}, "name": "5-channel joint bands"},
+    "avoid-failures": {"planner": {"avoid_predicted_failures": True}, "name": "explore instead of replaying a predicted failure"},
+}
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--variants", help=f"comma-separated variants to run (default: all of {', '.join(VARIANTS)})")
+
+
+def run(ctx) -> dict:
+    names = VARIANTS if not getattr(ctx.args, "variants", None) else ctx.args.variants.split(",")
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"ablation: unknown variants {unknown}; known: {', '.join(VARIANTS)}")
+    runs = compare(ctx, {n: VARIANTS[n] for n in names}, "ablation.png",
+                   f"Sensor and planner choices, {ctx.world} world (seed {ctx.seed})")
+    head = "; ".join(f"{k}: p 25 at {r['first_reach']['25']}, p 50 at {r['first_reach']['50']}, "
+                     f"final p {r['p']:.1f} (max {r['max_p']:.1f})" for k, r in runs.items())
+    return {"runs": runs, **per_variant(runs, final_p="p", max_p="max_p", first_reach="first_reach"),
+            "variants": {n: {k: v for k, v in VARIANTS[n].items() if k != "name"} for n in names},
+            "headline": head}
