@@ -485,3 +485,19 @@ def test_bench_prints_json_last(capsys):
     assert set(figures["motions"]) == {"kinematic", "dynamic"}
     assert figures["motions"]["dynamic"]["physics_steps_per_move"] > 10
     assert figures["motions"]["kinematic"]["physics_steps_per_move"] == 0
+
+
+def test_bench_sensors_tells_what_eq1_separates(capsys):
+    from slearn.services.bench import sensors as bench
+
+    assert bench.main(types.SimpleNamespace(variants="default,window-0.6", json=True)) == 0
+    figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["variants"]
+    for r in figures.values():
+        assert r["active"] > 0 and all(0.0 <= v <= 1.0 for part in ("lifted", "block_moved") for v in r[part].values())
+        lifted = list(r["lifted"].values())
+        assert lifted == sorted(lifted, reverse=True)  # the higher the hand, the less alike
+    # From the far pose the default's hulls fill the view, and the block hardly counts;
+    # in the 0.6 m window the arm is out of view there, and the block is most of the state.
+    assert figures["default"]["far_block_moved"]["5 cm"] >= 0.93 > figures["window-0.6"]["far_block_moved"]["5 cm"]
+    with pytest.raises(SystemExit, match="unknown variants"):
+        bench.main(types.SimpleNamespace(variants="nope", json=False))
