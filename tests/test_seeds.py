@@ -101,6 +101,7 @@ def test_fig4_seeds_match_single_runs(tmp_path, single):
     assert doc["summary"]["max_p"]["n"] == 2
     result = json.loads((out / "result.json").read_text())
     assert [r["ok"] for r in result["seeds"]] == [True, True] and result["summary"] == doc["summary"]
+    assert result["stopped_early"] == [] and result["headline"].startswith("2 of 2 seeds ran; p 25 at median")
     assert 5_000 < (out / "fig4.png").stat().st_size < 200_000
     for seed in (0, 1):
         assert (out / f"seed-{seed}" / "fig4.png").exists()

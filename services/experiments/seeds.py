@@ -101,6 +101,13 @@ def summarise(results: list[dict], declared: dict[str, str]) -> dict[str, dict]:
     return out
 
 
+def cut_short(doc: Any) -> bool:
+    """Whether any learning run in a result stopped at the time cap (``"stopped_early": true``)."""
+    if isinstance(doc, dict):
+        return doc.get("stopped_early") is True or any(cut_short(v) for v in doc.values())
+    return isinstance(doc, list) and any(cut_short(v) for v in doc)
+
+
 def _num(x) -> str:
     if x is None:
         return "none"
@@ -209,11 +216,14 @@ def main(args, mod, flags: list[str], command: str, record: dict[str, Any]) -> i
     ok = [r for r in runs if r["ok"]]
     summary = summarise([r["results"] for r in ok], getattr(mod, "SUMMARY", DEFAULT_SUMMARY))
     failed = [r["seed"] for r in runs if not r["ok"]]
+    capped = [r["seed"] for r in ok if cut_short(r["results"])]
     doc = {"experiment": args.experiment, "command": command, "seeds": runs, "quick": args.quick, **record,
            "jobs": jobs, "started": started, "seconds": round(time.monotonic() - t0, 1), "commit": code,
-           "python": sys.version.split()[0], "failed": failed, "summary": summary, "table": table(summary)}
-    doc["headline"] = f"{len(ok)} of {len(seeds)} seeds ran" + (f" (failed: {', '.join(map(str, failed))})"
-                                                               if failed else "")
+           "python": sys.version.split()[0], "failed": failed, "stopped_early": capped, "summary": summary,
+           "table": table(summary)}
+    doc["headline"] = f"{len(ok)} of {len(seeds)} seeds ran" + "".join(
+        f" ({what}: {', '.join(map(str, which))})" for what, which in
+        (("failed", failed), ("a run stopped at the time cap", capped)) if which)
     result = out / "result.json"
     result.write_text(json.dumps(doc, indent=1, default=json_default))  # kept should aggregate fail
     if hasattr(mod, "aggregate") and ok:
