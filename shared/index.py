@@ -56,6 +56,8 @@ class _Forest:
         self.meta = Growable(ent_dtype, (4,))
         self.r_ent = Growable(ent_dtype)
         self._parts = (self.roots, self.nodes, self.d_ent, self.perm, self.meta, self.r_ent)
+        self.generation = 0
+        """Counts clears: a reader that keeps something per node knows when to start over."""
 
     def add(self, tree, row_ids: np.ndarray) -> None:
         """Append one tree whose local row i is the index's row ``row_ids[i]``."""
@@ -76,6 +78,7 @@ class _Forest:
     def clear(self) -> None:
         for g in self._parts:
             g.truncate(0)
+        self.generation += 1
 
     def tables(self):
         return tuple(g.view for g in self._parts)
@@ -323,6 +326,12 @@ class SimilarityIndex(_RowStore):
             raise IndexError("row id outside 0 .. n_rows - 1")
         q = self._pack(self._check(state))
         return self._nb.overlaps(self._words(), rows, q.view(np.uint64))
+
+    def walk_parts(self):
+        """What a walk over every row needs: the forests (big, small), the first tail row,
+        and the packed rows as words, their sizes and the live mask. Views, valid until
+        the next add; for plan selection's own walk (:mod:`slearn.shared.plans_numba`)."""
+        return (self._big, self._small), self._tail_start, self._words(), self._sizes.view, self._live.view
 
     def info(self) -> dict:
         """Sizes of the parts, for benchmarks and the engine's stats."""

@@ -138,6 +138,17 @@ class SequenceLibrary:
         self.seq_weight = Growable(np.float64)
         self.seq_failure_key = Growable(np.int64)
         self._failures_of: dict[int, set[int]] = {}
+        # For plan selection that does not look at every candidate (plans.select_plan_fast):
+        # the ids of sequences whose weight changed, in order (readers keep their place;
+        # ``weight_log_epoch`` counts restarts of the log), and per row the failure-record
+        # rows whose key (seq_failure_key + position) names it, as linked lists.
+        self.weight_log = Growable(np.int64)
+        self.weight_log_epoch = 0
+        self.row_pred_head = Growable(np.int64)
+        self.row_pred_next = Growable(np.int64)
+        self._pred_pending: dict[int, list[int]] = {}
+        self.longest = 0
+        """Most rows of any sequence ever added."""
 
     # -- reading -------------------------------------------------------------------
 
@@ -279,6 +290,7 @@ class SequenceLibrary:
                 seq.weight = float(change["weight"])
                 seq.successes, seq.failures = int(change["successes"]), int(change["failures"])
                 self.seq_weight.view[seq.id] = seq.weight
+                self._log_weight(seq.id)
         elif op == "remove":
             seq = self.sequences.pop(change["id"], None)
             if seq is not None:
@@ -291,6 +303,35 @@ class SequenceLibrary:
         else:
             raise ValueError(f"unknown library change {op!r}")
         self.version += 1
+
+    def _log_weight(self, seq_id: int) -> None:
+        if len(self.weight_log) >= 4 * max(len(self.sequences), 1024):  # bounded: readers start over
+            self.weight_log.truncate(0)
+            self.weight_log_epoch += 1
+        self.weight_log.append(seq_id)
+
+    def _link_predictors(self, seq_id: int, rows: np.ndarray, kind: str) -> None:
+        """Book which row each row of a failure record predicts to fail, as select_plan reads it."""
+        self.row_pred_head.extend(np.full(len(rows), -1))
+        self.row_pred_next.extend(np.full(len(rows), -1))
+        self.longest = max(self.longest, len(rows))
+        if self._pred_pending:
+            for p, r in enumerate(rows):
+                for f in self._pred_pending.pop(int(position_key(seq_id, p)), ()):
+                    self._link(f, int(r))
+        if kind != FAILURE:
+            return
+        keys = self.seq_failure_key.view[seq_id] + np.arange(len(rows), dtype=np.int64)
+        for f, k in zip(rows.tolist(), keys.tolist()):
+            target = self.sequences.get(k >> 10)
+            if target is not None and (k & 1023) < len(target.rows):
+                self._link(f, int(target.rows[k & 1023]))
+            elif k >= 0 and k >> 10 >= seq_id:  # a sequence not added yet
+                self._pred_pending.setdefault(k, []).append(f)
+
+    def _link(self, failure_row: int, row: int) -> None:
+        self.row_pred_next.view[failure_row] = self.row_pred_head.view[row]
+        self.row_pred_head.view[row] = failure_row
 
     def _add(self, change: dict[str, Any]) -> None:
         seq_id = int(change["id"])
@@ -324,6 +365,7 @@ class SequenceLibrary:
             worker=str(change.get("worker", "")),
         )
         self.sequences[seq_id] = seq
+        self._link_predictors(seq_id, seq.rows, seq.kind)
         if seq.source >= 0:
             self._failures_of.setdefault(seq.source, set()).add(seq_id)
 

@@ -24,7 +24,7 @@ from slearn.shared.agent import Agent
 from slearn.shared.chaining import chain_plan
 from slearn.shared.episode import Episode, PlanOutcome
 from slearn.shared.library import SequenceLibrary
-from slearn.shared.plans import SELECT_RULES, GoalView, Plan, select_plan
+from slearn.shared.plans import SELECT_RULES, GoalView, Plan, select_plan_fast
 
 
 @dataclass
@@ -110,8 +110,9 @@ class Planner:
     def act(self, state: np.ndarray) -> np.ndarray:
         """The command for this move."""
         if self.plan is None or self.config.rematch:
-            found = select_plan(self.library, self.view, self.states[-self.config.history :], self.config.select,
-                                self.config.history, avoid_predicted=self.config.avoid_predicted_failures)
+            found = select_plan_fast(self.library, self.view, self.states[-self.config.history :],
+                                     self.config.select, self.config.history,
+                                     avoid_predicted=self.config.avoid_predicted_failures)
             if found is None and self.config.daisy_chain:
                 found = chain_plan(self.library, self.view, self.states[-1])
             if found is not None and not self._continues(found):

@@ -28,7 +28,7 @@ import numpy as np
 from slearn.shared.goals import GoalSet
 from slearn.shared.growable import Growable
 from slearn.shared.library import FAILURE, KIND_CODE, SequenceLibrary, position_key
-from slearn.shared.similarity import overlap_matches
+from slearn.shared.similarity import overlap_matches, required_overlap
 
 SELECT_RULES = ("length", "weight")
 
@@ -42,8 +42,9 @@ class Plan:
     commands: np.ndarray
     similarity: float
     weight: float
-    candidates: int
-    """How many candidate rows the match had (a figure worth watching)."""
+    candidates: int | None
+    """How many candidate rows the match had (a figure worth watching); None from
+    :func:`select_plan_fast`, which does not look at them all."""
 
     @property
     def expected(self) -> int:
@@ -62,11 +63,21 @@ class GoalView:
         self.library = library
         self.goals = goals
         self.to_goal = Growable(np.int16)
+        self._keys: dict[str, SelectionKeys] = {}
 
     def set_goals(self, goals: GoalSet) -> None:
         if goals.fingerprint != self.goals.fingerprint:
             self.goals = goals
             self.to_goal = Growable(np.int16)
+            self._keys = {}
+
+    def selection_keys(self, select: str) -> "SelectionKeys":
+        """The static selection keys for these goals and one rule, current with the library."""
+        keys = self._keys.get(select)
+        if keys is None:
+            keys = self._keys[select] = SelectionKeys(self.library, select)
+        keys.sync(self.refresh())
+        return keys
 
     def refresh(self) -> np.ndarray:
         lib = self.library
@@ -159,3 +170,188 @@ def _history_matches(library, rows, pos, recent, history, threshold) -> np.ndarr
         m = np.minimum(library.row_nnz.view[prev_rows], len(prev_state))
         ok[idx] = overlap_matches(shared, m.astype(np.int64), t)
     return ok
+
+
+# -- selection without the candidate set ----------------------------------------------------
+
+
+def select_plan_fast(
+    library: SequenceLibrary,
+    view: GoalView,
+    recent: list[np.ndarray],
+    select: str = "length",
+    history: int = 1,
+    threshold: float | None = None,
+    avoid_predicted: bool = False,
+) -> Plan | None:
+    """The plan :func:`select_plan` returns (``candidates`` aside), without its candidate set.
+
+    A walk of the index keeps the best candidate so far and skips every subtree that cannot
+    beat it (:mod:`slearn.shared.plans_numba`). Without numba, or for a library beyond what
+    the kernels assume (a sequence of more than 1024 rows, ids from 2**53), it is
+    :func:`select_plan`.
+    """
+    if select not in SELECT_RULES:
+        raise ValueError(f"select must be one of {SELECT_RULES}")
+    index = library.index
+    nb = _kernels(index)
+    if nb is None or library.longest > 1024 or library.next_id >= 2**53:
+        return select_plan(library, view, recent, select, history, threshold, avoid_predicted)
+    req = index._req(threshold)  # refuses a threshold below the build threshold, as query does
+    q = index._check(recent[-1])
+    if q.size == 0 or index.n_rows == 0:
+        return None
+    keys = view.selection_keys(select)
+    to_goal = view.to_goal.view
+    forests, tail_start, words, sizes, live = index.walk_parts()
+    qd = np.zeros(index.n_channels, np.uint8)
+    qd[q] = 1
+    n_back = max(0, min(history, len(recent)) - 1)
+    prev = [index._check(recent[-1 - back]) for back in range(1, n_back + 1)]
+    prev_w = np.zeros((n_back, words.shape[1]), np.uint64)
+    for k, p in enumerate(prev):
+        prev_w[k] = index._pack(p).view(np.uint64)
+    t = library.config.threshold if threshold is None else threshold
+    req_h = _required_table(index.n_channels, float(t)) if n_back else req
+    qw = index._pack(q).view(np.uint64)
+    ctx = (words, qw, live, library.row_pos.view, sizes, library.row_pred_head.view, library.row_pred_next.view,
+           prev_w, np.array([len(p) for p in prev], np.int64), req_h)
+    best_i, best_f = np.zeros(3, np.int64), np.zeros(3, np.float64)
+    for forest, fk in zip(forests, keys.forests):
+        if len(forest.roots):
+            nb.best_in_forest(forest.tables(), fk.nb_p.view, fk.nb_s.view, fk.pos_p.view, fk.pos_s.view,
+                              qd, len(q), req, ctx, best_i, best_f)
+    nb.best_in_rows(tail_start, index.n_rows, keys.code, to_goal, library.row_seq.view, library.seq_weight.view,
+                    qw, len(q), req, ctx, best_i, best_f)
+    if not best_i[0] or (avoid_predicted and best_i[1]):
+        return None
+    row = int(best_i[2])
+    seq = library.sequences[int(library.row_seq.view[row])]
+    p0 = int(library.row_pos.view[row])
+    return Plan(seq_id=seq.id, offset=p0, commands=seq.commands[p0 : p0 + int(to_goal[row])].copy(),
+                similarity=float(best_f[2]), weight=float(library.seq_weight.view[seq.id]), candidates=None)
+
+
+class _ForestKeys:
+    """Static keys at the positions of one forest of the index, and their bounds per node."""
+
+    def __init__(self, generation: int):
+        self.generation = generation
+        self.pos_p, self.pos_s = Growable(np.float64), Growable(np.float64)
+        self.pos_leaf = Growable(np.int64)
+        self.nb_p, self.nb_s = Growable(np.float64), Growable(np.float64)
+        self.parent = Growable(np.int64)
+        self.loosened = 0
+
+
+class SelectionKeys:
+    """The static part of plan selection's key (section II.B's criterion: distance to goal,
+    then weight, or weight first) at every indexed row, with a lower bound per tree node.
+
+    It follows the library and its index: new trees get their keys when built, a weight
+    change (the library's ``weight_log``) rekeys that sequence's rows and lowers the bounds
+    above them; a cleared forest, a restarted log or new goals (a new :class:`GoalView`
+    state) start it over. Bounds only loosen when weights fall; past a quarter of the
+    positions loosened, a forest's bounds are recomputed.
+    """
+
+    def __init__(self, library: SequenceLibrary, select: str):
+        from slearn.shared import plans_numba
+
+        self.library, self.select = library, select
+        self.code = plans_numba.RULE_CODE[select]
+        self._nb = plans_numba
+        self.forests: list[_ForestKeys] = []
+        self.slot = Growable(np.int64)  # per row: 2 * position + forest, -1 outside the trees
+        self._log = (library.weight_log_epoch, len(library.weight_log))
+
+    def static_key(self, rows: np.ndarray, to_goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """As plans_numba.static_key, for many rows."""
+        lib = self.library
+        tg = to_goal[rows].astype(np.float64)
+        w = lib.seq_weight.view[lib.row_seq.view[rows]]
+        p, s = (tg, -w) if self.code == 0 else (-w, tg)
+        none = (tg < 1) | np.isnan(w)
+        return np.where(none, np.inf, p), np.where(none, np.inf, s)
+
+    def sync(self, to_goal: np.ndarray) -> None:
+        lib = self.library
+        forests = lib.index.walk_parts()[0]
+        self.slot.extend(np.full(lib.index.n_rows - len(self.slot), -1))
+        epoch, at = self._log
+        restart = epoch != lib.weight_log_epoch
+        if restart:
+            self.forests = []
+        while len(self.forests) < len(forests):
+            self.forests.append(_ForestKeys(-1))
+        for f, (forest, fk) in enumerate(zip(forests, self.forests)):
+            if fk.generation != forest.generation:
+                fk = self.forests[f] = _ForestKeys(forest.generation)
+            self._add_trees(f, forest, fk, to_goal)
+        if not restart and len(lib.weight_log) > at:
+            self._rekey(np.unique(lib.weight_log.view[at:]), forests, to_goal)
+        self._log = (lib.weight_log_epoch, len(lib.weight_log))
+
+    def _add_trees(self, f: int, forest, fk: _ForestKeys, to_goal: np.ndarray) -> None:
+        first, n_nodes, n_pos = len(fk.nb_p), len(forest.nodes), len(forest.perm)
+        if n_nodes == first:
+            return
+        p0 = len(fk.pos_p)
+        rows = forest.perm.view[p0:n_pos]
+        p, s = self.static_key(rows, to_goal)
+        fk.pos_p.extend(p)
+        fk.pos_s.extend(s)
+        fk.pos_leaf.grow_zeroed(n_pos - p0)
+        for g in (fk.nb_p, fk.nb_s, fk.parent):
+            g.grow_zeroed(n_nodes - first)
+        self.slot.view[rows] = 2 * np.arange(p0, n_pos) + f
+        self._bounds(forest, fk, first)
+
+    def _bounds(self, forest, fk: _ForestKeys, first: int) -> None:
+        self._nb.tree_keys(forest.nodes.view, first, forest.perm.view, fk.pos_p.view, fk.pos_s.view,
+                           fk.nb_p.view, fk.nb_s.view, fk.parent.view, fk.pos_leaf.view)
+
+    def _rekey(self, seq_ids: np.ndarray, forests, to_goal: np.ndarray) -> None:
+        lib = self.library
+        rows = [lib.sequences[int(i)].rows for i in seq_ids if int(i) in lib.sequences]
+        if not rows:
+            return
+        rows = np.concatenate(rows)
+        slot = self.slot.view[rows]
+        for f, (forest, fk) in enumerate(zip(forests, self.forests)):
+            mine = slot >= 0
+            mine[mine] = (slot[mine] & 1) == f
+            pos = slot[mine] >> 1
+            ok = pos < len(forest.perm)
+            ok[ok] = forest.perm.view[pos[ok]] == rows[mine][ok]  # a rebuilt forest reused the slot
+            pos = pos[ok]
+            if not pos.size:
+                continue
+            p, s = self.static_key(forest.perm.view[pos], to_goal)
+            self._nb.rekey_positions(pos, p, s, fk.pos_p.view, fk.pos_s.view, fk.nb_p.view, fk.nb_s.view,
+                                     fk.parent.view, fk.pos_leaf.view)
+            fk.loosened += len(pos)
+            if fk.loosened > len(fk.pos_p) // 4:
+                self._bounds(forest, fk, 0)
+                fk.loosened = 0
+
+
+def _kernels(index):
+    if getattr(index, "backend", None) != "numba":
+        return None
+    from slearn.shared import plans_numba
+
+    return plans_numba
+
+
+_REQUIRED: dict[tuple[int, float], np.ndarray] = {}
+
+
+def _required_table(n_channels: int, t: float) -> np.ndarray:
+    """required_overlap(m, t) for m = 0 .. n_channels (the history check's threshold)."""
+    table = _REQUIRED.get((n_channels, t))
+    if table is None:
+        if len(_REQUIRED) > 16:
+            _REQUIRED.clear()
+        table = _REQUIRED[(n_channels, t)] = required_overlap(np.arange(n_channels + 1, dtype=np.int64), t)
+    return table
