@@ -198,7 +198,8 @@ def select_plan_fast(
     if nb is None or library.longest > 1024 or library.next_id >= 2**53:
         return select_plan(library, view, recent, select, history, threshold, avoid_predicted)
     req = index._req(threshold)  # refuses a threshold below the build threshold, as query does
-    q = index._check(recent[-1])
+    n_back = max(0, min(history, len(recent)) - 1)
+    q, qw = _pack_states(index, recent[::-1][: n_back + 1])  # the newest first
     if q.size == 0 or index.n_rows == 0:
         return None
     keys = view.selection_keys(select)
@@ -206,23 +207,17 @@ def select_plan_fast(
     forests, tail_start, words, sizes, live = index.walk_parts()
     qd = np.zeros(index.n_channels, np.uint8)
     qd[q] = 1
-    n_back = max(0, min(history, len(recent)) - 1)
-    prev = [index._check(recent[-1 - back]) for back in range(1, n_back + 1)]
-    prev_w = np.zeros((n_back, words.shape[1]), np.uint64)
-    for k, p in enumerate(prev):
-        prev_w[k] = index._pack(p).view(np.uint64)
     t = library.config.threshold if threshold is None else threshold
     req_h = _required_table(index.n_channels, float(t)) if n_back else req
-    qw = index._pack(q).view(np.uint64)
-    ctx = (words, qw, live, library.row_pos.view, sizes, library.row_pred_head.view, library.row_pred_next.view,
-           prev_w, np.array([len(p) for p in prev], np.int64), req_h)
+    ctx = (words, qw[0], live, library.row_pos.view, sizes, library.row_pred_head.view, library.row_pred_next.view,
+           qw[1:], np.array([len(recent[-1 - b]) for b in range(1, n_back + 1)], np.int64), req_h)
     best_i, best_f = np.zeros(3, np.int64), np.zeros(3, np.float64)
     for forest, fk in zip(forests, keys.forests):
         if len(forest.roots):
-            nb.best_in_forest(forest.tables(), fk.nb_p.view, fk.nb_s.view, fk.pos_p.view, fk.pos_s.view,
+            nb.best_in_forest(forest.tables(), fk.root_words.view, fk.nb_p.view, fk.nb_s.view, fk.pos_p.view, fk.pos_s.view,
                               qd, len(q), req, ctx, best_i, best_f)
     nb.best_in_rows(tail_start, index.n_rows, keys.code, to_goal, library.row_seq.view, library.seq_weight.view,
-                    qw, len(q), req, ctx, best_i, best_f)
+                    ctx[1], len(q), req, ctx, best_i, best_f)
     if not best_i[0] or (avoid_predicted and best_i[1]):
         return None
     row = int(best_i[2])
@@ -235,8 +230,9 @@ def select_plan_fast(
 class _ForestKeys:
     """Static keys at the positions of one forest of the index, and their bounds per node."""
 
-    def __init__(self, generation: int):
+    def __init__(self, generation: int, n_words: int):
         self.generation = generation
+        self.root_words = Growable(np.uint64, (n_words,))
         self.pos_p, self.pos_s = Growable(np.float64), Growable(np.float64)
         self.pos_leaf = Growable(np.int64)
         self.nb_p, self.nb_s = Growable(np.float64), Growable(np.float64)
@@ -264,6 +260,7 @@ class SelectionKeys:
         self.forests: list[_ForestKeys] = []
         self.slot = Growable(np.int64)  # per row: 2 * position + forest, -1 outside the trees
         self._log = (library.weight_log_epoch, len(library.weight_log))
+        self._seen: tuple = ()
 
     def static_key(self, rows: np.ndarray, to_goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """As plans_numba.static_key, for many rows."""
@@ -276,17 +273,23 @@ class SelectionKeys:
 
     def sync(self, to_goal: np.ndarray) -> None:
         lib = self.library
-        forests = lib.index.walk_parts()[0]
+        forests, _, words, _, _ = lib.index.walk_parts()
+        seen = (lib.index.n_rows, lib.weight_log_epoch, len(lib.weight_log),
+                *[(f.generation, len(f.nodes)) for f in forests])
+        if seen == self._seen:
+            return
+        self._seen = seen
+        n_words = words.shape[1]
         self.slot.extend(np.full(lib.index.n_rows - len(self.slot), -1))
         epoch, at = self._log
         restart = epoch != lib.weight_log_epoch
         if restart:
             self.forests = []
         while len(self.forests) < len(forests):
-            self.forests.append(_ForestKeys(-1))
+            self.forests.append(_ForestKeys(-1, n_words))
         for f, (forest, fk) in enumerate(zip(forests, self.forests)):
             if fk.generation != forest.generation:
-                fk = self.forests[f] = _ForestKeys(forest.generation)
+                fk = self.forests[f] = _ForestKeys(forest.generation, n_words)
             self._add_trees(f, forest, fk, to_goal)
         if not restart and len(lib.weight_log) > at:
             self._rekey(np.unique(lib.weight_log.view[at:]), forests, to_goal)
@@ -306,6 +309,9 @@ class SelectionKeys:
             g.grow_zeroed(n_nodes - first)
         self.slot.view[rows] = 2 * np.arange(p0, n_pos) + f
         self._bounds(forest, fk, first)
+        t0 = len(fk.root_words)
+        self._nb.root_words(forest.nodes.view, forest.d_ent.view, forest.roots.view[t0:],
+                            fk.root_words.grow_zeroed(len(forest.roots) - t0))
 
     def _bounds(self, forest, fk: _ForestKeys, first: int) -> None:
         self._nb.tree_keys(forest.nodes.view, first, forest.perm.view, fk.pos_p.view, fk.pos_s.view,
@@ -334,6 +340,17 @@ class SelectionKeys:
             if fk.loosened > len(fk.pos_p) // 4:
                 self._bounds(forest, fk, 0)
                 fk.loosened = 0
+
+
+def _pack_states(index, states) -> tuple[np.ndarray, np.ndarray]:
+    """The first state checked, and every state packed as index words, one row each."""
+    arrays = [index._check(x, full=False) for x in states]
+    packed = np.zeros((len(arrays), index._stride), np.uint8)
+    sizes = np.array([len(x) for x in arrays], np.int64)
+    channels = np.concatenate(arrays) if sizes.sum() else np.empty(0, np.int64)
+    if not index._nb.pack_states(sizes, channels, index.n_channels, packed):
+        raise ValueError(f"a state must be strictly increasing channel indices in [0, {index.n_channels})")
+    return arrays[0], packed.view(np.uint64)
 
 
 def _kernels(index):

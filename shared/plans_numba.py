@@ -119,23 +119,28 @@ def _delta(nodes, d_ent, qd, v, s):
 
 
 @numba.njit(cache=True, nogil=True)
-def best_in_forest(tables, nb_p, nb_s, pos_p, pos_s, qd, nq, req, ctx, best_i, best_f):
+def best_in_forest(tables, root_words, nb_p, nb_s, pos_p, pos_s, qd, nq, req, ctx, best_i, best_f):
     """Walk one forest, updating the best (best_i, best_f) in place.
 
-    ``nb_p, nb_s`` bound the static key of every row below each node from below;
-    ``pos_p, pos_s`` are the static keys of the rows at each leaf position.
+    ``root_words`` are the trees' root representatives packed (one popcount each, not a
+    few hundred look-ups); ``nb_p, nb_s`` bound the static key of every row below each
+    node from below; ``pos_p, pos_s`` are the static keys of the rows at each leaf position.
     """
     roots, nodes, d_ent, perm, meta, r_ent = tables
-    live = ctx[2]
+    qw, live = ctx[1], ctx[2]
     n = nodes.shape[0] + 1
     st_v, st_s, st_a = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.bool_)
     sp = 0
     for t in range(roots.shape[0] - 1, -1, -1):
-        st_v[sp], st_s[sp], st_a[sp] = roots[t], _delta(nodes, d_ent, qd, roots[t], 0), False
+        # A root's s is final; a child's is its parent's until its delta is counted (below).
+        st_v[sp], st_s[sp], st_a[sp] = roots[t], -1 - _and_count(root_words[t], qw), False
         sp += 1
     while sp > 0:
         sp -= 1
         v, s, acc = st_v[sp], st_s[sp], st_a[sp]
+        if _hopeless(nb_p[v], nb_s[v], np.inf, best_i, best_f):
+            continue  # before counting anything
+        s = -1 - s if s < 0 else _delta(nodes, d_ent, qd, v, s)
         if _hopeless(nb_p[v], nb_s[v], (s + nodes[v, B]) / max(min(nodes[v, SMIN], nq), 1), best_i, best_f):
             continue
         if not acc:
@@ -146,14 +151,10 @@ def best_in_forest(tables, nb_p, nb_s, pos_p, pos_s, qd, nq, req, ctx, best_i, b
         left = nodes[v, LEFT]
         if left >= 0:
             right = nodes[v, RIGHT]
-            sl, sr = _delta(nodes, d_ent, qd, left, s), _delta(nodes, d_ent, qd, right, s)
-            # The more promising child is walked first: a good best early prunes the rest.
-            if _lex_less(nb_p[right], nb_s[right], nb_p[left], nb_s[left]) or (
-                nb_p[right] == nb_p[left] and nb_s[right] == nb_s[left] and sr - nodes[right, A] > sl - nodes[left, A]
-            ):
-                left, right, sl, sr = right, left, sr, sl
-            st_v[sp], st_s[sp], st_a[sp] = right, sr, acc
-            st_v[sp + 1], st_s[sp + 1], st_a[sp + 1] = left, sl, acc
+            if _lex_less(nb_p[right], nb_s[right], nb_p[left], nb_s[left]):
+                left, right = right, left  # the more promising child first: a good best early prunes more
+            st_v[sp], st_s[sp], st_a[sp] = right, s, acc
+            st_v[sp + 1], st_s[sp + 1], st_a[sp + 1] = left, s, acc
             sp += 2
             continue
         a = nodes[v, RSTART]
@@ -162,12 +163,19 @@ def best_in_forest(tables, nb_p, nb_s, pos_p, pos_s, qd, nq, req, ctx, best_i, b
             m_end = a + n_plus
             b = m_end + n_minus
             lo, a = a, b
-            r = perm[i]
             p, ps = pos_p[i], pos_s[i]
+            if p == np.inf:
+                continue
+            tie = False
+            if best_i[FOUND] and not best_i[PREDICTED]:  # the static key first: no division
+                if _lex_less(best_f[PRIMARY], best_f[SECONDARY], p, ps):
+                    continue
+                tie = p == best_f[PRIMARY] and ps == best_f[SECONDARY]
             m = min(nq, np.int64(meta[i, SIZE]))
             base = 0 if meta[i, ABS] else s
-            if m <= 0 or base + n_plus < req[m] or _hopeless(p, ps, (base + n_plus) / m, best_i, best_f):
+            if m <= 0 or base + n_plus < req[m] or (tie and (base + n_plus) / m < best_f[SIGMA]):
                 continue
+            r = perm[i]
             if not _live(live, r):
                 continue
             sx = base
@@ -218,6 +226,17 @@ def tree_keys(nodes, first, perm, pos_p, pos_s, nb_p, nb_s, parent, pos_leaf):
             if _lex_less(nb_p[right], nb_s[right], bp, bs):
                 bp, bs = nb_p[right], nb_s[right]
         nb_p[v], nb_s[v] = bp, bs
+
+
+@numba.njit(cache=True)
+def root_words(nodes, d_ent, roots, out):
+    """Pack each root's representative (its delta from nothing: channels it adds) into out."""
+    buf = out.view(np.uint8)
+    for t in range(roots.shape[0]):
+        v = roots[t]
+        for k in range(nodes[v, DSTART], nodes[v, DMID]):
+            c = np.int64(d_ent[k])
+            buf[t, c >> 3] |= np.uint8(0x80 >> (c & 7))
 
 
 @numba.njit(cache=True)

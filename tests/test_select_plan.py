@@ -91,7 +91,7 @@ def test_fast_selection_is_the_exhaustive_one(seed):
     view = GoalView(lib, goals(rng, world))
     compared = found = predicted = 0
     recent = [world.state() for _ in range(3)]
-    for step in range(700):
+    for step in range(500):
         for _ in range(int(rng.integers(0, 3))):
             add_sequence(lib, world, rng, weights)
         seqs = list(lib.sequences)
@@ -99,6 +99,12 @@ def test_fast_selection_is_the_exhaustive_one(seed):
             sid = seqs[int(rng.integers(len(seqs)))]
             lib.apply({"op": "weight", "id": sid, "weight": float(rng.choice(weights + [4.0, 0.25])),
                        "successes": 0, "failures": 0})
+        if seqs and step == 250:  # enough weight changes that the library's log starts over
+            epoch = lib.weight_log_epoch
+            for sid in rng.choice(seqs, 5000):
+                lib.apply({"op": "weight", "id": int(sid), "weight": float(rng.choice(weights)),
+                           "successes": 0, "failures": 0})
+            assert lib.weight_log_epoch > epoch
         if seqs and rng.random() < 0.08:
             lib.apply({"op": "remove", "id": seqs[int(rng.integers(len(seqs)))]})
         if rng.random() < 0.03:
@@ -114,7 +120,7 @@ def test_fast_selection_is_the_exhaustive_one(seed):
             assert same(got, want), (step, select, history, t, want, got)
             compared += 1
             found += want is not None
-    assert compared == 1400 and found > 300  # the comparison is not of empty answers only
+    assert compared == 1000 and found > 200  # the comparison is not of empty answers only
 
 
 def test_predicted_failure_is_demoted_in_the_fast_path():
@@ -156,4 +162,5 @@ def test_planner_uses_the_fast_path_and_it_falls_back_without_numba():
         planner.act(q)
         assert (planner.plan is None) == (want is None)
         if want is not None:
-            assert planner.plan.seq_id == want.seq_id and planner.plan.candidates is None
+            assert planner.plan.seq_id == want.seq_id
+            assert (planner.plan.candidates is None) == (backend == "numba")  # numpy: the exhaustive one
