@@ -326,7 +326,7 @@ class SequenceLibrary:
             target = self.sequences.get(k >> 10)
             if target is not None and (k & 1023) < len(target.rows):
                 self._link(f, int(target.rows[k & 1023]))
-            elif k >= 0 and k >> 10 >= seq_id:  # a sequence not added yet
+            elif k >= 0 and k >> 10 > seq_id:  # a sequence not added yet
                 self._pred_pending.setdefault(k, []).append(f)
 
     def _link(self, failure_row: int, row: int) -> None:

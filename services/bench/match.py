@@ -75,15 +75,17 @@ def _ms(times: list[float], q: float) -> float:
 
 def _time(library, view, rows, counts, live, queries, threshold, brute_at):
     """Latencies of the index, of brute force (on the queries in brute_at) and of both plan
-    selections, interleaved query by query so that all see the same load; the numbers of
+    selections (and the CPU time of the index and the fast selection), interleaved query by
+    query so that all see the same load; the numbers of
     matches; whether the index was exact; how many fast plans were not the exhaustive one."""
     index = library.index
-    t = {k: [] for k in ("index", "brute", "select", "exhaustive")}
+    t = {k: [] for k in ("index", "brute", "select", "exhaustive", "index_cpu", "select_cpu")}
     cands, exact, mismatches = [], True, 0
     for i, q in enumerate(queries):
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         found = index.query(q, threshold)
         t["index"].append(time.perf_counter() - t0)
+        t["index_cpu"].append(time.thread_time() - c0)
         cands.append(len(found))
         if i in brute_at:
             t0 = time.perf_counter()
@@ -92,9 +94,10 @@ def _time(library, view, rows, counts, live, queries, threshold, brute_at):
             exact &= bool(np.array_equal(found, want))
             del want
         del found  # dropped as a caller would, so that its memory is reused
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         fast = select_plan_fast(library, view, [q], threshold=threshold)
         t["select"].append(time.perf_counter() - t0)
+        t["select_cpu"].append(time.thread_time() - c0)
         t0 = time.perf_counter()
         slow = select_plan(library, view, [q], threshold=threshold)
         t["exhaustive"].append(time.perf_counter() - t0)
@@ -208,6 +211,10 @@ def run(sizes, n_queries, n_copies, n_brute, threshold, config: ArmLikeConfig, s
             "select_p50_ms": _ms(t["select"], 50), "select_p99_ms": _ms(t["select"], 99),
             "exhaustive_p50_ms": _ms(t["exhaustive"], 50), "exhaustive_p99_ms": _ms(t["exhaustive"], 99),
             "select_mismatches": mismatches,
+            # The same, by the CPU time of this thread: what the machine's other jobs take from
+            # the wall clock does not count (cache and memory contention still does).
+            "index_cpu_p50_ms": _ms(t["index_cpu"], 50), "select_cpu_p50_ms": _ms(t["select_cpu"], 50),
+            "select_cpu_p99_ms": _ms(t["select_cpu"], 99),
             "brute_p50_ms": _ms(t["brute"], 50), "brute_p99_ms": _ms(t["brute"], 99),
             "speedup": round(float(np.median(t["brute"]) / np.median(t["index"])), 2),
             "build_s": round(build_s, 3), "build_us_per_row": round(build_s / size * 1e6, 2),
