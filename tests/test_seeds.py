@@ -105,6 +105,23 @@ def test_fig4_seeds_match_single_runs(tmp_path, single):
     assert 5_000 < (out / "fig4.png").stat().st_size < 200_000
     for seed in (0, 1):
         assert (out / f"seed-{seed}" / "fig4.png").exists()
+    # --resume keeps both finished seeds (nothing runs again) and writes the same figures; a
+    # seed whose run had another budget is not kept.
+    assert cli.main(["experiment", "fig4", "--quick", "--seeds", "0,1", "--jobs", "2", "--moves", MOVES, "--resume",
+                     "--out", str(out), "--quiet"]) == 0
+    again = json.loads((out / "result.json").read_text())
+    assert [r.get("resumed") for r in again["seeds"]] == [True, True] and again["summary"] == doc["summary"]
+    moved = json.loads((out / "seed-1" / "result.json").read_text())
+    moved["budget"]["moves"] += 1
+    (out / "seed-1" / "result.json").write_text(json.dumps(moved))
+    from slearn.services.experiments.seeds import finished
+    assert finished(out / "seed-0", 0, {"budget": doc_budget(out / "seed-0")}) is not None
+    assert finished(out / "seed-1", 1, {"budget": doc_budget(out / "seed-0")}) is None
+    assert finished(out / "seed-0", 1, {}) is None  # another seed's folder
+
+
+def doc_budget(folder):
+    return json.loads((folder / "result.json").read_text())["budget"]
 
 
 def children(pid: int) -> dict[int, str]:

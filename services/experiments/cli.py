@@ -73,6 +73,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         sp.add_argument("--seeds", type=_seed_list, metavar="LIST",
                         help="several seeds, e.g. 0,1,2 or 0-4: one child command per seed, then median and range")
         sp.add_argument("--jobs", type=int, help="with --seeds: children at a time (default: the number of CPUs)")
+        sp.add_argument("--resume", action="store_true",
+                        help="with --seeds: keep every seed whose folder holds a finished run of the same "
+                             "experiment, seed, budget and settings (an interrupted command goes on)")
         sp.add_argument("--moves", type=int, help=f"moves per learning run (default: {mod.FULL['moves']:,}; "
                                                   f"--quick: {mod.QUICK['moves']:,})")
         sp.add_argument("--world", choices=("arm", "planar"),

@@ -161,15 +161,36 @@ def _outcome(child: Child, code: int) -> dict[str, Any]:
     return {**rec, "ok": True, "commit": doc.get("commit"), "seconds": doc.get("seconds"), "results": doc["results"]}
 
 
-def run_children(argv_for, seeds: list[int], out: Path, jobs: int, say) -> list[dict]:
+def finished(folder: Path, seed: int, same: dict[str, Any]) -> dict[str, Any] | None:
+    """The outcome of a seed's earlier run in ``folder``, when it finished with the figures
+    of ``same`` (experiment, quick, budget, minutes cap, settings) and that seed; else None."""
+    try:
+        doc = json.loads((folder / "result.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if doc.get("seed") != seed or "results" not in doc or any(doc.get(k) != v for k, v in same.items()):
+        return None
+    return {"seed": seed, "folder": folder.name, "exit_code": 0, "wall_seconds": doc.get("seconds"), "ok": True,
+            "resumed": True, "commit": doc.get("commit"), "seconds": doc.get("seconds"), "results": doc["results"]}
+
+
+def run_children(argv_for, seeds: list[int], out: Path, jobs: int, say, kept=lambda seed, folder: None) -> list[dict]:
     """Each seed's command (``argv_for(seed, folder)``), at most ``jobs`` at once; their outcomes in
-    seed order. SIGINT or SIGTERM stops the children still running (they count as failed)."""
+    seed order. A seed for which ``kept`` gives an outcome is not run again. SIGINT or SIGTERM
+    stops the children still running (they count as failed)."""
     stop = threading.Event()
     old = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, lambda *_: stop.set())
-    pending, running, done = list(seeds), [], {}
+    pending, running, done = [], [], {}
+    for seed in seeds:
+        earlier = kept(seed, out / f"seed-{seed}")
+        if earlier is None:
+            pending.append(seed)
+        else:
+            done[seed] = earlier
+            say(f"seed {seed} kept from an earlier run: {earlier['results'].get('headline', '')}")
     try:
         while (pending or running) and not stop.is_set():
             while pending and len(running) < jobs:
@@ -212,7 +233,9 @@ def main(args, mod, flags: list[str], command: str, record: dict[str, Any]) -> i
 
     if not args.quiet:
         print(f"{command}: seeds {', '.join(map(str, seeds))}, {jobs} at a time", file=sys.stderr, flush=True)
-    runs = run_children(argv_for, seeds, out, jobs, lambda msg: print(msg, flush=True))
+    same = {"experiment": args.experiment, "quick": args.quick, **record}
+    kept = (lambda seed, folder: finished(folder, seed, same)) if getattr(args, "resume", False) else (lambda *_: None)
+    runs = run_children(argv_for, seeds, out, jobs, lambda msg: print(msg, flush=True), kept)
     ok = [r for r in runs if r["ok"]]
     summary = summarise([r["results"] for r in ok], getattr(mod, "SUMMARY", DEFAULT_SUMMARY))
     failed = [r["seed"] for r in runs if not r["ok"]]
