@@ -23,7 +23,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -81,35 +81,52 @@ def make_learner(kind: str, world, agent: Agent, library: SequenceLibrary | None
     raise ValueError(f"unknown learner {kind!r}; known: {LEARNERS}")
 
 
+def episode_moves(world, control: Control) -> Iterator[Step]:
+    """One task attempt move by move: from a reset, the control step after each move.
+
+    The last step yielded ends the episode. A runner that interleaves several Worlds (the
+    lockstep pool of ``slearn experiment pooling-sim``) advances each by one ``next``.
+    """
+    obs, _ = world.reset(options={"progress": control.curriculum.p})
+    step = control.step(world.layout.from_dense(obs), 0)
+    move = 0
+    while not step.ended:
+        obs, _, terminated, truncated, _ = world.step(step.command)
+        move += 1
+        step = control.step(world.layout.from_dense(obs), move, terminated, truncated)
+        yield step
+
+
 def run_episode(world, control: Control, on_move: Callable[[bool], None] | None = None) -> Step:
     """One task attempt, from a reset to the control step that ends it (which it returns).
 
     ``on_move`` hears, after every move, whether it reached the goals.
     """
-    obs, _ = world.reset(options={"progress": control.curriculum.p})
-    move, terminated, truncated = 0, False, False
-    while True:
-        step = control.step(world.layout.from_dense(obs), move, terminated, truncated)
-        if move and on_move:
+    for step in episode_moves(world, control):
+        if on_move:
             on_move(step.reached)
-        if step.ended:
-            return step
-        obs, _, terminated, truncated, _ = world.step(step.command)
-        move += 1
+    return step
 
 
 class SerialRunner:
     """Runs one learner on one World for a move budget, logging the run's figures."""
 
-    def __init__(self, cfg: LearnConfig, out: str | Path | None = None, printer: ProgressPrinter | None = None):
+    def __init__(self, cfg: LearnConfig, out: str | Path | None = None, printer: ProgressPrinter | None = None,
+                 library: SequenceLibrary | None = None, curriculum: Curriculum | None = None, worker: str = ""):
+        """``library`` and ``curriculum``, when given, are shared with other runners (a pool of
+        Worlds learning from one library and one curriculum); ``worker`` names this World in
+        the sequences it contributes."""
         from slearn.services.world import make_world
 
         self.cfg = cfg
         self.world = make_world(cfg.world, seed=cfg.seed, **cfg.world_config)
         self.agent = Agent(flag_goal(self.world.layout.offset("goal")))
-        self.library = SequenceLibrary(self.world.layout.size, cfg.library) if cfg.learner == "slearn" else None
-        self.learner = make_learner(cfg.learner, self.world, self.agent, self.library, cfg, seed=cfg.seed + 1)
-        self.curriculum = curriculum_for(self.world, cfg.curriculum)
+        if library is None and cfg.learner == "slearn":
+            library = SequenceLibrary(self.world.layout.size, cfg.library)
+        self.library = library
+        self.learner = make_learner(cfg.learner, self.world, self.agent, self.library, cfg, seed=cfg.seed + 1,
+                                    worker=worker)
+        self.curriculum = curriculum if curriculum is not None else curriculum_for(self.world, cfg.curriculum)
         self.control = Control(self.learner, self.curriculum)
         self.out = Path(out) if out else None
         self.metrics = MetricsLog(self.out / "metrics.jsonl" if self.out else None)

@@ -33,6 +33,7 @@ EXPERIMENTS = {
     "baseline": "slearn.services.experiments.baseline",
     "rematch": "slearn.services.experiments.rematch",
     "pooling": "slearn.services.experiments.pooling",
+    "pooling-sim": "slearn.services.experiments.pooling_sim",
     "changing-goals": "slearn.services.experiments.changing_goals",
     "robustness": "slearn.services.experiments.robustness",
     "daisy-chain": "slearn.services.experiments.daisy_chain",
@@ -84,7 +85,8 @@ def command_line(args) -> str:
     for action in getattr(mod, "EXTRA_FLAGS", ()):
         value = getattr(args, action, None)
         if value is not None:
-            parts += [f"--{action.replace('_', '-')}", str(value)]
+            text = ",".join(map(str, value)) if isinstance(value, list) else str(value)  # as the flag takes it
+            parts += [f"--{action.replace('_', '-')}", text]
     return " ".join(parts)
 
 

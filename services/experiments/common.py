@@ -202,7 +202,7 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
 
     A panel is ``{"title", "xlabel", "ylabel", "lines": {label: (xs, ys)}}`` or, for grouped
     bars, ``{"title", "ylabel", "groups": [names], "bars": {label: [value per group]}}``;
-    optional ``"ylim"``, ``"logy"``, ``"colors"`` (one per bar series) and ``"hlines": {label: y}``.
+    optional ``"ylim"``, ``"logy"``, ``"logx"`` (base 2), ``"colors"`` (one per bar series) and ``"hlines": {label: y}``.
     A bar whose value is None is marked "none".
     """
     import matplotlib
@@ -231,6 +231,8 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
             ax.text(ax.get_xlim()[0], y, f" {label}", va="bottom", fontsize=7, color="grey")
         if panel.get("logy"):
             ax.set_yscale("log")
+        if panel.get("logx"):
+            ax.set_xscale("log", base=2)
         if "ylim" in panel:
             ax.set_ylim(*panel["ylim"])
         ax.set_title(panel.get("title", ""), fontsize=9)

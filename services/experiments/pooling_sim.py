@@ -1,0 +1,241 @@
+"""Pooling simulated: N Worlds in one process in lockstep, one library, one curriculum, a replica lag.
+
+How far pooling scales past the cores of one machine, without the cost of the processes:
+N Worlds (each with its own Planner, as Worlds in service have) learn from ONE S-Learning
+library and ONE pooled curriculum. Eq. 2 runs over the pooled stream of moves: n_s counts
+the successes in the last 100 moves of the pool, p is updated once per pooled move in the
+order the moves happen, and every World draws its starts from that one p. The paper's
+ceiling of 5 alpha per move thus holds for the pool: p = 100 takes at least 8,000 pooled
+moves, however many Worlds share them.
+
+Lockstep: each pooled tick, every World makes one move, in an order drawn once from the
+seed; a World whose episode ended hands it to the library and, at its next turn, resets
+with a start drawn from the pool's p. The replica lag is ``d`` pooled moves: an episode
+ended at pooled move m is ingested at pooled move m + d, so its changes reach plan
+selection (every Planner's, its own World's too: they all read one replica) d moves late.
+Episodes are ingested in the order they ended, so the library passes through the same
+states as the Engine's would; only the Planners see it late. d = 0 is a perfectly fresh
+library, and N = 1 with d = 0 is exactly `slearn learn` with the same seed.
+
+World i (0-based) has the seed ``seed + SEED_STRIDE * i`` (its Planner that plus one, as in
+`slearn learn`). Per (N, d, seed): total moves and moves per World to p = 25, 50, 75, 100
+(from metrics rows every ``LOG_EVERY`` pooled moves). ``--until P`` ends a configuration
+once p reaches P, so a grid can stop at the mark it compares.
+
+Budget: 300,000 pooled moves per configuration on the arm world in the kinematic motion;
+N = 1, 2, 4, 8, 16, 32, 64 and d = 0, 10, 100, 1,000 (28 configurations a seed), each
+configuration getting an equal share of the time left under the wall-clock cap. The full
+grid is far beyond 38 minutes; docs/results.md gives the grid that was run and its command.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import deque
+
+import numpy as np
+
+from slearn.services.experiments.common import MARKS, curve, first_reach, plot_panels
+from slearn.services.runner_serial import LearnConfig, SerialRunner, episode_moves
+from slearn.shared.curriculum import CurriculumConfig
+from slearn.shared.library import SequenceLibrary
+
+FULL = {"world": "arm", "moves": 300_000, "workers": [1, 2, 4, 8, 16, 32, 64], "delays": [0, 10, 100, 1000]}
+QUICK = {"world": "planar", "moves": 3_000, "workers": [1, 4], "delays": [0, 1000]}
+WORLD_CONFIG = {"arm": {"motion": "kinematic"}}
+"""The arm in its inertia-free motion, the paper's (the dynamic one is about 15 times slower)."""
+SEED_STRIDE = 1000
+"""World i's seed is ``seed + SEED_STRIDE * i``: distinct Worlds for every seed below 1,000."""
+LOG_EVERY = 100
+"""Pooled moves between two metrics rows (the resolution of the moves to each p)."""
+
+
+def _ints(text: str) -> list[int]:
+    return [int(x) for x in text.split(",") if x.strip()]
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--workers", type=_ints, help="Worlds in the pool, comma separated (default: 1,2,4,8,16,32,64)")
+    p.add_argument("--delay", type=_ints, help="replica lags d in pooled moves, comma separated (default: 0,10,100,1000)")
+    if "--seeds" not in p._option_string_actions:  # a generic --seeds of every experiment, where there is one
+        p.add_argument("--seeds", type=_ints, help="seeds, comma separated (default: --seed alone)")
+    p.add_argument("--until", type=float, help="end a configuration once p reaches this (default: run the budget)")
+
+
+EXTRA_FLAGS = ("workers", "delay", "seeds", "until")
+
+
+class ReplicaLag:
+    """The lag between the S-Learning Engine's library and the replica the Planners read.
+
+    In service the Engine ingests each episode at once and its Planners' replicas apply the
+    changes later. Here the one library is the replica: an episode handed over at pooled move
+    m is ingested when the pool reaches move m + delay, in the order the episodes ended.
+    """
+
+    def __init__(self, library: SequenceLibrary, delay: int):
+        self.library = library
+        self.delay = int(delay)
+        self.pending: deque = deque()
+        self.ingested = 0
+
+    def submit(self, episode, now: int) -> None:
+        self.pending.append((now + self.delay, episode))
+        self.release(now)
+
+    def release(self, now: int) -> None:
+        """Ingest every episode due at pooled move ``now``."""
+        while self.pending and self.pending[0][0] <= now:
+            self.library.ingest(self.pending.popleft()[1])
+            self.ingested += 1
+
+
+class Pool:
+    """N Worlds in lockstep sharing one library (behind a replica lag) and one curriculum (Eq. 2)."""
+
+    def __init__(self, world: str, workers: int, delay: int, seed: int, world_config: dict | None = None,
+                 curriculum: CurriculumConfig | None = None):
+        cfgs = [LearnConfig(world=world, seed=seed + SEED_STRIDE * i, world_config=dict(world_config or {}),
+                            curriculum=curriculum or CurriculumConfig()) for i in range(workers)]
+        first = SerialRunner(cfgs[0], worker="w0")  # its library and curriculum are the pool's
+        self.library, self.curriculum = first.library, first.curriculum
+        self.runners = [first] + [SerialRunner(cfg, library=self.library, curriculum=self.curriculum, worker=f"w{i}")
+                                  for i, cfg in enumerate(cfgs[1:], 1)]
+        self.order = [int(i) for i in np.random.default_rng(seed).permutation(workers)]
+        self.lag = ReplicaLag(self.library, delay)
+        self.episodes: list = [None] * workers
+        self.moves = 0
+
+    def tick(self) -> None:
+        """Every World makes one move, in the pool's order."""
+        for i in self.order:
+            if self.episodes[i] is None:
+                r = self.runners[i]
+                self.episodes[i] = episode_moves(r.world, r.control)
+            step = next(self.episodes[i])
+            self.moves += 1
+            self.lag.release(self.moves)
+            if step.ended:
+                self.episodes[i] = None
+                if step.episode is not None:
+                    self.lag.submit(step.episode, self.moves)
+
+    def row(self, started: float) -> dict:
+        return {"moves": self.moves, "moves_per_world": self.moves / len(self.runners),
+                "seconds": round(time.perf_counter() - started, 3), "p": self.curriculum.p,
+                "success_rate": self.curriculum.success_rate, "library": len(self.library),
+                "episodes": sum(r.control.episodes for r in self.runners)}
+
+    def run(self, moves: int, until: float | None = None, stop=None) -> list[dict]:
+        """Ticks until ``moves`` pooled moves (or p reaches ``until``, or ``stop()``); the metrics rows."""
+        started = time.perf_counter()
+        rows, next_log = [self.row(started)], LOG_EVERY
+        while self.moves < moves and not (until is not None and self.curriculum.p >= until):
+            if stop is not None and stop():
+                break
+            self.tick()
+            if self.moves >= next_log:
+                next_log += LOG_EVERY
+                rows.append(self.row(started))
+        if rows[-1]["moves"] != self.moves:
+            rows.append(self.row(started))
+        return rows
+
+    def close(self) -> None:
+        for r in self.runners:
+            r.close()
+
+
+def run_config(ctx, workers: int, delay: int, seed: int, until: float | None, share: float) -> dict:
+    """One (N, d, seed) configuration from an empty library; its figures."""
+    pool = Pool(ctx.world, workers, delay, seed, WORLD_CONFIG.get(ctx.world))
+    try:
+        rows = pool.run(ctx.moves, until, ctx.stop_at(share))
+        out = {"workers": workers, "delay": delay, "seed": seed, "moves": pool.moves, "seconds": rows[-1]["seconds"],
+               "moves_per_s": pool.moves / max(rows[-1]["seconds"], 1e-9), "p": pool.curriculum.p,
+               "max_p": max(r["p"] for r in rows), "library": len(pool.library),
+               "ingested": pool.lag.ingested, "pending": len(pool.lag.pending),
+               "plans_found": sum(r.learner.plans_found for r in pool.runners),
+               "explored": sum(r.learner.explored for r in pool.runners),
+               "stopped_early": pool.moves < ctx.moves and not (until is not None and pool.curriculum.p >= until)}
+    finally:
+        pool.close()
+    out["moves_to"] = first_reach(rows, MARKS, "moves")
+    out["moves_per_world_to"] = first_reach(rows, MARKS, "moves_per_world")
+    out["curve"] = curve(rows, ("moves", "moves_per_world", "seconds", "p", "library"))
+    return out
+
+
+def run(ctx) -> dict:
+    args = ctx.args
+    counts = getattr(args, "workers", None) or ctx.params["workers"]
+    delays = getattr(args, "delay", None) or ctx.params["delays"]
+    seeds = getattr(args, "seeds", None) or [ctx.seed]
+    until = getattr(args, "until", None)
+    ctx.params.update(workers=counts, delays=delays, seeds=seeds, until=until)
+    grid = [(n, d, s) for s in seeds for d in delays for n in counts]
+    runs = []
+    for k, (n, d, s) in enumerate(grid):
+        ctx.log(f"N {n}, d {d}, seed {s}: {ctx.moves:,} moves" + (f" or p {until:g}" if until else ""))
+        r = run_config(ctx, n, d, s, until, 1.0 / (len(grid) - k))
+        runs.append(r)
+        with open(ctx.out / "configs.jsonl", "a") as f:  # each configuration as it ends: a long grid keeps what it ran
+            f.write(json.dumps({k: v for k, v in r.items() if k != "curve"}) + "\n")
+        ctx.log(f"N {n}, d {d}, seed {s}: p {r['p']:.1f} (max {r['max_p']:.1f}) after {r['moves']:,} moves, "
+                f"{r['moves_per_s']:.0f} moves/s; to p 50: {r['moves_to']['50']}")
+    table = summarise(runs, counts, delays)
+    plot(ctx, runs, counts, delays, seeds)
+    head = "; ".join(f"d {d}: " + ", ".join(f"N {n} {_fmt(table[str(d)][str(n)]['50'])}" for n in counts)
+                     for d in delays)
+    return {"runs": runs, "moves_to_mean": table, "marks": list(MARKS), "seed_stride": SEED_STRIDE,
+            "log_every": LOG_EVERY, "headline": "mean total moves to p 50: " + head}
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:,.0f}"
+
+
+def summarise(runs: list[dict], counts, delays) -> dict:
+    """Mean total moves to each mark per (d, N) over the seeds that reached it, and how many did."""
+    table: dict = {}
+    for d in delays:
+        for n in counts:
+            mine = [r for r in runs if r["workers"] == n and r["delay"] == d]
+            cell = {}
+            for m in MARKS:
+                hits = [r["moves_to"][str(m)] for r in mine if r["moves_to"][str(m)] is not None]
+                cell[str(m)] = float(np.mean(hits)) if hits and len(hits) == len(mine) else None
+                cell[f"{m}_reached"] = f"{len(hits)}/{len(mine)}"
+            table.setdefault(str(d), {})[str(n)] = cell
+    return table
+
+
+def plot(ctx, runs, counts, delays, seeds) -> None:
+    """p against total moves per N (the smallest d, first seed); moves to p = 50 against N per d."""
+    d0, s0 = delays[0], seeds[0]
+    lines = {f"N {r['workers']}": (r["curve"]["moves"], r["curve"]["p"])
+             for r in runs if r["delay"] == d0 and r["seed"] == s0}
+    d1 = delays[-1]
+    stale = {f"N {r['workers']}": (r["curve"]["moves"], r["curve"]["p"])
+             for r in runs if r["delay"] == d1 and r["seed"] == s0}
+    to50 = {}
+    for d in delays:
+        xs, ys = [], []
+        for n in counts:
+            hits = [r["moves_to"]["50"] for r in runs if r["workers"] == n and r["delay"] == d]
+            if hits and all(h is not None for h in hits):
+                xs.append(n)
+                ys.append(float(np.mean(hits)))
+        to50[f"d = {d}"] = (xs, ys)
+    panels = [
+        {"title": f"p against total moves, d = {d0} (seed {s0})", "xlabel": "pooled moves", "ylabel": "progress p",
+         "lines": lines},
+        {"title": "mean total moves to p = 50 against N", "xlabel": "Worlds N", "ylabel": "pooled moves to p = 50",
+         "lines": to50, "logx": True},
+    ]
+    if d1 != d0:
+        panels.insert(1, {"title": f"p against total moves, d = {d1} (seed {s0})", "xlabel": "pooled moves",
+                          "ylabel": "progress p", "lines": stale})
+    plot_panels(ctx.out / "pooling-sim.png", panels,
+                title=f"Pooling simulated: N Worlds, one library lagging d moves, one curriculum ({ctx.world})")
