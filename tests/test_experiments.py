@@ -124,3 +124,57 @@ def test_pooling(tmp_path):
     # One engine, one library, fed by both workers.
     assert set(r["runs"]["2"]["library_workers"]) == {"w0", "w1"}
     assert r["compare_at_p"] is None or str(r["compare_at_p"]) in r["runs"]["1"]["moves_to"]
+
+
+def test_pooling_sim(tmp_path):
+    r = run_quick("pooling-sim", tmp_path)
+    runs = {(x["workers"], x["delay"]): x for x in r["runs"]}
+    assert set(runs) == {(1, 0), (4, 0), (1, 1000), (4, 1000)}
+    for (n, d), run in runs.items():
+        assert run["moves"] >= 2_500 and not run["stopped_early"] and run["seed"] == 1
+        assert run["ingested"] + run["pending"] == run["episodes"] > 0
+        for mark, total in run["moves_to"].items():
+            per = run["moves_per_world_to"][mark]
+            assert per == total is None or per == pytest.approx(total / n)
+        c = run["curve"]
+        assert len(c["moves"]) == len(c["p"]) > 10 and c["moves"] == sorted(c["moves"]) and c["p"][0] == 0.0
+    for n in (1, 4):
+        fresh, stale = runs[(n, 0)], runs[(n, 1000)]
+        assert fresh["pending"] == 0 and stale["pending"] > 0  # d moves of episodes still on their way
+        assert fresh["moves_to"]["25"] is not None  # the pool learnt
+        assert fresh["max_p"] > stale["max_p"]  # a replica 1,000 moves behind learns slower here
+    assert r["moves_to_mean"]["0"]["4"]["25_reached"] == "1/1"
+
+
+def test_pooling_sim_one_fresh_world_is_slearn_learn():
+    """N = 1 with d = 0 takes the serial runner's every decision: same p, same library."""
+    from slearn.services.experiments.pooling_sim import Pool
+    from slearn.services.runner_serial import LearnConfig, SerialRunner
+
+    serial = SerialRunner(LearnConfig(world="planar", moves=1500, seed=4))
+    summary = serial.run()
+    pool = Pool("planar", 1, 0, 4)
+    try:
+        pool.run(summary["moves"])
+        assert pool.moves == summary["moves"] and pool.episodes == [None]  # both ended on an episode's end
+        assert pool.curriculum.p == serial.curriculum.p and pool.curriculum.p > 5
+        assert pool.library.stats() == serial.library.stats() and len(pool.library) > 0
+    finally:
+        pool.close()
+        serial.close()
+
+
+def test_pooling_sim_lag_hides_the_library():
+    """Episodes wait d pooled moves: with d beyond the run, no Planner ever finds a plan."""
+    from slearn.services.experiments.pooling_sim import Pool
+
+    pool = Pool("planar", 3, 10**6, 2)
+    try:
+        pool.run(900)
+        ended = sum(r.control.episodes for r in pool.runners)
+        assert ended > 0 and len(pool.lag.pending) == ended and len(pool.library) == 0
+        assert sum(r.learner.plans_found for r in pool.runners) == 0
+        pool.lag.release(pool.moves + 10**6)
+        assert len(pool.library) > 0 and not pool.lag.pending
+    finally:
+        pool.close()

@@ -42,7 +42,7 @@ from slearn.shared.curriculum import CurriculumConfig
 from slearn.shared.library import SequenceLibrary
 
 FULL = {"world": "arm", "moves": 300_000, "workers": [1, 2, 4, 8, 16, 32, 64], "delays": [0, 10, 100, 1000]}
-QUICK = {"world": "planar", "moves": 3_000, "workers": [1, 4], "delays": [0, 1000]}
+QUICK = {"world": "planar", "moves": 2_500, "workers": [1, 4], "delays": [0, 1000]}
 WORLD_CONFIG = {"arm": {"motion": "kinematic"}}
 """The arm in its inertia-free motion, the paper's (the dynamic one is about 15 times slower)."""
 SEED_STRIDE = 1000
@@ -155,7 +155,7 @@ def run_config(ctx, workers: int, delay: int, seed: int, until: float | None, sh
         out = {"workers": workers, "delay": delay, "seed": seed, "moves": pool.moves, "seconds": rows[-1]["seconds"],
                "moves_per_s": pool.moves / max(rows[-1]["seconds"], 1e-9), "p": pool.curriculum.p,
                "max_p": max(r["p"] for r in rows), "library": len(pool.library),
-               "ingested": pool.lag.ingested, "pending": len(pool.lag.pending),
+               "episodes": rows[-1]["episodes"], "ingested": pool.lag.ingested, "pending": len(pool.lag.pending),
                "plans_found": sum(r.learner.plans_found for r in pool.runners),
                "explored": sum(r.learner.explored for r in pool.runners),
                "stopped_early": pool.moves < ctx.moves and not (until is not None and pool.curriculum.p >= until)}
@@ -186,10 +186,10 @@ def run(ctx) -> dict:
                 f"{r['moves_per_s']:.0f} moves/s; to p 50: {r['moves_to']['50']}")
     table = summarise(runs, counts, delays)
     plot(ctx, runs, counts, delays, seeds)
-    head = "; ".join(f"d {d}: " + ", ".join(f"N {n} {_fmt(table[str(d)][str(n)]['50'])}" for n in counts)
-                     for d in delays)
+    head = "; ".join(f"d {d}: " + ", ".join(f"N {n} {_fmt(table[str(d)][str(n)]['25'])}/{_fmt(table[str(d)][str(n)]['50'])}"
+                                            for n in counts) for d in delays)
     return {"runs": runs, "moves_to_mean": table, "marks": list(MARKS), "seed_stride": SEED_STRIDE,
-            "log_every": LOG_EVERY, "headline": "mean total moves to p 50: " + head}
+            "log_every": LOG_EVERY, "headline": "mean total moves to p 25/50: " + head}
 
 
 def _fmt(v) -> str:
