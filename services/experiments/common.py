@@ -202,7 +202,7 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
 
     A panel is ``{"title", "xlabel", "ylabel", "lines": {label: (xs, ys)}}`` or, for grouped
     bars, ``{"title", "ylabel", "groups": [names], "bars": {label: [value per group]}}``;
-    optional ``"ylim"``, ``"logy"``, ``"logx"`` (base 2), ``"colors"`` (one per bar series) and ``"hlines": {label: y}``.
+    optional ``"ylim"``, ``"logy"``, ``"logx"`` (base 2), ``"marker"`` (of every line), ``"colors"`` (one per bar series) and ``"hlines": {label: y}``.
     A bar whose value is None is marked "none".
     """
     import matplotlib
@@ -225,7 +225,7 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
                         ax.text(x, 0, "none", ha="center", va="bottom", fontsize=6, rotation=90)
             ax.set_xticks(np.arange(len(groups)), groups, rotation=15, fontsize=8)
         for label, (xs, ys) in panel.get("lines", {}).items():
-            ax.plot(xs, ys, label=label, lw=1.3)
+            ax.plot(xs, ys, label=label, lw=1.3, marker=panel.get("marker"))
         for label, y in panel.get("hlines", {}).items():
             ax.axhline(y, ls="--", lw=0.9, color="grey")
             ax.text(ax.get_xlim()[0], y, f" {label}", va="bottom", fontsize=7, color="grey")

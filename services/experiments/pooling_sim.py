@@ -212,30 +212,24 @@ def summarise(runs: list[dict], counts, delays) -> dict:
 
 
 def plot(ctx, runs, counts, delays, seeds) -> None:
-    """p against total moves per N (the smallest d, first seed); moves to p = 50 against N per d."""
-    d0, s0 = delays[0], seeds[0]
-    lines = {f"N {r['workers']}": (r["curve"]["moves"], r["curve"]["p"])
-             for r in runs if r["delay"] == d0 and r["seed"] == s0}
-    d1 = delays[-1]
-    stale = {f"N {r['workers']}": (r["curve"]["moves"], r["curve"]["p"])
-             for r in runs if r["delay"] == d1 and r["seed"] == s0}
-    to50 = {}
+    """p against total moves per N (smallest and largest d, first seed); moves to p = 25 and 50 against N per d."""
+    s0 = seeds[0]
+    panels = [{"title": f"p against total moves, d = {d} (seed {s0})", "xlabel": "pooled moves", "ylabel": "progress p",
+               "lines": {f"N {r['workers']}": (r["curve"]["moves"], r["curve"]["p"])
+                         for r in runs if r["delay"] == d and r["seed"] == s0}}
+              for d in dict.fromkeys((delays[0], delays[-1]))]
+    marks = {}
     for d in delays:
-        xs, ys = [], []
-        for n in counts:
-            hits = [r["moves_to"]["50"] for r in runs if r["workers"] == n and r["delay"] == d]
-            if hits and all(h is not None for h in hits):
-                xs.append(n)
-                ys.append(float(np.mean(hits)))
-        to50[f"d = {d}"] = (xs, ys)
-    panels = [
-        {"title": f"p against total moves, d = {d0} (seed {s0})", "xlabel": "pooled moves", "ylabel": "progress p",
-         "lines": lines},
-        {"title": "mean total moves to p = 50 against N", "xlabel": "Worlds N", "ylabel": "pooled moves to p = 50",
-         "lines": to50, "logx": True},
-    ]
-    if d1 != d0:
-        panels.insert(1, {"title": f"p against total moves, d = {d1} (seed {s0})", "xlabel": "pooled moves",
-                          "ylabel": "progress p", "lines": stale})
+        for m in ("25", "50"):
+            xs, ys = [], []
+            for n in counts:
+                hits = [r["moves_to"][m] for r in runs if r["workers"] == n and r["delay"] == d]
+                if hits and all(h is not None for h in hits):  # a mean only where every seed reached it
+                    xs.append(n)
+                    ys.append(float(np.mean(hits)))
+            if xs:
+                marks[f"d = {d}, p {m}"] = (xs, ys)
+    panels.append({"title": "mean total moves to p = 25 and 50 against N", "xlabel": "Worlds N (log scale)",
+                   "ylabel": "pooled moves", "lines": marks, "logx": True, "marker": "o"})
     plot_panels(ctx.out / "pooling-sim.png", panels,
                 title=f"Pooling simulated: N Worlds, one library lagging d moves, one curriculum ({ctx.world})")
