@@ -202,7 +202,8 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
 
     A panel is ``{"title", "xlabel", "ylabel", "lines": {label: (xs, ys)}}`` or, for grouped
     bars, ``{"title", "ylabel", "groups": [names], "bars": {label: [value per group]}}``;
-    optional ``"ylim"``, ``"logy"``, ``"logx"`` (base 2), ``"marker"`` (of every line), ``"colors"`` (one per bar series) and ``"hlines": {label: y}``.
+    optional ``"ylim"``, ``"logy"``, ``"logx"`` (base 2), ``"marker"`` (of every line), ``"colors"``
+    (one per bar series) and ``"hlines": {label: y}``.
     A bar whose value is None is marked "none".
     """
     import matplotlib
