@@ -212,24 +212,22 @@ def summarise(runs: list[dict], counts, delays) -> dict:
 
 
 def plot(ctx, runs, counts, delays, seeds) -> None:
-    """p against total moves per N (smallest and largest d, first seed); moves to p = 25 and 50 against N per d."""
+    """p against total moves per N (smallest and largest d, first seed); total moves to p = 25
+    and 50 against N per d and seed."""
     s0 = seeds[0]
     panels = [{"title": f"p against total moves, d = {d} (seed {s0})", "xlabel": "pooled moves", "ylabel": "progress p",
                "lines": {f"N {r['workers']}": (r["curve"]["moves"], r["curve"]["p"])
                          for r in runs if r["delay"] == d and r["seed"] == s0}}
               for d in dict.fromkeys((delays[0], delays[-1]))]
     marks = {}
-    for d in delays:
-        for m in ("25", "50"):
-            xs, ys = [], []
-            for n in counts:
-                hits = [r["moves_to"][m] for r in runs if r["workers"] == n and r["delay"] == d]
-                if hits and all(h is not None for h in hits):  # a mean only where every seed reached it
-                    xs.append(n)
-                    ys.append(float(np.mean(hits)))
-            if xs:
-                marks[f"d = {d}, p {m}"] = (xs, ys)
-    panels.append({"title": "mean total moves to p = 25 and 50 against N", "xlabel": "Worlds N (log scale)",
+    for m in ("25", "50"):
+        for d in delays:
+            for seed in seeds:  # per seed: a run stuck on the early plateau leaves its gap, not a biased mean
+                hit = {r["workers"]: r["moves_to"][m] for r in runs if r["delay"] == d and r["seed"] == seed}
+                xs = [n for n in counts if hit.get(n) is not None]
+                if xs:
+                    marks[f"p {m}, d = {d}, seed {seed}"] = (xs, [hit[n] for n in xs])
+    panels.append({"title": "total moves to p = 25 and 50 against N", "xlabel": "Worlds N (log scale)",
                    "ylabel": "pooled moves", "lines": marks, "logx": True, "marker": "o"})
     plot_panels(ctx.out / "pooling-sim.png", panels,
                 title=f"Pooling simulated: N Worlds, one library lagging d moves, one curriculum ({ctx.world})")
