@@ -37,6 +37,7 @@ EXPERIMENTS = {
     "baseline": "slearn.services.experiments.baseline",
     "rematch": "slearn.services.experiments.rematch",
     "pooling": "slearn.services.experiments.pooling",
+    "pooling-sim": "slearn.services.experiments.pooling_sim",
     "changing-goals": "slearn.services.experiments.changing_goals",
     "robustness": "slearn.services.experiments.robustness",
     "daisy-chain": "slearn.services.experiments.daisy_chain",

@@ -247,8 +247,9 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
 
     A panel is ``{"title", "xlabel", "ylabel", "lines": {label: (xs, ys)}}`` or, for grouped
     bars, ``{"title", "ylabel", "groups": [names], "bars": {label: [value per group]}}``;
-    optional ``"ylim"``, ``"logy"``, ``"colors"`` (one per bar series), ``"hlines": {label: y}``,
-    ``"vlines": {label: x}`` and ``"styles": {line label: matplotlib keyword arguments}``.
+    optional ``"ylim"``, ``"logy"``, ``"logx"`` (base 2), ``"marker"`` (of every line), ``"colors"``
+    (one per bar series), ``"hlines": {label: y}``, ``"vlines": {label: x}`` and
+    ``"styles": {line label: matplotlib keyword arguments}``.
     A bar whose value is None is marked "none".
     """
     import matplotlib
@@ -273,7 +274,7 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
             ax.set_xticks(np.arange(len(groups)), groups, rotation=15, fontsize=8)
         styles = panel.get("styles", {})
         for label, (xs, ys) in panel.get("lines", {}).items():
-            ax.plot(xs, ys, label=label, **{"lw": 1.3, **styles.get(label, {})})
+            ax.plot(xs, ys, label=label, **{"lw": 1.3, "marker": panel.get("marker"), **styles.get(label, {})})
         for label, y in panel.get("hlines", {}).items():
             ax.axhline(y, ls="--", lw=0.9, color="grey")
             ax.text(ax.get_xlim()[0], y, f" {label}", va="bottom", fontsize=7, color="grey")
@@ -283,6 +284,8 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
             ax.xaxis.set_major_formatter(EngFormatter(sep=""))
         if panel.get("logy"):
             ax.set_yscale("log")
+        if panel.get("logx"):
+            ax.set_xscale("log", base=2)
         if "ylim" in panel:
             ax.set_ylim(*panel["ylim"])
         ax.set_title(panel.get("title", ""), fontsize=9)
