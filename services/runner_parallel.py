@@ -31,7 +31,8 @@ import threading
 import time
 from pathlib import Path
 
-from slearn.services.common.cluster import Cluster, RestartPolicy, ServiceDied, Supervisor, answered
+from slearn.services.common.cluster import (Cluster, RestartPolicy, ServiceDied, Supervisor, answered, free_port,
+                                            listening)
 from slearn.shared import keys
 from slearn.shared import schemas as S
 from slearn.shared.metrics import MetricsLog, ProgressPrinter, plot_progress
@@ -51,6 +52,9 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0, help="base seed of worlds and planners (default: 0)")
     p.add_argument("--settings", help="TOML settings passed to every service (see deploy/slearn.toml)")
     p.add_argument("--rematch", action="store_true", help="planners re-match at every move")
+    p.add_argument("--hot-path", choices=HOT_PATHS, default="peer",
+                   help="worlds and planners as Zenoh peers linked straight to each other, or as clients "
+                        "of the router (default: peer)")
     p.add_argument("--out", help="run folder (default: runs/up-<world>-<time>)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out: its library, its moves, its metrics (without it a folder "
@@ -76,6 +80,10 @@ def with_defaults(args) -> argparse.Namespace:
     return argparse.Namespace(**{**vars(parser.parse_args([])), **vars(args)})
 
 
+HOT_PATHS = ("peer", "client")
+"""How Worlds and Planners reach each other: straight (Zenoh peers) or through the router."""
+
+
 class UpCluster(Cluster):
     """The processes of one `slearn up`: a router, the Engine, the Planners and the Worlds.
 
@@ -84,16 +92,28 @@ class UpCluster(Cluster):
 
     def __init__(self, out: Path, world: str, workers: int, planners: int = 1, port: int = 0,
                  namespace: str = keys.DEFAULT_NAMESPACE, seed: int = 0, settings: str | None = None,
-                 rematch: bool = False):
+                 rematch: bool = False, hot_path: str = "peer", trace: Path | None = None):
         super().__init__(out, namespace=namespace, world=world, port=port,
                          flags=["--settings", settings] if settings else [])
         self.out = out
         self.workers, self.n_planners = workers, max(1, min(planners, workers))
         self.seed, self.rematch = seed, rematch
         self.world_ids = [f"w{i}" for i in range(workers)]
+        if hot_path not in HOT_PATHS:
+            raise ValueError(f"hot_path must be one of {HOT_PATHS}")
+        # Peers: each World and Planner also listens on loopback and links straight to the
+        # others it learns of from the router, so states and commands skip the router.
+        self.hot_flags = ["--mode", "peer"] if hot_path == "peer" else []
+        self.trace = trace
+        """A folder: Worlds and Planners run as `slearn bench trace` and write their timings there."""
 
     def planner_worlds(self, k: int) -> list[str]:
         return self.world_ids[k :: self.n_planners]
+
+    def _traced(self, name: str, kind: str) -> dict:
+        if self.trace is None:
+            return {}
+        return {"command": ("bench", "trace", kind), "trace_out": ["--trace-out", str(self.trace / f"{name}.json")]}
 
     def start_all(self) -> None:
         """Router, Engine, Planners, Worlds: each tier started together and ready before the next."""
@@ -103,12 +123,36 @@ class UpCluster(Cluster):
             # One planner drives every World it finds, so a worker started by hand joins the run;
             # several planners share the Worlds out between them.
             worlds = "all" if self.n_planners == 1 else ",".join(self.planner_worlds(k))
-            self.planner(f"p{k}", worlds, *(["--rematch"] if self.rematch else []), seed=self.seed + 1000 + k,
-                         wait=False)
+            t = self._traced(f"p{k}", "planner")
+            self.planner(f"p{k}", worlds, *(["--rematch"] if self.rematch else []), *self.hot_flags,
+                         *t.pop("trace_out", []), seed=self.seed + 1000 + k, wait=False, **t)
         self.wait_ready()
         for i, wid in enumerate(self.world_ids):
-            self.world(wid, seed=self.seed + i, wait=False)
+            t = self._traced(wid, "world")
+            self.world(wid, *self.hot_flags, *t.pop("trace_out", []), seed=self.seed + i, wait=False, **t)
         self.wait_ready()
+
+
+class TwoSites(UpCluster):
+    """`slearn up`'s processes over two Zenoh routers linked as sites (docs/deploy.md).
+
+    Router A is the Engine's site; router B, the workers' site, connects to A (a zenoh session
+    in router mode is a real router); the Planners and Worlds connect to B, so the hot path
+    stays at site B and only episodes, library changes and queries cross the link.
+    """
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.endpoint_b = f"tcp/127.0.0.1:{free_port()}"
+
+    def endpoint_of(self, kind: str) -> str:
+        return self.endpoint_b if kind in ("planner", "world") else self.endpoint
+
+    def router(self, name: str = "router", *extra: str):
+        a = super().router(name, *extra)
+        self.add(f"{name}-b", "router", ["router", "--listen", self.endpoint_b, "--connect", self.endpoint, *extra],
+                 listening(self.endpoint_b))
+        return a
 
 
 class Monitor:
@@ -279,7 +323,7 @@ def run(args, stop: threading.Event) -> dict:
     sessions = (done if isinstance(done, int) else 1) + 1
     budget = args.moves if args.moves is not None else (None if args.minutes else 20000)
     cluster = UpCluster(out, args.world, args.workers, args.planners, args.port, args.namespace, args.seed,
-                        args.settings, args.rematch)
+                        args.settings, args.rematch, args.hot_path)
     supervisor = Supervisor(cluster, RestartPolicy(args.restart_backoff, args.restart_backoff_max, args.max_restarts,
                                                    args.restart_window))
     printer = ProgressPrinter(quiet=args.quiet, interval=1.0)

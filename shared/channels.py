@@ -95,7 +95,7 @@ class ChannelLayout:
         dense = np.asarray(dense)
         if dense.shape != (self.size,):
             raise ValueError(f"dense state must have shape ({self.size},), got {dense.shape}")
-        return np.flatnonzero(dense).astype(self.dtype)
+        return np.flatnonzero(dense != 0).astype(self.dtype)  # a bool array: numpy finds those fastest
 
     def pack(self, state: np.ndarray) -> np.ndarray:
         return pack(state, self.size)
@@ -113,6 +113,17 @@ class ChannelLayout:
         if form == PACKED:
             return PACKED, self.pack(state).tobytes()
         raise ValueError(f"unknown state form {form!r}")
+
+    def encode_dense(self, dense: np.ndarray) -> tuple[str, bytes]:
+        """``encode(from_dense(dense))``, the same bytes, without the sparse form in between
+        when the packed one is smaller (a World's observation, on the hot path)."""
+        dense = np.asarray(dense)
+        if dense.shape != (self.size,):
+            raise ValueError(f"dense state must have shape ({self.size},), got {dense.shape}")
+        active = dense != 0
+        if np.count_nonzero(active) * np.dtype(self.dtype).itemsize < self.n_bytes:
+            return self.encode(np.flatnonzero(active).astype(self.dtype), SPARSE)
+        return PACKED, np.packbits(active).tobytes()
 
     def decode(self, form: str, data: bytes) -> np.ndarray:
         """The inverse of :meth:`encode`; raises ``ValueError`` on anything malformed."""
@@ -156,7 +167,8 @@ def pack(state: np.ndarray, n_channels: int) -> np.ndarray:
 
 def unpack(packed: np.ndarray, n_channels: int) -> np.ndarray:
     """Sorted active channel indices of a packed state."""
-    return np.flatnonzero(np.unpackbits(np.asarray(packed, dtype=np.uint8), count=n_channels))
+    bits = np.unpackbits(np.asarray(packed, dtype=np.uint8), count=n_channels)
+    return np.flatnonzero(bits.view(bool))  # 0/1 bytes as bools: numpy finds those fastest
 
 
 def arm_layout() -> ChannelLayout:

@@ -155,6 +155,12 @@ def encode_state(layout: ChannelLayout, state: np.ndarray, form: str | None = No
     return {"f": f, "d": d}
 
 
+def encode_dense_state(layout: ChannelLayout, dense: np.ndarray) -> dict[str, Any]:
+    """``encode_state(layout, layout.from_dense(dense))``, cheaper (a World's observation)."""
+    f, d = layout.encode_dense(dense)
+    return {"f": f, "d": d}
+
+
 def decode_state(layout: ChannelLayout, obj: Any, what: str = "state") -> np.ndarray:
     if not isinstance(obj, dict) or not isinstance(obj.get("f"), str) or not isinstance(obj.get("d"), bytes):
         raise ProtocolError("schema", f"{what} must be a map {{f: form, d: bytes}}")

@@ -31,9 +31,13 @@ TICK = os.sysconf("SC_CLK_TCK")
 
 
 def add_arguments(p) -> None:
+    p.add_argument("--world", choices=("arm", "planar"), default="arm",
+                   help="arm (in the kinematic motion, so that the hop shows) or planar (default: arm)")
     p.add_argument("--moves", type=int, default=1500, help="moves per measurement (default: 1500)")
     p.add_argument("--repeats", type=int, default=3, help="alternating in-process / Zenoh runs (default: 3)")
     p.add_argument("--workers", default="1,2,4", help="worker counts to measure (default: 1,2,4)")
+    p.add_argument("--topology", choices=("one-router", "two-routers"), default="one-router",
+                   help="two-routers: also the same run through two routers linked as sites (docs/deploy.md)")
     p.add_argument("--engine-seconds", type=float, default=8.0, help="seconds per engine load test (default: 8)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="end with one JSON line")
@@ -51,10 +55,24 @@ def cpu_seconds(pids) -> float:
     return total / TICK
 
 
-def inproc_moves_per_s(moves: int, seed: int) -> float:
+WORLD_SETTINGS = {"arm": {"motion": "kinematic"}, "planar": {}}
+"""The bench's World settings: the kinematic arm moves in about 0.5 ms, so the hop is visible."""
+
+
+def settings_file(world: str, folder: Path) -> str | None:
+    body = "".join(f'{k} = "{v}"\n' for k, v in WORLD_SETTINGS[world].items())
+    if not body:
+        return None
+    path = folder / "settings.toml"
+    path.write_text("[world]\n" + body)
+    return str(path)
+
+
+def inproc_moves_per_s(world: str, moves: int, seed: int) -> float:
     from slearn.services.runner_serial import LearnConfig, SerialRunner
 
-    runner = SerialRunner(LearnConfig(world="arm", moves=moves, seed=seed, log_every=10**9))
+    runner = SerialRunner(LearnConfig(world=world, moves=moves, seed=seed, log_every=10**9,
+                                      world_config=dict(WORLD_SETTINGS[world])))
     try:
         t0 = time.perf_counter()
         summary = runner.run()
@@ -63,31 +81,57 @@ def inproc_moves_per_s(moves: int, seed: int) -> float:
         runner.close()
 
 
-def cluster_moves_per_s(workers: int, moves: int, seed: int) -> tuple[float, float]:
-    """Aggregate moves/s over ``moves`` moves after warm-up, and the cores the processes used."""
-    from slearn.services.runner_parallel import Monitor, UpCluster
+def cluster_run(world: str, workers: int, moves: int, seed: int, hot_path: str = "peer", topology: str = "one-router",
+                trace: Path | None = None) -> dict:
+    """Aggregate moves/s over ``moves`` moves after warm-up, the cores the processes used, and
+    the replica's lag (the Engine's library version minus the Planner's asked just before,
+    sampled every 0.2 s)."""
+    from slearn.services.common.cluster import answered
+    from slearn.services.runner_parallel import Monitor, TwoSites, UpCluster
 
-    with tempfile.TemporaryDirectory() as tmp, UpCluster(Path(tmp), "arm", workers, seed=seed) as cluster:
-        cluster.start_all()
-        monitor = Monitor(cluster.session, cluster.ns)
+    kind = TwoSites if topology == "two-routers" else UpCluster
+    with tempfile.TemporaryDirectory() as tmp:
+        settings = settings_file(world, Path(tmp))
+        with kind(Path(tmp), world, workers, seed=seed, settings=settings, hot_path=hot_path, trace=trace) as cluster:
+            cluster.start_all()
+            monitor, client = Monitor(cluster.session, cluster.ns), cluster.client(timeout=2.0)
 
-        def total() -> int:
-            monitor.poll()
-            w = [x for m in monitor.latest.values() for x in m.get("worlds", {}).values()]
-            return sum(x["moves"] for x in w) if len(w) == workers else -1
+            def total() -> int:
+                monitor.poll()
+                w = [x for m in monitor.latest.values() for x in m.get("worlds", {}).values()]
+                return sum(x["moves"] for x in w) if len(w) == workers else -1
 
-        deadline = time.monotonic() + 120
-        while total() < 100 and time.monotonic() < deadline:  # warm-up: every world moving
-            cluster.check()
-            time.sleep(0.05)
-        pids = [p.pid for p in cluster.procs.values()]
-        m0, t0, c0 = total(), time.perf_counter(), cpu_seconds(pids)
-        while total() < m0 + moves and time.monotonic() < deadline:
-            cluster.check()
-            time.sleep(0.05)
-        m1, t1, c1 = total(), time.perf_counter(), cpu_seconds(pids)
-        monitor.close()
-    return (m1 - m0) / (t1 - t0), (c1 - c0) / (t1 - t0)
+            deadline = time.monotonic() + 180
+            while total() < 100 and time.monotonic() < deadline:  # warm-up: every world moving
+                cluster.check()
+                time.sleep(0.05)
+            pids = [p.pid for p in cluster.procs.values()]
+            m0, t0, c0 = total(), time.perf_counter(), cpu_seconds(pids)
+            lags = []
+            while total() < m0 + moves and time.monotonic() < deadline:
+                cluster.check()
+                planner, engine = answered(lambda: client.planner_stats("p0")), answered(client.engine_stats)
+                if engine and planner:  # a busy service may not answer within the timeout
+                    lags.append(engine["library"]["version"] - planner["version"])
+                time.sleep(0.2)
+            m1, t1, c1 = total(), time.perf_counter(), cpu_seconds(pids)
+            monitor.close()
+    return {"moves_per_s": (m1 - m0) / (t1 - t0), "cores": (c1 - c0) / (t1 - t0),
+            "replica_lag_versions": statistics.fmean(lags) if lags else None}
+
+
+def hop_ms(zenoh_rate: float, inproc_rate: float) -> float:
+    """What a move over Zenoh costs more than in one process, in ms."""
+    return (1 / zenoh_rate - 1 / inproc_rate) * 1e3
+
+
+def traced_parts(world: str, moves: int, seed: int, hot_path: str) -> dict:
+    """One run of World and Planner as `slearn bench trace`: the hop split into its parts."""
+    from slearn.services.bench.trace import hop_parts
+
+    with tempfile.TemporaryDirectory() as tmp:
+        cluster_run(world, 1, moves, seed, hot_path, trace=Path(tmp))
+        return hop_parts(json.loads((Path(tmp) / "w0.json").read_text()), json.loads((Path(tmp) / "p0.json").read_text()))
 
 
 def synthetic_episodes(n: int, seed: int) -> list[dict]:
@@ -164,29 +208,59 @@ def engine_capacity(seconds: float, seed: int) -> dict:
             "engine_episodes": library["episodes"]}
 
 
+def print_parts(name: str, parts: dict) -> None:
+    print(f"{name}: {parts['moves']} moves and {parts['resets']} resets traced, {parts['traced_moves_per_s']:.0f} moves/s; "
+          f"hop {parts['hop_ms']:.3f} ms a move (sum of medians {parts['hop_p50_ms']:.3f})", flush=True)
+    for k, v in parts["parts"].items():
+        p50 = parts["p50"].get(k)
+        print(f"    {k:16s} {v:7.3f} ms a move" + (f"   median {p50:.3f}" if p50 is not None else ""), flush=True)
+
+
 def main(args) -> int:
     counts = [int(x) for x in args.workers.split(",") if x]
-    inproc, zen = [], []
+    inproc, runs = [], {"peer": [], "client": []}
+    if args.topology == "two-routers":
+        runs["two-routers"] = []
     for r in range(args.repeats):
-        inproc.append(inproc_moves_per_s(args.moves, args.seed + r))
-        zen.append(cluster_moves_per_s(1, args.moves, args.seed + r)[0])
-        print(f"run {r + 1}: in-process {inproc[-1]:7.1f} moves/s   over Zenoh {zen[-1]:7.1f} moves/s", flush=True)
-    result = {"inproc_moves_per_s": statistics.median(inproc), "zenoh_moves_per_s": statistics.median(zen)}
-    result["ratio"] = result["zenoh_moves_per_s"] / result["inproc_moves_per_s"]
-    result["inproc_runs"], result["zenoh_runs"] = inproc, zen
-    print(f"median: in-process {result['inproc_moves_per_s']:.1f}, Zenoh {result['zenoh_moves_per_s']:.1f} moves/s, "
-          f"ratio {result['ratio']:.2f}", flush=True)
+        inproc.append(inproc_moves_per_s(args.world, args.moves, args.seed + r))
+        line = f"run {r + 1}: in-process {inproc[-1]:7.1f} moves/s"
+        for name, got in runs.items():
+            hot, topo = ("peer", name) if name == "two-routers" else (name, "one-router")
+            got.append(cluster_run(args.world, 1, args.moves, args.seed + r, hot, topo))
+            line += f"   {name} {got[-1]['moves_per_s']:7.1f}"
+        print(line, flush=True)
+    med = statistics.median
+    result = {"world": args.world, "world_settings": WORLD_SETTINGS[args.world], "inproc_moves_per_s": med(inproc),
+              "inproc_runs": inproc}
+    for name, got in runs.items():
+        rates = [g["moves_per_s"] for g in got]
+        key = {"peer": "zenoh", "client": "zenoh_client", "two-routers": "two_routers"}[name]
+        result[f"{key}_moves_per_s"], result[f"{key}_runs"] = med(rates), rates
+        result[f"{key}_hop_ms"] = med(hop_ms(z, i) for z, i in zip(rates, inproc))
+        result[f"{key}_replica_lag_versions"] = med(g["replica_lag_versions"] or 0.0 for g in got)
+    result["hop_ms"], result["ratio"] = result.pop("zenoh_hop_ms"), result["zenoh_moves_per_s"] / med(inproc)
+    print(f"median: in-process {med(inproc):.1f} moves/s; over Zenoh {result['zenoh_moves_per_s']:.1f} (peers), "
+          f"{result['zenoh_client_moves_per_s']:.1f} (clients of the router); hop {result['hop_ms']:.3f} ms a move "
+          f"(peers), {result['zenoh_client_hop_ms']:.3f} (clients)", flush=True)
+    if "two_routers_moves_per_s" in result:
+        print(f"two routers: {result['two_routers_moves_per_s']:.1f} moves/s, replica lag "
+              f"{result['two_routers_replica_lag_versions']:.2f} versions (one router: "
+              f"{result['zenoh_replica_lag_versions']:.2f})", flush=True)
+    result["hop_parts"] = {}
+    for hot in ("peer", "client"):
+        result["hop_parts"][hot] = parts = traced_parts(args.world, args.moves, args.seed, hot)
+        print_parts(f"hop parts ({hot})", parts)
     result["workers"], result["workers_cpu_cores"] = {}, {}
     for n in counts:
-        rate, cores = cluster_moves_per_s(n, args.moves * n, args.seed)
-        result["workers"][str(n)], result["workers_cpu_cores"][str(n)] = rate, cores
-        print(f"{n} worker(s): {rate:7.1f} moves/s in all, {cores:.2f} cores busy", flush=True)
+        got = cluster_run(args.world, n, args.moves * n, args.seed)
+        result["workers"][str(n)], result["workers_cpu_cores"][str(n)] = got["moves_per_s"], got["cores"]
+        print(f"{n} worker(s): {got['moves_per_s']:7.1f} moves/s in all, {got['cores']:.2f} cores busy", flush=True)
     result.update(engine_capacity(args.engine_seconds, args.seed))
     print(f"engine: {result['engine_episodes_per_s']:.0f} episodes/s ingested (journaled), "
           f"{result['engine_matches_per_s']:.0f} matches/s at {result['engine_library_states']} states", flush=True)
     per_worker = result["inproc_moves_per_s"] / 10  # episodes/s of one worker, 10-move tasks at worst
     result["workers_one_engine_serves"] = result["engine_episodes_per_s"] / max(per_worker, 1e-9)
-    print(f"=> one engine keeps up with about {result['workers_one_engine_serves']:.0f} arm workers "
+    print(f"=> one engine keeps up with about {result['workers_one_engine_serves']:.0f} workers "
           f"(each at most {per_worker:.0f} episodes/s)", flush=True)
     line = json.dumps(result)
     if args.out:

@@ -261,8 +261,12 @@ class Cluster:
 
     # -- starting ------------------------------------------------------------------------
 
-    def service_flags(self) -> list[str]:
-        return ["--connect", self.endpoint, "--namespace", self.ns, *self.flags]
+    def endpoint_of(self, kind: str) -> str:
+        """The router endpoint a service of ``kind`` connects to (one router: always the same)."""
+        return self.endpoint
+
+    def service_flags(self, kind: str = "") -> list[str]:
+        return ["--connect", self.endpoint_of(kind), "--namespace", self.ns, *self.flags]
 
     def add(self, name: str, kind: str, args: list[str], ready=None, wait: bool = True) -> ServiceProcess:
         """Start ``slearn <args>`` as ``name``; a stopped process of that name is replaced."""
@@ -280,20 +284,22 @@ class Cluster:
     def engine(self, name: str = "engine", *extra: str, world: str | None = None, data: str | Path | None = None,
                wait: bool = True) -> ServiceProcess:
         args = ["engine", "--world", world or self.world_kind, "--data", str(data or self.root / "engine"),
-                *self.service_flags(), *extra]
+                *self.service_flags("engine"), *extra]
         return self.add(name, "engine", args, lambda p: self.client(READY_QUERY_S).engine_stats(), wait)
 
     def planner(self, pid: str, worlds: str = "all", *extra: str, world: str | None = None, seed: int | None = None,
-                wait: bool = True) -> ServiceProcess:
-        """A Planner driving ``worlds`` ("all", or ids comma separated); ready once its replica synced."""
-        args = ["planner", "--id", pid, "--world", world or self.world_kind, "--worlds", worlds,
-                *([] if seed is None else ["--seed", str(seed)]), *self.service_flags(), *extra]
+                wait: bool = True, command: tuple[str, ...] = ("planner",)) -> ServiceProcess:
+        """A Planner driving ``worlds`` ("all", or ids comma separated); ready once its replica synced.
+
+        ``command`` is the `slearn` command that runs it (a bench runs a timed one)."""
+        args = [*command, "--id", pid, "--world", world or self.world_kind, "--worlds", worlds,
+                *([] if seed is None else ["--seed", str(seed)]), *self.service_flags("planner"), *extra]
         return self.add(pid, "planner", args, lambda p: self.client(READY_QUERY_S).planner_stats(pid)["synced"], wait)
 
     def world(self, wid: str, *extra: str, world: str | None = None, seed: int = 0,
-              wait: bool = True) -> ServiceProcess:
-        args = ["world", "--id", wid, "--world", world or self.world_kind, "--seed", str(seed),
-                *self.service_flags(), *extra]
+              wait: bool = True, command: tuple[str, ...] = ("world",)) -> ServiceProcess:
+        args = [*command, "--id", wid, "--world", world or self.world_kind, "--seed", str(seed),
+                *self.service_flags("world"), *extra]
         return self.add(wid, "world", args, lambda p: self.client(READY_QUERY_S).world_info(wid), wait)
 
     def wait_ready(self) -> None:

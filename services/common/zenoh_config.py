@@ -18,6 +18,7 @@ import os
 from slearn.shared.keys import DEFAULT_NAMESPACE, check_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
 
 
 def add_zenoh_arguments(p: argparse.ArgumentParser, default_mode: str = "client") -> None:
@@ -74,6 +75,10 @@ def zenoh_config(args: argparse.Namespace | None = None, *, connect_timeout_ms: 
         conf.insert_json5("listen/endpoints", json.dumps(list(args.listen)))
     elif not file and client:
         conf.insert_json5("listen/endpoints", "[]")
+    elif not file and mode == "peer":
+        # Zenoh's default for a peer is every interface; without a file, a peer stays on this
+        # machine (a free port on loopback) unless --listen says otherwise.
+        conf.insert_json5("listen/endpoints", json.dumps([LOOPBACK_ANY_PORT]))
     if args.user:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(args.user))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(_password(args)))

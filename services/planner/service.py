@@ -75,6 +75,9 @@ class Slot:
 class PlannerService:
     """The move loop of every World of this Planner, on one thread."""
 
+    Inbox = queue.SimpleQueue
+    """The type of the hand-off from Zenoh's callbacks to ``serve`` (a bench times it)."""
+
     def __init__(self, session, ns: str, pid: str, world: dict, worlds: list[str] | None,
                  planner_cfg: PlannerConfig | None = None, curriculum_cfg: CurriculumConfig | None = None,
                  library_cfg: LibraryConfig | None = None, engine_id: str = keys.DEFAULT_ENGINE, seed: int = 0):
@@ -93,7 +96,7 @@ class PlannerService:
         self.boot = uuid.uuid4().hex[:8]
         self.slots: dict[str, Slot] = {}
         self.errors: dict[str, int] = {}
-        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.inbox = self.Inbox()
         self.sender = EpisodeSender(session, keys.key(ns, keys.ENGINE_INGEST, engine_id))
         put = self.inbox.put
         self._decls = [
@@ -169,11 +172,11 @@ class PlannerService:
 
     def _publisher(self, wid: str) -> WorldPublishers:
         if wid not in self._pubs:
-            block = zenoh.CongestionControl.BLOCK  # a lost command or reset would stall the World
-            self._pubs[wid] = WorldPublishers(
-                command=self.session.declare_publisher(self._topic(wid, keys.WORLD_COMMAND), express=True,
-                                                       congestion_control=block),
-                reset=self.session.declare_publisher(self._topic(wid, keys.WORLD_RESET), congestion_control=block))
+            # BLOCK: a lost command or reset would stall the World; express: each goes out at
+            # once instead of waiting to be batched, as the World waits for it (a reset too).
+            declare = lambda topic: self.session.declare_publisher(  # noqa: E731
+                self._topic(wid, topic), express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._pubs[wid] = WorldPublishers(command=declare(keys.WORLD_COMMAND), reset=declare(keys.WORLD_RESET))
         return self._pubs[wid]
 
     def _on_alive(self, item) -> None:
@@ -355,9 +358,7 @@ def add_arguments(p) -> None:
     p.add_argument("--settings", help="TOML settings ([planner], [curriculum], [library]; see deploy/slearn.toml)")
 
 
-def main(args) -> int:
-    import zenoh
-
+def main(args, service_type=PlannerService) -> int:
     from slearn.services.world import describe_world
 
     data = configfile.load(args.settings)
@@ -372,7 +373,7 @@ def main(args) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     with zenoh.open(zenoh_config(args)) as session:
-        service = PlannerService(session, namespace(args), args.id, world, worlds, pcfg, ccfg, lcfg, args.engine, args.seed)
+        service = service_type(session, namespace(args), args.id, world, worlds, pcfg, ccfg, lcfg, args.engine, args.seed)
         print(f"planner {args.id} up, driving {args.worlds}", flush=True)
         try:
             service.serve(stop)

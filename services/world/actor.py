@@ -28,12 +28,15 @@ log = logging.getLogger("slearn.world")
 class WorldActor:
     """Serves one World over a Zenoh session; ``serve`` runs until ``stop`` is set."""
 
+    Inbox = queue.SimpleQueue
+    """The type of the hand-off from Zenoh's callbacks to ``serve`` (a bench times it)."""
+
     def __init__(self, world, session, ns: str, wid: str):
         self.world = world
         self.layout = world.layout
         self.session = session
         self.wid = keys.check_id(wid, "world id")
-        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.inbox = self.Inbox()
         self.seq = 0
         self.episode = 0
         self.moves = 0
@@ -111,10 +114,9 @@ class WorldActor:
 
     def _publish(self, obs, terminated, truncated, reward, info) -> None:
         self.seq += 1
-        state = self.layout.from_dense(obs)
         self.pub.put(S.pack({
             "t": "state", "world": self.wid, "seq": self.seq, "episode": self.episode, "move": self.moves,
-            "state": S.encode_state(self.layout, state), "goal": bool(info.get("goal", False)),
+            "state": S.encode_dense_state(self.layout, obs), "goal": bool(info.get("goal", False)),
             "terminated": bool(terminated), "truncated": bool(truncated), "reward": float(reward),
             # A careless World holds a command and executes it with the next one: this state is
             # the one before, unchanged, and the command still counts as a move of the trail.
@@ -154,9 +156,9 @@ def add_arguments(p) -> None:
     p.add_argument("--settings", help="TOML settings; its [world] section sets the World's config")
 
 
-def run(world, conf, ns: str, wid: str, stop: threading.Event) -> None:
+def run(world, conf, ns: str, wid: str, stop: threading.Event, actor_type=WorldActor) -> None:
     with zenoh.open(conf) as session:
-        actor = WorldActor(world, session, ns, wid)
+        actor = actor_type(world, session, ns, wid)
         print(f"world {wid} ({world.name}) up: {world.layout.size} channels", flush=True)
         try:
             actor.serve(stop)
@@ -166,7 +168,7 @@ def run(world, conf, ns: str, wid: str, stop: threading.Event) -> None:
     print(f"world {wid} stopped after {actor.counts['moves']} moves", flush=True)
 
 
-def main(args) -> int:
+def main(args, actor_type=WorldActor) -> int:
     from slearn.services.world import make_world
 
     data = configfile.load(args.settings)
@@ -174,5 +176,5 @@ def main(args) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    run(world, zenoh_config(args), namespace(args), args.id, stop)
+    run(world, zenoh_config(args), namespace(args), args.id, stop, actor_type)
     return 0
