@@ -53,6 +53,17 @@ def test_decode_rejects_malformed(form, data):
         arm_layout().decode(form, data)
 
 
+@pytest.mark.parametrize("dtype", [np.int8, np.uint8, np.float32, bool])
+def test_encoding_a_dense_observation_gives_the_bytes_of_its_sparse_state(dtype):
+    rng = np.random.default_rng(3)
+    for layout in (arm_layout(), ChannelLayout([("a", 13), ("b", 300)])):
+        for density in (0.0, 0.01, 0.06, 0.2, 1.0):
+            dense = (rng.random(layout.size) < density).astype(dtype)
+            assert layout.encode_dense(dense) == layout.encode(layout.from_dense(dense))
+    with pytest.raises(ValueError, match="shape"):
+        arm_layout().encode_dense(np.zeros(10))
+
+
 def test_describe_and_bad_layouts():
     L = ChannelLayout([("a", 3), ("b", 2)])
     assert L.describe(L.sparse([0, 2, 4])) == {"a": [0, 2], "b": [1]}

@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import pytest
 
-from slearn.services.runner_parallel import TwoSites
+import json
+
+from slearn.services.bench.trace import PARTS, hop_parts
+from slearn.services.runner_parallel import TwoSites, UpCluster
 
 MOVES = 3000
 
@@ -42,3 +45,19 @@ def test_a_planner_and_world_behind_router_b_learn_with_the_engine_behind_router
         sites.wait(lambda: client.planner_stats("p0")["version"] == client.engine_stats()["library"]["version"], 30,
                    "the replica to catch up")
         assert client.planner_stats("p0")["library"] == engine["library"]["sequences"]
+
+
+def test_the_parts_of_a_traced_move_tile_its_time(tmp_path):
+    """`slearn bench trace`: every part is a difference of one machine-wide clock, so none is
+    negative and, end to end, the round trips of the traced moves add up to the time they took."""
+    trace = tmp_path / "trace"
+    trace.mkdir()
+    with UpCluster(tmp_path / "run", "planar", 1, namespace="trace", trace=trace) as cluster:
+        cluster.start_all()
+        client = cluster.client()
+        cluster.wait(lambda: client.planner_stats("p0")["moves"] >= 500, 120, "500 moves")
+    got = hop_parts(json.loads((trace / "w0.json").read_text()), json.loads((trace / "p0.json").read_text()))
+    assert got["moves"] >= 400 and got["resets"] > 0
+    assert all(got["parts"][k] >= 0 for k in PARTS), got["parts"]
+    assert abs(got["move_ms"] - 1e3 / got["traced_moves_per_s"]) < 0.02 * got["move_ms"], got
+    assert 0 < got["hop_ms"] < got["move_ms"]

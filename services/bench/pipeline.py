@@ -1,18 +1,27 @@
-"""`slearn bench pipeline`: moves/s over Zenoh against one process; workers; engine capacity.
+"""`slearn bench pipeline`: moves/s over Zenoh against one process, the hop's parts; workers; engine capacity.
 
 Side by side in one run, medians over ``--repeats`` alternating runs:
 
-1. one arm World and its Planner in one process (`slearn learn`'s serial runner) against the
-   same World and Planner as separate processes over a Zenoh router (`slearn up`'s
-   cluster): moves/s of each and their ratio (the hot path over Zenoh costs two hops);
-2. aggregate moves/s with 1, 2 and 4 workers, with the CPU the processes used (cores);
-3. the Engine's capacity under synthetic load (no physics, arm-shaped states): episodes/s
-   ingested (batches of 64, journaled with fsync) and match queries/s, over Zenoh, from
-   which docs/benchmarks.md estimates how many workers one Engine serves.
+1. one World (the arm in the kinematic motion, or the planar world) and its Planner in one
+   process (`slearn learn`'s serial runner) against the same World and Planner as separate
+   processes (`slearn up`'s cluster): with the World and Planner as Zenoh peers linked
+   straight to each other (the default), as clients of the router, and, with
+   ``--topology two-routers``, behind a second router linked to the Engine's; ``hop_ms`` is
+   the median of 1 / (Zenoh moves/s) - 1 / (in-process moves/s), what a move costs more over
+   Zenoh, and the replica's lag is sampled during each run;
+2. the hop's parts: one run of each kind with World and Planner as `slearn bench trace`,
+   which time every part of a round trip (services/bench/trace.py);
+3. aggregate moves/s with 1, 2 and 4 workers, with the CPU the processes used (cores);
+4. the Engine's capacity under synthetic load (no physics, arm-shaped states): episodes/s
+   ingested (batches of 64, journaled with fsync, acknowledged) and match queries/s, over
+   Zenoh, from which docs/benchmarks.md estimates how many workers one Engine serves.
 
 With ``--json`` the last line is one JSON object with ``inproc_moves_per_s``,
-``zenoh_moves_per_s``, ``ratio``, ``workers`` (worker count -> aggregate moves/s),
-``engine_episodes_per_s`` and ``engine_matches_per_s``.
+``zenoh_moves_per_s``, ``zenoh_client_moves_per_s``, ``hop_ms``, ``zenoh_client_hop_ms``,
+``hop_parts`` (peer and client: ms a move of each part), ``ratio``, ``workers`` (worker count
+-> aggregate moves/s), ``engine_episodes_per_s`` and ``engine_matches_per_s``; with
+``--topology two-routers`` also ``two_routers_moves_per_s``, ``two_routers_hop_ms`` and
+``two_routers_replica_lag_versions``.
 """
 
 from __future__ import annotations

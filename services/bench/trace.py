@@ -154,6 +154,7 @@ class TracedPlanner(planner_service.PlannerService):
         cb, deq = self.inbox.last
         self._cur = cur = {"cb": cb, "deq": deq}
         super()._on_state(payload)
+        self._cur = {}  # a reset put elsewhere (a stalled World) belongs to no state
         if "put1" in cur:
             cur["seq"] = S.unpack(payload, S.Limit.STATE)["seq"]
             self.trace.append(cur)
