@@ -121,12 +121,15 @@ def cluster_run(world: str, workers: int, moves: int, seed: int, hot_path: str =
                 cluster.check()
                 planner, engine = answered(lambda: client.planner_stats("p0")), answered(client.engine_stats)
                 if engine and planner:  # a busy service may not answer within the timeout
-                    lags.append(engine["library"]["version"] - planner["version"])
+                    lags.append((time.perf_counter(), engine["library"]["version"], planner["version"]))
                 time.sleep(0.2)
             m1, t1, c1 = total(), time.perf_counter(), cpu_seconds(pids)
             monitor.close()
-    return {"moves_per_s": (m1 - m0) / (t1 - t0), "cores": (c1 - c0) / (t1 - t0),
-            "replica_lag_versions": statistics.fmean(lags) if lags else None}
+    lag = statistics.fmean(e - p for _, e, p in lags) if lags else None
+    # In seconds: the lag in versions over the rate at which the Engine made them.
+    rate = (lags[-1][1] - lags[0][1]) / (lags[-1][0] - lags[0][0]) if len(lags) > 1 and lags[-1][0] > lags[0][0] else 0
+    return {"moves_per_s": (m1 - m0) / (t1 - t0), "cores": (c1 - c0) / (t1 - t0), "replica_lag_versions": lag,
+            "replica_lag_s": lag / rate if lag is not None and rate > 0 else None}
 
 
 def hop_ms(zenoh_rate: float, inproc_rate: float) -> float:
@@ -246,15 +249,17 @@ def main(args) -> int:
         key = {"peer": "zenoh", "client": "zenoh_client", "two-routers": "two_routers"}[name]
         result[f"{key}_moves_per_s"], result[f"{key}_runs"] = med(rates), rates
         result[f"{key}_hop_ms"] = med(hop_ms(z, i) for z, i in zip(rates, inproc))
-        result[f"{key}_replica_lag_versions"] = med(g["replica_lag_versions"] or 0.0 for g in got)
+        for lag in ("replica_lag_versions", "replica_lag_s"):
+            result[f"{key}_{lag}"] = med(g[lag] or 0.0 for g in got)
     result["hop_ms"], result["ratio"] = result.pop("zenoh_hop_ms"), result["zenoh_moves_per_s"] / med(inproc)
     print(f"median: in-process {med(inproc):.1f} moves/s; over Zenoh {result['zenoh_moves_per_s']:.1f} (peers), "
           f"{result['zenoh_client_moves_per_s']:.1f} (clients of the router); hop {result['hop_ms']:.3f} ms a move "
           f"(peers), {result['zenoh_client_hop_ms']:.3f} (clients)", flush=True)
     if "two_routers_moves_per_s" in result:
         print(f"two routers: {result['two_routers_moves_per_s']:.1f} moves/s, replica lag "
-              f"{result['two_routers_replica_lag_versions']:.2f} versions (one router: "
-              f"{result['zenoh_replica_lag_versions']:.2f})", flush=True)
+              f"{result['two_routers_replica_lag_versions']:.2f} versions, {result['two_routers_replica_lag_s']:.3f} s "
+              f"(one router: {result['zenoh_replica_lag_versions']:.2f}, {result['zenoh_replica_lag_s']:.3f} s)",
+              flush=True)
     result["hop_parts"] = {}
     for hot in ("peer", "client"):
         result["hop_parts"][hot] = parts = traced_parts(args.world, args.moves, args.seed, hot)
