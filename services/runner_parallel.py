@@ -110,10 +110,11 @@ class UpCluster(Cluster):
     def planner_worlds(self, k: int) -> list[str]:
         return self.world_ids[k :: self.n_planners]
 
-    def _traced(self, name: str, kind: str) -> dict:
+    def _hot(self, name: str, kind: str) -> tuple[list[str], dict]:
+        """A World's or Planner's flags (peer mode), and its command when it is traced."""
         if self.trace is None:
-            return {}
-        return {"command": ("bench", "trace", kind), "trace_out": ["--trace-out", str(self.trace / f"{name}.json")]}
+            return self.hot_flags, {}
+        return [*self.hot_flags, "--trace-out", str(self.trace / f"{name}.json")], {"command": ("bench", "trace", kind)}
 
     def start_all(self) -> None:
         """Router, Engine, Planners, Worlds: each tier started together and ready before the next."""
@@ -123,13 +124,13 @@ class UpCluster(Cluster):
             # One planner drives every World it finds, so a worker started by hand joins the run;
             # several planners share the Worlds out between them.
             worlds = "all" if self.n_planners == 1 else ",".join(self.planner_worlds(k))
-            t = self._traced(f"p{k}", "planner")
-            self.planner(f"p{k}", worlds, *(["--rematch"] if self.rematch else []), *self.hot_flags,
-                         *t.pop("trace_out", []), seed=self.seed + 1000 + k, wait=False, **t)
+            flags, how = self._hot(f"p{k}", "planner")
+            self.planner(f"p{k}", worlds, *(["--rematch"] if self.rematch else []), *flags, seed=self.seed + 1000 + k,
+                         wait=False, **how)
         self.wait_ready()
         for i, wid in enumerate(self.world_ids):
-            t = self._traced(wid, "world")
-            self.world(wid, *self.hot_flags, *t.pop("trace_out", []), seed=self.seed + i, wait=False, **t)
+            flags, how = self._hot(wid, "world")
+            self.world(wid, *flags, seed=self.seed + i, wait=False, **how)
         self.wait_ready()
 
 

@@ -43,11 +43,13 @@ def test_bench_world_json_line():
 
 
 def test_bench_pipeline_json_line():
-    r = last_json(slearn("bench", "pipeline", "--moves", "60", "--repeats", "1", "--workers", "1",
-                         "--engine-seconds", "1", "--json"))
-    assert {"inproc_moves_per_s", "zenoh_moves_per_s", "ratio", "workers", "engine_episodes_per_s",
-            "engine_matches_per_s"} <= set(r)
+    r = last_json(slearn("bench", "pipeline", "--world", "planar", "--hot-paths", "peer", "--moves", "60",
+                         "--repeats", "1", "--workers", "1", "--engine-seconds", "1", "--json", timeout=600))
+    assert {"inproc_moves_per_s", "zenoh_moves_per_s", "ratio", "hop_ms", "hop_parts", "workers",
+            "engine_episodes_per_s", "engine_matches_per_s"} <= set(r)
     assert r["ratio"] > 0 and r["workers"]["1"] > 0 and r["engine_episodes_per_s"] > 0
+    parts = r["hop_parts"]["peer"]
+    assert parts["moves"] > 0 and parts["hop_ms"] > 0 and set(parts["parts"]) >= {"to_planner", "to_world"}
 
 
 @pytest.fixture

@@ -45,6 +45,8 @@ def add_arguments(p) -> None:
     p.add_argument("--moves", type=int, default=1500, help="moves per measurement (default: 1500)")
     p.add_argument("--repeats", type=int, default=3, help="alternating in-process / Zenoh runs (default: 3)")
     p.add_argument("--workers", default="1,2,4", help="worker counts to measure (default: 1,2,4)")
+    p.add_argument("--hot-paths", default="peer,client",
+                   help="how the World and Planner reach each other, each measured: peer, client (default: both)")
     p.add_argument("--topology", choices=("one-router", "two-routers"), default="one-router",
                    help="two-routers: also the same run through two routers linked as sites (docs/deploy.md)")
     p.add_argument("--engine-seconds", type=float, default=8.0, help="seconds per engine load test (default: 8)")
@@ -230,7 +232,10 @@ def print_parts(name: str, parts: dict) -> None:
 
 def main(args) -> int:
     counts = [int(x) for x in args.workers.split(",") if x]
-    inproc, runs = [], {"peer": [], "client": []}
+    hot_paths = [h for h in args.hot_paths.split(",") if h]
+    if not hot_paths or set(hot_paths) - {"peer", "client"}:
+        raise SystemExit("--hot-paths takes peer, client or both")
+    inproc, runs = [], {h: [] for h in hot_paths}
     if args.topology == "two-routers":
         runs["two-routers"] = []
     for r in range(args.repeats):
@@ -251,17 +256,22 @@ def main(args) -> int:
         result[f"{key}_hop_ms"] = med(hop_ms(z, i) for z, i in zip(rates, inproc))
         for lag in ("replica_lag_versions", "replica_lag_s"):
             result[f"{key}_{lag}"] = med(g[lag] or 0.0 for g in got)
-    result["hop_ms"], result["ratio"] = result.pop("zenoh_hop_ms"), result["zenoh_moves_per_s"] / med(inproc)
-    print(f"median: in-process {med(inproc):.1f} moves/s; over Zenoh {result['zenoh_moves_per_s']:.1f} (peers), "
-          f"{result['zenoh_client_moves_per_s']:.1f} (clients of the router); hop {result['hop_ms']:.3f} ms a move "
-          f"(peers), {result['zenoh_client_hop_ms']:.3f} (clients)", flush=True)
+    first = "zenoh" if "peer" in runs else "zenoh_client"  # the default hot path's, when it ran
+    result["hop_ms"], result["ratio"] = result[f"{first}_hop_ms"], result[f"{first}_moves_per_s"] / med(inproc)
+    result.pop("zenoh_hop_ms", None)
+    line = f"median: in-process {med(inproc):.1f} moves/s"
+    for key, name in (("zenoh", "peers"), ("zenoh_client", "clients of the router")):
+        if f"{key}_moves_per_s" in result:
+            hop = result["hop_ms"] if key == "zenoh" else result[f"{key}_hop_ms"]
+            line += f"; {name} {result[f'{key}_moves_per_s']:.1f}, hop {hop:.3f} ms a move"
+    print(line, flush=True)
     if "two_routers_moves_per_s" in result:
         print(f"two routers: {result['two_routers_moves_per_s']:.1f} moves/s, replica lag "
               f"{result['two_routers_replica_lag_versions']:.2f} versions, {result['two_routers_replica_lag_s']:.3f} s "
               f"(one router: {result['zenoh_replica_lag_versions']:.2f}, {result['zenoh_replica_lag_s']:.3f} s)",
               flush=True)
     result["hop_parts"] = {}
-    for hot in ("peer", "client"):
+    for hot in hot_paths:
         result["hop_parts"][hot] = parts = traced_parts(args.world, args.moves, args.seed, hot)
         print_parts(f"hop parts ({hot})", parts)
     result["workers"], result["workers_cpu_cores"] = {}, {}
