@@ -48,8 +48,8 @@ def test_a_planner_and_world_behind_router_b_learn_with_the_engine_behind_router
 
 
 def test_the_parts_of_a_traced_move_tile_its_time(tmp_path):
-    """`slearn bench trace`: every part is a difference of one machine-wide clock, so none is
-    negative and, end to end, the round trips of the traced moves add up to the time they took."""
+    """`slearn bench trace`: every part is a difference of one machine-wide clock taken in the
+    order the move happens, so none is negative, and nearly every state's round trip is whole."""
     trace = tmp_path / "trace"
     trace.mkdir()
     with UpCluster(tmp_path / "run", "planar", 1, namespace="trace", trace=trace) as cluster:
@@ -59,5 +59,6 @@ def test_the_parts_of_a_traced_move_tile_its_time(tmp_path):
     got = hop_parts(json.loads((trace / "w0.json").read_text()), json.loads((trace / "p0.json").read_text()))
     assert got["moves"] >= 400 and got["resets"] > 0
     assert all(got["parts"][k] >= 0 for k in PARTS), got["parts"]
-    assert abs(got["move_ms"] - 1e3 / got["traced_moves_per_s"]) < 0.02 * got["move_ms"], got
+    assert got["unjoined"] <= max(5, 0.05 * got["moves"]), got
+    assert abs(got["move_ms"] - 1e3 / got["traced_moves_per_s"]) < 1e-6 * got["move_ms"]
     assert 0 < got["hop_ms"] < got["move_ms"]

@@ -182,7 +182,8 @@ class TracedPlanner(planner_service.PlannerService):
 
 def hop_parts(world_trace: dict, planner_trace: dict) -> dict:
     """Each part of :data:`PARTS`, in ms per move: summed over every round trip both traces
-    hold (the moves' and the resets') and divided by the moves among them (``parts``), and
+    hold (the moves' and the resets') and divided by the moves among them (``parts``; so they
+    add up to the time of those round trips, ``traced_moves_per_s``), and
     its median over the moves (``p50``, which a loaded machine's scheduling delays move less);
     ``hop_ms`` and ``move_ms`` the sums of the parts the hop adds and of all of them."""
     pub = {r["seq"]: r for r in world_trace["pub"]}
@@ -199,9 +200,12 @@ def hop_parts(world_trace: dict, planner_trace: dict) -> dict:
         p50[name] = statistics.median(ms[s] for s in moves) if moves else None
     # The move loop's other work (library changes, ticks, queries) over the whole run, per traced move.
     parts["planner_other"] = planner_trace["busy_ns"] / 1e6 / n
-    traced_s = (pub[max(seqs) + 1]["enc0"] - pub[min(seqs)]["enc0"]) / 1e9 if seqs else 0.0
+    traced_s = sum(pub[s + 1]["enc0"] - pub[s]["enc0"] for s in seqs) / 1e9
     hop = [k for k in PARTS if k not in IN_PROCESS]
-    return {"moves": len(moves), "resets": len(seqs) - len(moves), "parts": parts, "p50": p50,
+    # States in the traced stretch whose round trip is not whole in both traces: one the Planner
+    # answered with no put (a World reset for stalling, elsewhere in its loop) or not at all.
+    unjoined = max(seqs) + 1 - min(seqs) - len(seqs) if seqs else 0
+    return {"moves": len(moves), "resets": len(seqs) - len(moves), "unjoined": unjoined, "parts": parts, "p50": p50,
             "hop_ms": sum(parts[k] for k in hop), "hop_p50_ms": sum(p50[k] or 0.0 for k in hop),
             "move_ms": sum(parts[k] for k in PARTS), "traced_moves_per_s": len(moves) / traced_s if traced_s else None}
 
