@@ -9,8 +9,9 @@ sorts them by the selection key. The key of a candidate row is, in this order:
 3. -similarity (Eq. 1's sigma, ``N_s / min(N_A, N_B)`` in float64);
 4. the row id (the reference's stable sort keeps row order within ties).
 
-The walk here visits the same cluster trees as ``index_numba.query_forest`` and carries
-the best key found so far. Each tree node also holds a lower bound of the static part over
+The walk here visits the same cluster trees as ``index_numba.query_forest``, best first (a
+heap ordered by a node's static bound, then its bound on sigma), and carries the best key
+found so far. Each tree node also holds a lower bound of the static part over
 its rows (kept by :class:`slearn.shared.plans.SelectionKeys`); a subtree whose bound is
 worse than the best static part so far, or equal to it while its bound on sigma
 (``(s + B) / min(SMIN, |q|)``) is below the best sigma, cannot hold the winner and is
@@ -118,6 +119,52 @@ def _delta(nodes, d_ent, qd, v, s):
     return s
 
 
+@numba.njit(cache=True, inline="always")
+def _key_less(keys, i, j):
+    for c in range(3):
+        if keys[i, c] != keys[j, c]:
+            return keys[i, c] < keys[j, c]
+    return False
+
+
+@numba.njit(cache=True, inline="always")
+def _swap(keys, vals, i, j):
+    for c in range(3):
+        keys[i, c], keys[j, c] = keys[j, c], keys[i, c]
+        vals[i, c], vals[j, c] = vals[j, c], vals[i, c]
+
+
+@numba.njit(cache=True)
+def _push(keys, vals, size, k0, k1, k2, v, s, acc):
+    """Add an entry to the binary heap (keys, vals) of size entries; the new size."""
+    i = size
+    keys[i, 0], keys[i, 1], keys[i, 2] = k0, k1, k2
+    vals[i, 0], vals[i, 1], vals[i, 2] = v, s, acc
+    while i > 0 and _key_less(keys, i, (i - 1) >> 1):
+        _swap(keys, vals, i, (i - 1) >> 1)
+        i = (i - 1) >> 1
+    return size + 1
+
+
+@numba.njit(cache=True)
+def _pop(keys, vals, size):
+    """Drop the heap's least entry (read it at 0 before); the new size."""
+    size -= 1
+    _swap(keys, vals, 0, size)
+    i = 0
+    while True:
+        c = 2 * i + 1
+        if c >= size:
+            break
+        if c + 1 < size and _key_less(keys, c + 1, c):
+            c += 1
+        if not _key_less(keys, c, i):
+            break
+        _swap(keys, vals, i, c)
+        i = c
+    return size
+
+
 @numba.njit(cache=True, nogil=True)
 def best_in_forest(tables, root_words, nb_p, nb_s, pos_p, pos_s, qd, nq, req, ctx, best_i, best_f):
     """Walk one forest, updating the best (best_i, best_f) in place.
@@ -129,19 +176,22 @@ def best_in_forest(tables, root_words, nb_p, nb_s, pos_p, pos_s, qd, nq, req, ct
     roots, nodes, d_ent, perm, meta, r_ent = tables
     qw, live = ctx[1], ctx[2]
     n = nodes.shape[0] + 1
-    st_v, st_s, st_a = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.bool_)
-    sp = 0
-    for t in range(roots.shape[0] - 1, -1, -1):
+    keys, vals = np.empty((n, 3), np.float64), np.empty((n, 3), np.int64)
+    size = 0
+    for t in range(roots.shape[0]):
         # A root's s is final; a child's is its parent's until its delta is counted (below).
-        st_v[sp], st_s[sp], st_a[sp] = roots[t], -1 - _and_count(root_words[t], qw), False
-        sp += 1
-    while sp > 0:
-        sp -= 1
-        v, s, acc = st_v[sp], st_s[sp], st_a[sp]
+        s0 = _and_count(root_words[t], qw)
+        v = roots[t]
+        size = _push(keys, vals, size, nb_p[v], nb_s[v], -(s0 + nodes[v, B]) / max(min(nodes[v, SMIN], nq), 1),
+                     v, -1 - s0, 0)
+    while size > 0:
+        v, s, acc = vals[0, 0], vals[0, 1], vals[0, 2] != 0
+        size = _pop(keys, vals, size)
         if _hopeless(nb_p[v], nb_s[v], np.inf, best_i, best_f):
             continue  # before counting anything
         s = -1 - s if s < 0 else _delta(nodes, d_ent, qd, v, s)
-        if _hopeless(nb_p[v], nb_s[v], (s + nodes[v, B]) / max(min(nodes[v, SMIN], nq), 1), best_i, best_f):
+        ub = (s + nodes[v, B]) / max(min(nodes[v, SMIN], nq), 1)
+        if _hopeless(nb_p[v], nb_s[v], ub, best_i, best_f):
             continue
         if not acc:
             if s - nodes[v, A] >= req[min(nq, nodes[v, SMAX])]:
@@ -150,12 +200,10 @@ def best_in_forest(tables, root_words, nb_p, nb_s, pos_p, pos_s, qd, nq, req, ct
                 continue
         left = nodes[v, LEFT]
         if left >= 0:
+            # Best first: the node whose bounds promise most is walked next, whatever its tree.
             right = nodes[v, RIGHT]
-            if _lex_less(nb_p[right], nb_s[right], nb_p[left], nb_s[left]):
-                left, right = right, left  # the more promising child first: a good best early prunes more
-            st_v[sp], st_s[sp], st_a[sp] = right, s, acc
-            st_v[sp + 1], st_s[sp + 1], st_a[sp + 1] = left, s, acc
-            sp += 2
+            size = _push(keys, vals, size, nb_p[left], nb_s[left], -ub, left, s, acc)
+            size = _push(keys, vals, size, nb_p[right], nb_s[right], -ub, right, s, acc)
             continue
         a = nodes[v, RSTART]
         for i in range(nodes[v, LO], nodes[v, HI]):

@@ -164,3 +164,18 @@ def test_planner_uses_the_fast_path_and_it_falls_back_without_numba():
         if want is not None:
             assert planner.plan.seq_id == want.seq_id
             assert (planner.plan.candidates is None) == (backend == "numba")  # numpy: the exhaustive one
+
+
+@pytest.mark.parametrize("bad", [np.array([5, 3]), np.array([N]), np.array([[1, 2]]), np.array([0.5])])
+def test_fast_path_refuses_what_the_exhaustive_one_refuses(bad):
+    rng = np.random.default_rng(1)
+    world = World(rng)
+    lib = SequenceLibrary(N)
+    for _ in range(40):
+        add_sequence(lib, world, rng, [1.0])
+    view = GoalView(lib, GoalSet([ChannelGoal((N - 1,))]))
+    for select in (select_plan, select_plan_fast):
+        with pytest.raises(ValueError):
+            select(lib, view, [bad])
+        with pytest.raises(ValueError):
+            select(lib, view, [world.state()], threshold=0.5)  # below the index's build threshold

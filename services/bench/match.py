@@ -125,6 +125,7 @@ def arm_like_library(library: SequenceLibrary, stored: ArmLikeStates, n_states: 
     """
     cfg, goal = library.config, stored.layout.offset("goal")
     per = stored.config.episode_moves + 1
+    successes = [s.id for s in library.sequences.values() if s.kind == SUCCESS]
     while library.n_states < n_states:
         batch = stored.states(per * max(1, min(CHUNK, n_states - library.n_states) // 8))
         for e in range(0, len(batch) - per + 1, per):
@@ -133,10 +134,9 @@ def arm_like_library(library: SequenceLibrary, stored: ArmLikeStates, n_states: 
                 break
             change = {"op": "add", "id": library.next_id, "commands": rng.integers(0, 33, (n_rows - 1, 7)),
                       "weight": cfg.initial_weight, "kind": SUCCESS}
-            sources = library.next_id  # ids below are candidates for a source
-            if sources and rng.random() < failure_share:
-                src = library.sequences.get(int(rng.integers(sources)))
-                if src is not None and src.kind == SUCCESS:
+            if successes and rng.random() < failure_share:
+                src = library.sequences.get(successes[int(rng.integers(len(successes)))])
+                if src is not None:  # (None: removed)
                     off = int(rng.integers(len(src.rows)))
                     packed = library.index.packed_rows()
                     states = [_flip(packed[int(r)], rng, goal) for r in src.rows[off : off + n_rows]]
@@ -154,6 +154,8 @@ def arm_like_library(library: SequenceLibrary, stored: ArmLikeStates, n_states: 
             library.apply(change)
             if change["weight"] < cfg.floor:
                 library.apply({"op": "remove", "id": change["id"]})
+            elif change["kind"] == SUCCESS:
+                successes.append(change["id"])
 
 
 def _flip(packed: np.ndarray, rng, goal: int) -> np.ndarray:
