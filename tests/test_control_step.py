@@ -10,9 +10,10 @@ from __future__ import annotations
 import json
 import os
 import signal
+import time
 
 from slearn.services.common.cluster import ServiceProcess, wait_until
-from slearn.services.planner.service import STALL_S
+from slearn.services.planner.service import BACKLOG, STALL_S
 from slearn.services.runner_serial import LearnConfig, SerialRunner, run_episode
 from slearn.services.world import make_world
 from slearn.shared.agent import Agent
@@ -141,6 +142,37 @@ def test_a_world_stopped_past_the_stall_timeout_is_reset_and_driven_again(tmp_pa
         assert stats["errors_total"] == 0, stats["errors"]
         assert services.procs["p0"].alive() and "Traceback" not in planner_log()
         assert client.world_info("w0")["errors"] == {}
+    finally:
+        codes = services.close()
+    assert codes["p0"] == 0
+
+
+def test_a_world_waits_while_the_engine_is_behind_and_goes_on_after(tmp_path):
+    services = local_cluster(tmp_path)
+    try:
+        engine = services.engine()
+        services.planner("p0", "w0")
+        services.world("w0", seed=4)
+        client = services.client()
+
+        def stats():
+            return client.planner_stats("p0")
+
+        services.wait(lambda: stats()["worlds"].get("w0", {}).get("moves", 0) > 100, 60, "the planner driving w0")
+        log = services.procs["p0"].log_text
+        os.kill(engine.pid, signal.SIGSTOP)  # the Engine takes no episode: they queue in the planner
+        try:
+            services.wait(lambda: "new tasks wait until it catches up" in log(), 120, "the planner holding new tasks")
+            held = stats()
+            assert held["pending_episodes"] > BACKLOG
+            moves = held["worlds"]["w0"]["moves"]
+            time.sleep(2.0)  # the World has no new task: at most the one it had goes on
+            assert stats()["worlds"]["w0"]["moves"] <= moves + 20
+        finally:
+            os.kill(engine.pid, signal.SIGCONT)
+        services.wait(lambda: "new tasks go on" in log(), 60, "the planner letting tasks go on")
+        services.wait(lambda: stats()["worlds"]["w0"]["moves"] > moves + 200, 60, "w0 driven again")
+        assert stats()["errors_total"] == 0 and "Traceback" not in log()
     finally:
         codes = services.close()
     assert codes["p0"] == 0

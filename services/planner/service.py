@@ -51,6 +51,11 @@ STALL_S = 5.0
 CATCH_UP_S = 10.0
 POOL_WAIT_S = 3.0
 """How long resets wait for the pool's p after the planner starts; then they go at p_start."""
+BACKLOG = 512
+"""Backpressure: while more of this planner's episodes than this wait for the Engine's
+acknowledgement, a World's next task waits too. Fast Worlds on a busy machine outran the
+Engine (the library stopped growing, the pool's p froze, the send queue filled); held
+resets let the Engine catch up, and a World goes on as soon as the queue is below this."""
 
 
 class WorldPublishers(NamedTuple):
@@ -98,6 +103,7 @@ class PlannerService:
         self.pool = PoolProgress()
         """The pool's curriculum as the Engine last published it (scope "pool")."""
         self.started = time.monotonic()
+        self._holding = False  # resets held back while the engine is behind (BACKLOG)
         self.replica = LibraryReplica(world, session, ns, engine_id, library_cfg)
         self.layout = self.replica.layout
         self.n_actuators, self.n_magnitudes = self.replica.n_actuators, self.replica.n_magnitudes
@@ -249,9 +255,9 @@ class PlannerService:
         if slot.control.cut():
             log.warning("world %s: episode cut by a reset, discarded", slot.wid)
         slot.last_seen = time.monotonic()
-        slot.reset_waits = self._pool_unknown()
+        slot.reset_waits = self._pool_unknown() or self._backlogged()
         if slot.reset_waits:
-            return  # sent when the pool's p is heard, or at POOL_WAIT_S (see _unstall)
+            return  # sent when the pool's p is heard (or at POOL_WAIT_S) and the backlog is down: _unstall
         self._publisher(slot.wid).reset.put(S.pack({"t": "reset", "progress": slot.control.curriculum.p}))
 
     def _pool_unknown(self) -> bool:
@@ -263,9 +269,17 @@ class PlannerService:
                                                                                    "curriculum"))
         self._send_waiting()
 
+    def _backlogged(self) -> bool:
+        backlogged = self.sender.pending() > BACKLOG
+        if backlogged != self._holding:
+            self._holding = backlogged
+            log.warning("%d episodes wait for the engine: new tasks %s", self.sender.pending(),
+                        "wait until it catches up" if backlogged else "go on")
+        return backlogged
+
     def _send_waiting(self) -> None:
         for slot in self.slots.values():
-            if slot.reset_waits and slot.alive and not self._pool_unknown():
+            if slot.reset_waits and slot.alive and not self._pool_unknown() and not self._backlogged():
                 self._reset(slot)
 
     def _unstall(self, now: float) -> None:
