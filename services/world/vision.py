@@ -225,10 +225,11 @@ class PlanView:
 
     def _pack(self, skip: int | None = None):
         """The planes and vertices of every piece (but those labelled ``skip``) in flat arrays,
-        the form the kernel reads, and which pieces they are."""
+        the form the kernel reads, and which pieces they are (None: all of them)."""
         if skip not in self._packed:
-            keep = np.array([k for k, pc in enumerate(self.pieces) if pc.label != skip], dtype=np.int64)
-            pieces = [self.pieces[k] for k in keep]
+            kept = [k for k, pc in enumerate(self.pieces) if pc.label != skip]
+            keep = None if len(kept) == len(self.pieces) else np.array(kept, dtype=np.int64)
+            pieces = [self.pieces[k] for k in kept]
             planes = [np.c_[pc.hull.normals, pc.hull.offsets] for pc in pieces]
             verts = [pc.hull.vertices for pc in pieces]
             edges = [pc.hull.edges for pc in pieces]
@@ -305,7 +306,9 @@ class PlanView:
 
         out = np.zeros((self.resolution, self.resolution), dtype=np.int8)
         keep, packed = self._pack(None if sticks is None else ARM)
-        kernel()(*packed, rots[keep], pos[keep], self.pixel_x, self.pixel_y, self._frame, out)
+        if keep is not None:  # the frames of the pieces drawn (no copy on the hull drawing's path)
+            rots, pos = rots[keep], pos[keep]
+        kernel()(*packed, rots, pos, self.pixel_x, self.pixel_y, self._frame, out)
         if sticks is not None:
             draw_sticks()(self.stick_pixels(sticks), float(radius), out, ARM, BLOCK)
         return out
