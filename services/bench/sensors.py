@@ -20,7 +20,7 @@ import json
 
 import numpy as np
 
-from slearn.shared.similarity import DEFAULT_THRESHOLD
+from slearn.shared.similarity import DEFAULT_THRESHOLD, similarity
 
 LIFTS = (0.01, 0.02, 0.03, 0.05)
 TASKS = (0.01, 0.02, 0.04, 0.08)
@@ -35,9 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def sigma(a: np.ndarray, b: np.ndarray) -> float:
-    """Eq. 1: shared active channels over the fewer active channels of the two."""
-    a, b = a.astype(bool), b.astype(bool)
-    return float((a & b).sum() / max(min(a.sum(), b.sum()), 1))
+    """Eq. 1 of two dense observations."""
+    return similarity(np.flatnonzero(a), np.flatnonzero(b))
 
 
 def measure(world_config: dict) -> dict:
