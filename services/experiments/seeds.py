@@ -158,6 +158,11 @@ def _outcome(child: Child, code: int) -> dict[str, Any]:
     if doc is None:
         err = (child.folder / "stderr.txt").read_bytes()[-TAIL:].decode("utf-8", "replace")
         return {**rec, "ok": False, "stderr_tail": err}
+    return _done(rec, doc)
+
+
+def _done(rec: dict[str, Any], doc: dict[str, Any]) -> dict[str, Any]:
+    """A seed's outcome from the result.json its command wrote."""
     return {**rec, "ok": True, "commit": doc.get("commit"), "seconds": doc.get("seconds"), "results": doc["results"]}
 
 
@@ -170,8 +175,8 @@ def finished(folder: Path, seed: int, same: dict[str, Any]) -> dict[str, Any] | 
         return None
     if doc.get("seed") != seed or "results" not in doc or any(doc.get(k) != v for k, v in same.items()):
         return None
-    return {"seed": seed, "folder": folder.name, "exit_code": 0, "wall_seconds": doc.get("seconds"), "ok": True,
-            "resumed": True, "commit": doc.get("commit"), "seconds": doc.get("seconds"), "results": doc["results"]}
+    return _done({"seed": seed, "folder": folder.name, "exit_code": 0, "wall_seconds": doc.get("seconds"),
+                  "resumed": True}, doc)
 
 
 def run_children(argv_for, seeds: list[int], out: Path, jobs: int, say, kept=lambda seed, folder: None) -> list[dict]:
