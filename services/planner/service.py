@@ -270,10 +270,11 @@ class PlannerService:
         self._send_waiting()
 
     def _backlogged(self) -> bool:
-        backlogged = self.sender.pending() > BACKLOG
-        if backlogged != self._holding:
+        pending = self.sender.pending()
+        backlogged = pending > BACKLOG
+        if backlogged != self._holding:  # logged where it starts and where it ends
             self._holding = backlogged
-            log.warning("%d episodes wait for the engine: new tasks %s", self.sender.pending(),
+            log.warning("%d episodes wait for the engine: new tasks %s", pending,
                         "wait until it catches up" if backlogged else "go on")
         return backlogged
 
