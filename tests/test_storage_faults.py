@@ -150,8 +150,11 @@ def test_a_damaged_journal_record_is_reported_and_replicas_that_saw_it_reload(se
     services.world("w0", seed=3)
     client = services.client()
     services.wait(lambda: client.planner_stats("p0")["sender"]["acked"] >= 60, 90, "acknowledged episodes")
-    services.kill("engine")
+    # The replica must have seen every change before the engine dies, the damaged one among
+    # them (a change batch still on its way when the engine was killed left nothing to reload).
     services.stop("w0")
+    services.wait(lambda: replica_matches_engine(services), 60, "the replica to catch up")
+    services.kill("engine")
     acked = durable_ids(data)
     segment = sorted(data.glob("journal-*.wal"))[-1]
     changed = [s for s in record_spans(segment) if s[2]["t"] == "episode" and s[2]["changes"]]
