@@ -23,6 +23,7 @@ import numpy as np
 from slearn.shared.agent import Agent
 from slearn.shared.chaining import chain_plan
 from slearn.shared.episode import Episode, PlanOutcome
+from slearn.shared.exploration import random_command
 from slearn.shared.library import SequenceLibrary
 from slearn.shared.plans import SELECT_RULES, GoalView, Plan, select_plan_fast
 
@@ -47,6 +48,10 @@ class PlannerConfig:
     """When every plan that matches is one a stored failure record predicts to fail from
     here, explore (a random command) instead of replaying it. Not the paper's; it is meant
     for the early plateau (docs/results.md, sections 1 and 3)."""
+    explore_moving: float = 1.0
+    """When exploring: the chance that the random command moves each actuator (1.0: every
+    actuator gets a uniformly random magnitude, zero included; below 1, the others hold;
+    ``shared/exploration.py``)."""
     daisy_chain: bool = False
     """When no single sequence leads from the current state to the goals, chain several
     through matching stored states (section II.B's daisy-chaining; ``shared/chaining.py``)."""
@@ -56,6 +61,8 @@ class PlannerConfig:
             raise ValueError(f"select must be one of {SELECT_RULES}")
         if self.history < 1:
             raise ValueError("history must be at least 1")
+        if not 0.0 < self.explore_moving <= 1.0:
+            raise ValueError("explore_moving must be in (0, 1]")
 
 
 class Planner:
@@ -105,7 +112,7 @@ class Planner:
         self.view.set_goals(self.agent.goals)
 
     def random_command(self) -> np.ndarray:
-        return self.rng.integers(0, self.n_magnitudes, self.n_actuators)
+        return random_command(self.rng, self.n_actuators, self.n_magnitudes, self.config.explore_moving)
 
     def act(self, state: np.ndarray) -> np.ndarray:
         """The command for this move."""

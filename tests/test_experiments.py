@@ -87,6 +87,20 @@ def test_ablation(tmp_path):
         cli.main(["experiment", "ablation", "--quick", "--variants", "nope", "--out", str(tmp_path / "x"), "--quiet"])
 
 
+def test_frontier(tmp_path):
+    r = run_quick("frontier", tmp_path, "--variants", "default,sparse-explore")
+    assert set(r["runs"]) == {"default", "sparse-explore"} and r["hold"] == 20.0
+    for run in r["runs"].values():
+        check_run(run, "slearn")
+        fractions = run["by_fraction"]
+        assert fractions[0]["lo"] == 0.0 and fractions[-1]["hi"] == pytest.approx(0.2)
+        # Every held attempt lands in one start-fraction bin and one offset bin.
+        assert sum(b["n"] for b in fractions) == sum(b["n"] for b in run["by_offset"]) == run["held_episodes"] == 60
+        assert 0.0 <= run["frontier"] <= 0.2 and 0.0 <= run["held_success"] <= 1.0
+    with pytest.raises(SystemExit, match="--hold"):
+        cli.main(["experiment", "frontier", "--quick", "--hold", "0", "--out", str(tmp_path / "x"), "--quiet"])
+
+
 def test_daisy_chain(tmp_path):
     r = run_quick("daisy-chain", tmp_path)
     for variant in ("single", "chained"):

@@ -27,6 +27,7 @@ VARIANTS = {
               "name": "the arm as lines (3 px), 0.65 m window, 5-channel joint bands"},
     "joint-band-5": {"world_config": {"joint_code_width": 5}, "name": "5-channel joint bands"},
     "avoid-failures": {"planner": {"avoid_predicted_failures": True}, "name": "explore instead of replaying a predicted failure"},
+    "sparse-explore": {"planner": {"explore_moving": 2 / 7}, "name": "random commands that move two joints on average"},
 }
 
 

@@ -44,6 +44,7 @@ EXPERIMENTS = {
     "avoid-failures": "slearn.services.experiments.avoid_failures",
     "peers": "slearn.services.experiments.peers",
     "ablation": "slearn.services.experiments.ablation",
+    "frontier": "slearn.services.experiments.frontier",
 }
 FULL_MINUTES = 38.0
 """Wall-clock cap of a full command: each ends within 40 minutes, 2 of them left for set-up and plots."""

@@ -1,0 +1,137 @@
+"""The frontier: where along the start path, and how far from the block's nominal place, a trained learner succeeds.
+
+Fig. 4 gives p, a single number; when p stops rising this says why. Each variant (the
+ablation's, ``--variants``) trains from nothing for the budget, then runs ``--episodes``
+task attempts with the curriculum held at ``--hold`` (Eq. 2 with alpha = 0, so starts stay
+drawn from [0, hold]) while it goes on learning, and counts, per bin of the start fraction
+(how far along the path from grasp-ready through lifted to the far pose the start lay) and
+per bin of the block's offset from its nominal place: the attempts, their success rate,
+and how often a plan was found at the start itself (the start was familiar). The
+*frontier* is the start fraction at which the success rate first falls below 25 %: starts
+beyond it are lost attempts, and Eq. 2 settles where the starts inside it give n_t = 5
+successes per 100 moves.
+
+Budget: 150,000 training moves per variant, then 1,500 attempts at p = 60, the arm world
+(about 3 minutes a variant on an idle core).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from slearn.services.experiments.ablation import VARIANTS
+from slearn.services.experiments.common import run_result, train
+from slearn.services.runner_serial import run_episode
+from slearn.shared.control import Control
+from slearn.shared.curriculum import Curriculum, CurriculumConfig
+from slearn.shared.metrics import save_figure
+
+FULL = {"world": "arm", "moves": 150_000, "hold": 60.0, "episodes": 1_500}
+QUICK = {"world": "arm", "moves": 1_500, "hold": 20.0, "episodes": 60}
+EXTRA_FLAGS = ("variants", "hold", "episodes")
+SUMMARY = {"runs.*.frontier": "value", "runs.*.held_success": "value", "runs.*.p": "value",
+           "runs.*.first_reach.25": "reach", "runs.*.first_reach.50": "reach"}
+FRACTION_BIN = 0.05
+OFFSET_BINS = (0.0, 0.04, 0.08, 0.12, 0.2, 0.29)
+"""Block offset bins, m (the largest offset at p = 100 is 20 cm in x and y: 0.28 m)."""
+LOST = 0.25
+"""A start-fraction bin whose success rate is below this is past the frontier."""
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--variants", help=f"comma-separated variants (default: default; known: {', '.join(VARIANTS)})")
+    p.add_argument("--hold", type=float, help="the p the attempts are held at (default: 60; --quick: 20)")
+    p.add_argument("--episodes", type=int, help="attempts at the held p (default: 1,500; --quick: 60)")
+
+
+def held(runner, p: float, episodes: int, stop) -> list[dict]:
+    """``episodes`` attempts at a fixed p by the trained learner, which goes on learning."""
+    control = Control(runner.learner, Curriculum(CurriculumConfig(alpha=0.0, p_start=p)))
+    world, library, rows = runner.world, runner.library, []
+    for _ in range(episodes):
+        if stop():
+            break
+        step = run_episode(world, control)
+        ep = step.episode
+        if ep is not None and library is not None:
+            library.ingest(ep)
+        offset = np.asarray(world.block_xy) - np.asarray(world.config.block_xy)
+        rows.append({"fraction": float(world.start_fraction), "offset": float(np.hypot(*offset)),
+                     "success": bool(step.reached),
+                     "plan_at_start": bool(ep is not None and any(o.start == 0 for o in ep.plans))})
+    return rows
+
+
+def bins(rows: list[dict], key: str, edges) -> list[dict]:
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = [r for r in rows if lo <= r[key] < hi]
+        out.append({"lo": round(float(lo), 4), "hi": round(float(hi), 4), "n": len(sel),
+                    "success": float(np.mean([r["success"] for r in sel])) if sel else None,
+                    "plan_at_start": float(np.mean([r["plan_at_start"] for r in sel])) if sel else None})
+    return out
+
+
+def frontier(by_fraction: list[dict]) -> float:
+    """The start fraction where the success rate first falls below :data:`LOST`."""
+    for b in by_fraction:
+        if b["n"] and b["success"] < LOST:
+            return b["lo"]
+    return by_fraction[-1]["hi"] if by_fraction else 0.0
+
+
+def run(ctx) -> dict:
+    args = ctx.args
+    names = (getattr(args, "variants", None) or "default").split(",")
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"frontier: unknown variants {unknown}; known: {', '.join(VARIANTS)}")
+    hold = float(getattr(args, "hold", None) or ctx.params["hold"])
+    episodes = int(getattr(args, "episodes", None) or ctx.params["episodes"])
+    if not 0.0 < hold <= 100.0:
+        raise SystemExit("frontier: --hold must be in (0, 100]")
+    edges = np.round(np.arange(0.0, hold / 100.0 + FRACTION_BIN / 2, FRACTION_BIN), 4)
+    edges[-1] = hold / 100.0 + 1e-9
+    runs = {}
+    for k, name in enumerate(names):
+        kw = {key: v for key, v in VARIANTS[name].items() if key != "name"}
+        runner, summary = train(ctx, label=name, share=0.8 / (len(names) - k), **kw)
+        try:
+            rows = held(runner, hold, episodes, ctx.stop_at(1.0 / (len(names) - k)))
+            by_fraction = bins(rows, "fraction", edges)
+            runs[name] = {**run_result(runner, summary), "hold": hold, "held_episodes": len(rows),
+                          "held_success": float(np.mean([r["success"] for r in rows])) if rows else None,
+                          "frontier": frontier(by_fraction), "by_fraction": by_fraction,
+                          "by_offset": bins(rows, "offset", OFFSET_BINS)}
+        finally:
+            runner.close()
+        ctx.log(f"{name}: frontier at start fraction {runs[name]['frontier']}, "
+                f"success {runs[name]['held_success']} at p {hold:g}")
+    plot(ctx, runs, hold)
+    head = "; ".join(f"{n}: frontier {r['frontier']:.2f}, success {r['held_success']:.2f} at p {hold:g}"
+                     for n, r in runs.items() if r["held_success"] is not None)
+    return {"runs": runs, "hold": hold, "episodes": episodes, "headline": head,
+            "variants": {n: {k: v for k, v in VARIANTS[n].items() if k != "name"} for n in names}}
+
+
+def plot(ctx, runs: dict, hold: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    for k, (name, r) in enumerate(runs.items()):
+        colour = f"C{k}"
+        for ax, key in ((a, "by_fraction"), (b, "by_offset")):
+            xs = [(x["lo"] + x["hi"]) / 2 for x in r[key] if x["n"]]
+            ax.plot(xs, [x["success"] for x in r[key] if x["n"]], "-o", color=colour, label=f"{name}: success")
+            ax.plot(xs, [x["plan_at_start"] for x in r[key] if x["n"]], "--", color=colour,
+                    label=f"{name}: plan at the start")
+        a.axvline(r["frontier"], color=colour, lw=0.8, ls=":")
+    a.set(xlabel="start fraction along the path (grasp-ready 0, far pose 1)", ylabel="share of attempts",
+          title=f"held at p = {hold:g}: by start", ylim=(0, 1.05))
+    b.set(xlabel="block offset from its nominal place, m", title="by block offset", ylim=(0, 1.05))
+    a.legend(fontsize=7)
+    fig.suptitle(f"The frontier after {ctx.moves:,} moves, {ctx.world} world, seed {ctx.seed}")
+    save_figure(fig, ctx.out / "frontier.png")
