@@ -86,10 +86,10 @@ def run(ctx) -> dict:
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
         raise SystemExit(f"frontier: unknown variants {unknown}; known: {', '.join(VARIANTS)}")
-    hold = float(getattr(args, "hold", None) or ctx.params["hold"])
-    episodes = int(getattr(args, "episodes", None) or ctx.params["episodes"])
-    if not 0.0 < hold <= 100.0:
-        raise SystemExit("frontier: --hold must be in (0, 100]")
+    hold = float(ctx.params["hold"] if getattr(args, "hold", None) is None else args.hold)
+    episodes = int(ctx.params["episodes"] if getattr(args, "episodes", None) is None else args.episodes)
+    if not 0.0 < hold <= 100.0 or episodes < 1:
+        raise SystemExit("frontier: --hold must be in (0, 100] and --episodes at least 1")
     edges = np.round(np.arange(0.0, hold / 100.0 + FRACTION_BIN / 2, FRACTION_BIN), 4)
     edges[-1] = hold / 100.0 + 1e-9
     runs = {}
