@@ -26,6 +26,8 @@ VARIANTS = {
     "stick": {"world_config": {"arm_drawing": "stick", "stick_radius": 1.5, "view_size": 0.65, "joint_code_width": 5},
               "name": "the arm as lines (3 px), 0.65 m window, 5-channel joint bands"},
     "joint-band-5": {"world_config": {"joint_code_width": 5}, "name": "5-channel joint bands"},
+    "joint-band-21": {"world_config": {"joint_code_width": 21},
+                      "name": "21-channel joint bands: the joints about a third of the active channels"},
     "avoid-failures": {"planner": {"avoid_predicted_failures": True}, "name": "explore instead of replaying a predicted failure"},
     "sparse-explore": {"planner": {"explore_moving": 2 / 7}, "name": "random commands that move two joints on average"},
 }
