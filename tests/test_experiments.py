@@ -97,6 +97,7 @@ def test_frontier(tmp_path):
         # Every held attempt lands in one start-fraction bin and one offset bin.
         assert sum(b["n"] for b in fractions) == sum(b["n"] for b in run["by_offset"]) == run["held_episodes"] == 60
         assert 0.0 <= run["frontier"] <= 0.2 and 0.0 <= run["held_success"] <= 1.0
+        assert 0.1 < run["lift_end"] < 0.5
     with pytest.raises(SystemExit, match="--hold"):
         cli.main(["experiment", "frontier", "--quick", "--hold", "0", "--out", str(tmp_path / "x"), "--quiet"])
 

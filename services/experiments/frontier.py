@@ -7,7 +7,9 @@ drawn from [0, hold]) while it goes on learning, and counts, per bin of the star
 (how far along the path from grasp-ready through lifted to the far pose the start lay) and
 per bin of the block's offset from its nominal place: the attempts, their success rate,
 and how often a plan was found at the start itself (the start was familiar). The
-*frontier* is the start fraction at which the success rate first falls below 25 %: starts
+*frontier* is the start fraction at which the success rate first falls below 25 %
+(``lift_end``, where the path's straight lift ends and its turn toward the far pose begins,
+is drawn beside it): starts
 beyond it are lost attempts, and Eq. 2 settles where the starts inside it give n_t = 5
 successes per 100 moves.
 
@@ -80,8 +82,17 @@ def frontier(by_fraction: list[dict]) -> float:
     return by_fraction[-1]["hi"] if by_fraction else 0.0
 
 
+def lift_end(world) -> float:
+    """The start fraction where the path's straight lift ends and its turn to the far pose
+    begins, for the block in its nominal place."""
+    seg = world.segment_lengths(world.start_path(np.asarray(world.config.block_xy)))
+    return float(seg[0] / seg.sum())
+
+
 def run(ctx) -> dict:
     args = ctx.args
+    if ctx.world != "arm":
+        raise SystemExit("frontier: the arm world only (its starts lie on a path)")
     names = (getattr(args, "variants", None) or "default").split(",")
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
@@ -100,6 +111,7 @@ def run(ctx) -> dict:
             rows = held(runner, hold, episodes, ctx.stop_at(1.0 / (len(names) - k)))
             by_fraction = bins(rows, "fraction", edges)
             runs[name] = {**run_result(runner, summary), "hold": hold, "held_episodes": len(rows),
+                          "lift_end": lift_end(runner.world),
                           "held_success": float(np.mean([r["success"] for r in rows])) if rows else None,
                           "frontier": frontier(by_fraction), "by_fraction": by_fraction,
                           "by_offset": bins(rows, "offset", OFFSET_BINS)}
@@ -129,6 +141,10 @@ def plot(ctx, runs: dict, hold: float) -> None:
             ax.plot(xs, [x["plan_at_start"] for x in r[key] if x["n"]], "--", color=colour,
                     label=f"{name}: plan at the start")
         a.axvline(r["frontier"], color=colour, lw=0.8, ls=":")
+    if runs:
+        end = next(iter(runs.values()))["lift_end"]
+        a.axvspan(0.0, end, color="0.9", zorder=0)
+        a.text(end / 2, 1.0, "straight lift", ha="center", fontsize=7, color="0.4")
     a.set(xlabel="start fraction along the path (grasp-ready 0, far pose 1)", ylabel="share of attempts",
           title=f"held at p = {hold:g}: by start", ylim=(0, 1.05))
     b.set(xlabel="block offset from its nominal place, m", title="by block offset", ylim=(0, 1.05))

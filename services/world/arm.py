@@ -282,9 +282,14 @@ class ArmWorld(World):
         return self._ready_cache[key]
 
     @staticmethod
-    def along(path: list[np.ndarray], fraction: float) -> np.ndarray:
+    def segment_lengths(path: list[np.ndarray]) -> np.ndarray:
+        """The joint-space length of each leg of ``path`` (the rotary joints')."""
+        return np.array([np.linalg.norm(b[:6] - a[:6]) for a, b in zip(path, path[1:])])
+
+    @classmethod
+    def along(cls, path: list[np.ndarray], fraction: float) -> np.ndarray:
         """The point ``fraction`` of the way along ``path`` by joint-space length."""
-        seg = np.array([np.linalg.norm(b[:6] - a[:6]) for a, b in zip(path, path[1:])])
+        seg = cls.segment_lengths(path)
         s = fraction * seg.sum()
         for a, b, length in zip(path, path[1:], seg):
             if s <= length or b is path[-1]:
