@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import threading
 import time
@@ -34,6 +33,7 @@ from pathlib import Path
 
 from slearn.services.common.cluster import (Cluster, RestartPolicy, ServiceDied, Supervisor, answered, free_port,
                                             listening)
+from slearn.services.common.lifecycle import stop_event
 from slearn.shared import keys
 from slearn.shared import schemas as S
 from slearn.shared.metrics import MetricsLog, ProgressPrinter, plot_progress
@@ -380,9 +380,7 @@ def run(args, stop: threading.Event) -> dict:
 
 
 def main(args) -> int:
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    stop = stop_event()
     try:
         summary = run(args, stop)
     except RunExists as e:

@@ -258,3 +258,25 @@ def test_a_second_run_in_the_same_folder_is_refused_unless_resumed(up):
     # The Engine came back on its library: the second start found the sequences of the first run.
     starts = [int(n) for n in re.findall(r"engine main up: (\d+) sequences", (first.out / "logs" / "engine.log").read_text())]
     assert len(starts) == 2 and starts[0] == 0 and starts[1] > 0
+
+
+def test_slearn_up_killed_leaves_no_service_behind(up):
+    run = up("--minutes", "10")
+    run.wait_for(lambda: run.moves() > 100, "the first moves")
+    services = {c: run.service(c) for c in ("world", "planner", "engine", "router")}
+    assert all(services.values()), services
+    argv = {pid: argv_of(pid) for pid in services.values()}
+    run.proc.kill()  # as an OOM killer or kill -9 would: slearn up stops nothing itself
+    run.proc.wait(10)
+
+    def alive(pid: int) -> bool:
+        if argv_of(pid) != argv[pid]:  # gone, or its pid reused by another process
+            return False
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            return False
+        return state != "Z"  # a zombie has exited; only its parent's wait is missing
+
+    wait_until(lambda: not any(alive(p) for p in services.values()), 60.0,
+               "every service to stop after its starter died", every=0.2)

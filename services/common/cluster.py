@@ -37,6 +37,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from slearn.services.common.lifecycle import PARENT_ENV
 from slearn.shared import keys
 
 log = logging.getLogger("slearn.cluster")
@@ -147,7 +148,8 @@ class ServiceProcess:
         with open(self.log_path, "ab") as out:  # the child holds its own copy of the file
             self.proc = subprocess.Popen(
                 self.argv, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=self.cwd,
-                env={**os.environ, "PYTHONUNBUFFERED": "1", **(self.env or {})},
+                # PARENT_ENV: the service stops when this process is gone (services/common/lifecycle.py).
+                env={**os.environ, "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid()), **(self.env or {})},
                 start_new_session=True,
             )
         self.stopping = self.is_ready = False

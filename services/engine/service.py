@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import logging
 import queue
-import signal
 import threading
 import time
 
+from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from slearn.services.engine.engine import Engine, EngineConfig
 from slearn.shared import config as configfile
@@ -235,7 +235,5 @@ def main(args) -> int:
 
     cfg = config_from_args(args)
     engine = Engine(describe_world(args.world), cfg)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_event()
     return run(engine, zenoh_config(args), namespace(args), stop)

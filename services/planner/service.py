@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import logging
 import queue
-import signal
 import threading
 import time
 import uuid
@@ -31,6 +30,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import zenoh
 
+from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from slearn.services.planner.replica import LibraryReplica
 from slearn.services.planner.sender import EpisodeSender
@@ -422,9 +422,7 @@ def main(args, service_type=PlannerService) -> int:
     lcfg = configfile.build(LibraryConfig, data.get("library"), "library")
     world = describe_world(args.world, **data.get("world", {}))
     worlds = None if args.worlds == "all" else [keys.check_id(w, "world id") for w in args.worlds.split(",") if w]
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_event()
     with zenoh.open(zenoh_config(args)) as session:
         service = service_type(session, namespace(args), args.id, world, worlds, pcfg, ccfg, lcfg, args.engine, args.seed)
         print(f"planner {args.id} up, driving {args.worlds}", flush=True)

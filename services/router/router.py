@@ -16,10 +16,10 @@ from __future__ import annotations
 import ipaddress
 import json
 import logging
-import signal
 import sys
 import threading
 
+from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.connect import split_endpoint
 from slearn.services.common.zenoh_config import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
 
@@ -84,8 +84,6 @@ def router_config(args):
 
 def main(args) -> int:
     conf = router_config(args)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_event()
     serve(conf, stop)
     return 0

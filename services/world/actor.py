@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import logging
 import queue
-import signal
 import threading
 
 import zenoh
 
+from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from slearn.shared import config as configfile
 from slearn.shared import keys
@@ -173,8 +173,6 @@ def main(args, actor_type=WorldActor) -> int:
 
     data = configfile.load(args.settings)
     world = make_world(args.world, seed=args.seed, **data.get("world", {}))
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_event()
     run(world, zenoh_config(args), namespace(args), args.id, stop, actor_type)
     return 0
