@@ -71,6 +71,17 @@ class Sb3Learner:
     def end_episode(self):
         return None
 
+    def nbytes(self) -> int:
+        """Bytes the model learns with: the policy's parameters, the optimiser's state (Adam's
+        two moments for PPO, RMSprop's one for A2C) and the rollout buffer's arrays."""
+        import torch
+
+        tensors = list(self.model.policy.parameters())
+        for state in self.model.policy.optimizer.state.values():
+            tensors += [v for v in state.values() if isinstance(v, torch.Tensor)]
+        arrays = [v for v in vars(self.model.rollout_buffer).values() if isinstance(v, np.ndarray)]
+        return sum(t.numel() * t.element_size() for t in tensors) + sum(a.nbytes for a in arrays)
+
 
 def _callback(runner: "Sb3Runner", budget: int, stop: Callable[[], bool] | None):
     from stable_baselines3.common.callbacks import BaseCallback

@@ -143,6 +143,14 @@ def curve(rows: list[dict], keys=("moves", "seconds", "p", "success_rate"), poin
     return {k: [round(float(r[k]), 4) for r in picked if k in r] for k in keys}
 
 
+def median_curve(curves: list[tuple[list, list]], points: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """The median over several runs of p against moves (``curves``: each run's moves and p), at
+    ``points`` common move points up to the shortest run's end, each run's p interpolated
+    between its rows: the thick line beside the seeds' thin ones."""
+    grid = np.linspace(0, min(xs[-1] for xs, _ in curves), points)
+    return grid, np.median([np.interp(grid, xs, ys) for xs, ys in curves], axis=0)
+
+
 def first_reach(rows: list[dict], marks=MARKS, x: str = "moves") -> dict[str, Any]:
     """For each mark, ``x`` at the first row whose p reaches it (None if none does)."""
     out = {}

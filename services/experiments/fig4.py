@@ -21,9 +21,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
-
-from slearn.services.experiments.common import MARKS, PAPER_MOVES_TO_100, json_default, plot_panels, run_result, train
+from slearn.services.experiments.common import (MARKS, PAPER_MOVES_TO_100, json_default, median_curve, plot_panels,
+                                                run_result, train)
 from slearn.services.experiments.seeds import RUN_FIGURES
 from slearn.shared.metrics import plot_progress
 
@@ -69,8 +68,7 @@ def aggregate(out: Path, doc: dict) -> str:
          "failed": failed, "summary": doc["summary"], "paper_moves_to_100": PAPER_MOVES_TO_100},
         indent=1, default=json_default))
     curves = {r["seed"]: r["results"]["curve"] for r in ran}
-    grid = np.linspace(0, min(c["moves"][-1] for c in curves.values()), 200)
-    median = np.median([np.interp(grid, c["moves"], c["p"]) for c in curves.values()], axis=0)
+    grid, median = median_curve([(c["moves"], c["p"]) for c in curves.values()])
     lines = {f"seed {s}": (c["moves"], c["p"]) for s, c in curves.items()}
     lines[f"median of {len(curves)} seeds"] = (grid, median)
     styles = {label: {"lw": 0.7, "alpha": 0.6} for label in lines}

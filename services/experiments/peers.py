@@ -22,11 +22,17 @@ cannot finish in its share stops early and says so. 6,000 moves are 30 tasks of 
 
 from __future__ import annotations
 
+import resource
+import sys
+
 import numpy as np
 
 from slearn.services.baselines import available as sb3_available
+from slearn.services.experiments.common import run_result
+from slearn.services.experiments.seeds import RUN_FIGURES, summarise
 from slearn.services.runner_serial import SB3_LEARNERS, make_runner
 from slearn.shared.curriculum_env import EpisodeLog
+from slearn.shared.qlearning import QLearner
 
 TASKS = {
     "frozenlake": {"world": "gym:FrozenLake-v1", "world_config": {"env_kwargs": {"is_slippery": False}},
@@ -40,13 +46,18 @@ TASKS = {
     "arm": {"world": "arm", "world_config": {}, "name": "the paper's arm"},
 }
 LEARNERS = ("slearn", "qlearn", "ppo", "a2c", "random")
+NAMES = {"slearn": "S-Learning", "qlearn": "Q-learning", "ppo": "PPO", "a2c": "A2C", "random": "random"}
+COLORS = {"slearn": "tab:blue", "qlearn": "tab:orange", "ppo": "tab:green", "a2c": "tab:red", "random": "tab:gray"}
+"""One colour per learner in every plot of the comparison."""
+REACH = {path: kind for path, kind in RUN_FIGURES.items() if kind == "reach"}
 LATE = 0.2
 """The share of a run's last episodes its success rate is measured over."""
 
 FULL = {"world": "tasks", "moves": 6_000, "seeds": 3,
         "tasks": ["frozenlake", "frozenlake-slippery", "cliffwalking", "taxi", "grid1d"]}
 QUICK = {"world": "tasks", "moves": 1_000, "seeds": 1, "tasks": ["frozenlake", "grid1d"]}
-SUMMARY = {"table.*.*.late_success_rate.mean": "value", "table.*.*.final_p.mean": "value"}
+SUMMARY = {"table.*.*.late_success_rate.mean": "value", "table.*.*.final_p.mean": "value",
+           "table.*.*.max_p.mean": "value", "table.*.*.first_reach.*.median": "reach"}
 EXTRA_FLAGS = ("tasks", "learners", "n_seeds", "arm_moves")
 
 
@@ -80,13 +91,65 @@ def one_run(ctx, task: str, learner: str, seed: int, moves: int, share: float) -
         runner.world = log = EpisodeLog(runner.world, runner.agent)
     try:
         summary = runner.run(stop=ctx.stop_at(share))
+        summary.update(budget=moves, stopped_early=summary["moves"] < moves)
+        out = run_result(runner, summary)
+        out["memory"] = {"learner_bytes": learner_bytes(runner), "peak_rss_mb": peak_rss_mb()}
     finally:
         runner.close()
-    out = {k: summary[k] for k in ("moves", "seconds", "moves_per_s", "p", "max_p", "episodes", "successes")}
-    out.update(late_figures(log.outcomes), seed=seed, budget=moves, stopped_early=summary["moves"] < moves)
+    out.update(late_figures(log.outcomes))
     ctx.log(f"{task} {learner} seed {seed}: late success {out['late_success_rate']}, "
             f"{out['moves']:,} moves in {out['seconds']:.0f} s")
     return out
+
+
+def learner_bytes(runner) -> int:
+    """Bytes of what the learner learns into: S-Learning's library, Q-learning's table, PPO's or
+    A2C's network, optimiser state and rollout buffer; random commands learn nothing (0)."""
+    learner = runner.learner
+    if runner.library is not None:
+        return held_bytes(runner.library)
+    if isinstance(learner, QLearner):
+        return held_bytes(learner.q)
+    return learner.nbytes() if hasattr(learner, "nbytes") else 0
+
+
+def held_bytes(obj) -> int:
+    """Bytes held by ``obj`` and what it refers to, each object once: a numpy array's buffer
+    (capacity included), Python containers and scalars by ``sys.getsizeof``, this project's
+    objects through their attributes; any other object (a module, a function, a random
+    generator) by its own size only."""
+    seen: set[int] = set()
+    total, todo = 0, [obj]
+    while todo:
+        o = todo.pop()
+        while isinstance(o, np.ndarray) and isinstance(o.base, np.ndarray):
+            o = o.base  # a view: its buffer is its base's, counted once
+        if id(o) in seen:
+            continue
+        seen.add(id(o))
+        total += sys.getsizeof(o)
+        if isinstance(o, np.ndarray):
+            total += o.nbytes if o.base is not None else 0  # an owner's getsizeof has its buffer already
+        elif isinstance(o, dict):
+            todo += [*o.keys(), *o.values()]
+        elif isinstance(o, (list, tuple, set, frozenset)):
+            todo += list(o)
+        elif type(o).__module__.startswith("slearn.") and hasattr(o, "__dict__"):
+            todo.append(vars(o))
+    return total
+
+
+def peak_rss_mb() -> float:
+    """The process's peak resident memory so far, in MiB (over every run it made, not this one's)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return round(peak / (2**20 if sys.platform == "darwin" else 2**10), 1)
+
+
+def reach_summary(runs: list[dict]) -> dict:
+    """Per mark, the moves to first reach it over the seeds: median (never reached ranked
+    last), min, max, how many reached it, of how many."""
+    got = summarise(runs, REACH)
+    return {path.split(".", 1)[1]: got[path] for path in REACH if path in got}
 
 
 def spread(values: list) -> dict:
@@ -125,12 +188,21 @@ def run(ctx) -> dict:
     table = {t: {k: {"late_success_rate": spread([r["late_success_rate"] for r in rs]),
                      "late_moves_per_success": spread([r["late_moves_per_success"] for r in rs]),
                      "final_p": spread([r["p"] for r in rs]),
+                     "max_p": spread([r["max_p"] for r in rs]),
+                     "first_reach": reach_summary(rs),
+                     "seconds": spread([r["seconds"] for r in rs]),
                      "moves_per_s": spread([r["moves_per_s"] for r in rs]),
+                     "learner_bytes": spread([r["memory"]["learner_bytes"] for r in rs]),
+                     "peak_rss_mb": spread([r["memory"]["peak_rss_mb"] for r in rs]),
                      "stopped_early": sum(r["stopped_early"] for r in rs)}
                  for k, rs in per.items()} for t, per in runs.items()}
     plot(ctx, table, tasks=list(budget), learners=learners, seeds=seeds)
+    if "arm" in runs:
+        plot_arm(ctx, runs["arm"], budget["arm"], seeds)
     head = "; ".join(f"{t}: " + ", ".join(f"{k} {_pct(v['late_success_rate']['mean'])}" for k, v in per.items())
                      for t, per in table.items())
+    if "arm" in table:
+        head += "; arm, highest p (mean): " + ", ".join(f"{k} {v['max_p']['mean']:.1f}" for k, v in table["arm"].items())
     return {"tasks": {t: TASKS[t] for t in budget}, "learners": learners, "skipped": skipped, "seeds": seeds,
             "moves": budget, "late_share": LATE, "table": table, "runs": runs,
             "headline": f"success over the last {LATE:.0%} of episodes: {head}"}
@@ -146,9 +218,34 @@ def plot(ctx, table: dict, tasks: list[str], learners: list[str], seeds: list[in
     def bars(field: str) -> dict:
         return {k: [table[t][k][field]["mean"] for t in tasks] for k in learners}
 
+    colors = [COLORS[k] for k in learners]
+    per_success = bars("late_moves_per_success")
+    # No run with a late success (a short arm run): nothing to draw on a log axis.
+    some = any(v for vs in per_success.values() for v in vs)
     plot_panels(ctx.out / "peers.png", [
         {"title": f"success rate, last {LATE:.0%} of episodes (mean of seeds)", "ylabel": "success rate",
-         "groups": tasks, "bars": bars("late_success_rate"), "ylim": (0, 1.05)},
+         "groups": tasks, "bars": bars("late_success_rate"), "ylim": (0, 1.05), "colors": colors},
         {"title": "moves per success, same episodes", "ylabel": "moves (log)", "groups": tasks,
-         "bars": bars("late_moves_per_success"), "logy": True},
-    ], title=f"S-Learning and its peers, {ctx.moves:,} moves per run, seeds {', '.join(map(str, seeds))}")
+         "bars": per_success, "logy": some, "colors": colors},
+    ], title=f"S-Learning and its peers, seeds {', '.join(map(str, seeds))}")
+
+
+def plot_arm(ctx, per: dict[str, list[dict]], moves: int, seeds: list[int]) -> None:
+    """``peers-arm.png``: p against moves on the arm, a colour per learner, each seed's run thin
+    and the median over the seeds thick."""
+    from slearn.services.experiments.common import median_curve, plot_panels
+
+    lines, styles = {}, {}
+    for learner, rs in per.items():
+        color = COLORS[learner]
+        for r in rs:
+            label = f"_{learner} seed {r['seed']}"  # a leading underscore keeps it out of the legend
+            lines[label] = (r["curve"]["moves"], r["curve"]["p"])
+            styles[label] = {"lw": 0.7, "alpha": 0.5, "color": color}
+        label = f"{NAMES[learner]}, median of {len(rs)}"
+        lines[label] = median_curve([(r["curve"]["moves"], r["curve"]["p"]) for r in rs])
+        styles[label] = {"lw": 2.4, "color": color}
+    plot_panels(ctx.out / "peers-arm.png", [
+        {"title": f"the paper's arm: progress p against moves, {moves:,} moves per run", "xlabel": "moves",
+         "ylabel": "progress p", "ylim": (0, 100), "lines": lines, "styles": styles}],
+        title=f"S-Learning and its peers on the arm, seeds {', '.join(map(str, seeds))}")
