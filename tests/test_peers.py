@@ -39,6 +39,7 @@ def test_peers_on_the_arm(tmp_path, learners):
         assert set(run["first_reach"]) == {"25", "50", "75", "100"}
         assert all(v is None or isinstance(v, int) for v in run["first_reach"].values())
         assert run["max_p"] >= run["p"] >= 0 and run["seconds"] > 0 and run["moves_per_s"] > 0
+        assert 0 < run["cpu_seconds"] and run["moves_per_cpu_s"] > 0
         c = run["curve"]
         assert c["moves"][0] == 0 and c["moves"][-1] == run["moves"] and len(c["p"]) == len(c["moves"])
         mem = run["memory"]

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import resource
 import sys
+import time
 
 import numpy as np
 
@@ -90,9 +91,13 @@ def one_run(ctx, task: str, learner: str, seed: int, moves: int, share: float) -
     else:
         runner.world = log = EpisodeLog(runner.world, runner.agent)
     try:
+        cpu = time.process_time()
         summary = runner.run(stop=ctx.stop_at(share))
+        cpu = time.process_time() - cpu
         summary.update(budget=moves, stopped_early=summary["moves"] < moves)
         out = run_result(runner, summary)
+        # On a shared machine wall time depends on the load; the process's CPU time much less.
+        out.update(cpu_seconds=round(cpu, 3), moves_per_cpu_s=summary["moves"] / max(cpu, 1e-9))
         out["memory"] = {"learner_bytes": learner_bytes(runner), "peak_rss_mb": peak_rss_mb()}
     finally:
         runner.close()
@@ -192,6 +197,7 @@ def run(ctx) -> dict:
                      "first_reach": reach_summary(rs),
                      "seconds": spread([r["seconds"] for r in rs]),
                      "moves_per_s": spread([r["moves_per_s"] for r in rs]),
+                     "moves_per_cpu_s": spread([r["moves_per_cpu_s"] for r in rs]),
                      "learner_bytes": spread([r["memory"]["learner_bytes"] for r in rs]),
                      "peak_rss_mb": spread([r["memory"]["peak_rss_mb"] for r in rs]),
                      "stopped_early": sum(r["stopped_early"] for r in rs)}
