@@ -6,17 +6,33 @@ successes; held at p = 0 on the Gymnasium tasks, which take no progress). The ta
 FrozenLake without and with slipping, CliffWalking and Taxi from Gymnasium's toy-text set
 (``gym:<id>`` Worlds, the goal: the task ended with a positive reward, or on CliffWalking,
 whose every move costs -1, simply the task ended: at its goal cell), and BECCA's own 1-D
-grid task (``grid1d``); the arm world too with ``--arm-moves N`` (expensive: about 200 moves/s).
-Per run: the success rate over the last 20 % of its episodes and the moves per success
-over those episodes, then the mean and spread over the seeds. PPO and A2C are
-Stable-Baselines3's with its default settings (the ``baselines`` extra; without it they are
-skipped and the result says so).
+grid task (``grid1d``); the paper's arm world too with ``--arm-moves N`` (``--tasks arm
+--arm-moves N``: the arm alone). Per run: the success rate over the last 20 % of its
+episodes and the moves per success over those episodes, then the mean and spread over the
+seeds. PPO and A2C are Stable-Baselines3's with its default settings (the ``baselines``
+extra; without it they are skipped and the result says so).
+
+Each run also keeps p against moves (``curve``), the moves at which p first reached 25, 50,
+75 and 100 (``first_reach``, null if never), its final and highest p, wall and CPU seconds,
+moves per second of each, and ``memory``: ``learner_bytes``, what the learner learns into
+(S-Learning's library: index, per-row and per-sequence arrays and the stored trails;
+Q-learning's table with Python's own object sizes; PPO's and A2C's network parameters,
+optimiser state and rollout buffer; 0 for random commands), and ``peak_rss_mb``, the
+process's peak resident memory at the run's end, which counts every earlier run of the
+same command too: ``learner_bytes`` is the figure to compare. The table gives, per task and
+learner, the median over the seeds of each ``first_reach`` (a seed that never reached the
+mark ranked last) and how many reached it. With the arm, ``peers-arm.png`` draws p against
+moves, a colour per learner, each seed thin and their median thick.
 
 Budget: 6,000 moves per run, 3 seeds, 5 tasks, 5 learners (75 runs), capped at 38 minutes
 in all, each run getting an equal share of the time left. A2C, which updates every five
 moves, sets it: about 80-140 moves/s here, so its 15 runs take 10-20 minutes; a run that
 cannot finish in its share stops early and says so. 6,000 moves are 30 tasks of Taxi
-(200 moves each) or 60 of CliffWalking: too few to learn those by any learner here.
+(200 moves each) or 60 of CliffWalking: too few to learn those by any learner here. On the
+arm, the first 2,000 moves from nothing (seed 0, one core to itself) ran at about 1,600
+moves/s for S-Learning, 2,600 for Q-learning, 460 for PPO, 240 for A2C and 2,700 for random
+commands, plus 10-50 s of start-up per command; S-Learning slows as its library grows (150-230
+moves/s over Fig. 4's 300,000 moves), and a loaded machine halves these or worse.
 ``--quick``: FrozenLake and the 1-D grid, 1,000 moves, one seed. ``--world`` is not used.
 """
 
@@ -248,10 +264,10 @@ def plot_arm(ctx, per: dict[str, list[dict]], moves: int, seeds: list[int]) -> N
             label = f"_{learner} seed {r['seed']}"  # a leading underscore keeps it out of the legend
             lines[label] = (r["curve"]["moves"], r["curve"]["p"])
             styles[label] = {"lw": 0.7, "alpha": 0.5, "color": color}
-        label = f"{NAMES[learner]}, median of {len(rs)}"
+        label = f"{NAMES[learner]}, median of {len(rs)} seeds" if len(rs) > 1 else NAMES[learner]
         lines[label] = median_curve([(r["curve"]["moves"], r["curve"]["p"]) for r in rs])
         styles[label] = {"lw": 2.4, "color": color}
     plot_panels(ctx.out / "peers-arm.png", [
-        {"title": f"the paper's arm: progress p against moves, {moves:,} moves per run", "xlabel": "moves",
+        {"title": f"progress p against moves, {moves:,} per run", "xlabel": "moves",
          "ylabel": "progress p", "ylim": (0, 100), "lines": lines, "styles": styles}],
-        title=f"S-Learning and its peers on the arm, seeds {', '.join(map(str, seeds))}")
+        title=f"S-Learning and its peers on the paper's arm, seed{'s' * (len(seeds) > 1)} {', '.join(map(str, seeds))}")
