@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 import numpy as np
 import pytest
 from test_experiments import run_quick
@@ -62,3 +64,12 @@ def test_held_bytes_counts_each_buffer_once():
     # A view shares its base's buffer, and a second reference is the same object.
     assert held_bytes({"a": a, "view": a[10:], "again": [a]}) < one + 1_000
     assert held_bytes({"a": a, "copy": a.copy()}) > 2 * a.nbytes
+
+
+def test_task_budgets_are_parsed_and_checked():
+    from slearn.services.experiments.peers import _budgets
+
+    assert _budgets("taxi=40000, arm=2000") == {"taxi": 40000, "arm": 2000}
+    for bad in ("taxi", "taxi=x", "nope=10", "taxi=0"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            _budgets(bad)

@@ -25,10 +25,12 @@ mark ranked last) and how many reached it. With the arm, ``peers-arm.png`` draws
 moves, a colour per learner, each seed thin and their median thick.
 
 Budget: 6,000 moves per run, 3 seeds, 5 tasks, 5 learners (75 runs), capped at 38 minutes
-in all, each run getting an equal share of the time left. A2C, which updates every five
-moves, sets it: about 80-140 moves/s here, so its 15 runs take 10-20 minutes; a run that
-cannot finish in its share stops early and says so. 6,000 moves are 30 tasks of Taxi
-(200 moves each) or 60 of CliffWalking: too few to learn those by any learner here. On the
+in all, each run getting a share of the time left in proportion to its budget
+(``--task-moves`` gives some tasks budgets of their own). On these small tasks, with a core
+to itself, PPO and A2C make 500-1,100 moves/s and the others 5,000-10,000, so the 75 runs
+take about 6 minutes; a run that cannot finish in its share stops early and says so. 6,000
+moves are 30 tasks of Taxi (200 moves each) or 60 of CliffWalking: too few to learn those
+by any learner here; ``--task-moves taxi=40000,cliffwalking=40000`` gives them 200 and 400. On the
 arm, the first 2,000 moves from nothing (seed 0, one core to itself) ran at about 1,600
 moves/s for S-Learning, 2,600 for Q-learning, 460 for PPO, 240 for A2C and 2,700 for random
 commands, plus 10-50 s of start-up per command; S-Learning slows as its library grows (150-230
@@ -38,6 +40,7 @@ moves/s over Fig. 4's 300,000 moves), and a loaded machine halves these or worse
 
 from __future__ import annotations
 
+import argparse
 import resource
 import sys
 import time
@@ -75,7 +78,7 @@ FULL = {"world": "tasks", "moves": 6_000, "seeds": 3,
 QUICK = {"world": "tasks", "moves": 1_000, "seeds": 1, "tasks": ["frozenlake", "grid1d"]}
 SUMMARY = {"table.*.*.late_success_rate.mean": "value", "table.*.*.final_p.mean": "value",
            "table.*.*.max_p.mean": "value", "table.*.*.first_reach.*.median": "reach"}
-EXTRA_FLAGS = ("tasks", "learners", "n_seeds", "arm_moves")
+EXTRA_FLAGS = ("tasks", "learners", "n_seeds", "arm_moves", "task_moves")
 
 
 def add_arguments(p) -> None:
@@ -85,6 +88,21 @@ def add_arguments(p) -> None:
     p.add_argument("--n-seeds", type=int,
                    help="seeds per task and learner in this command: seed, seed + 1, ... (default: 3; --quick: 1)")
     p.add_argument("--arm-moves", type=int, help="also run every learner on the arm world for this many moves")
+    p.add_argument("--task-moves", type=_budgets, metavar="TASK=N,...",
+                   help="a move budget of its own for some tasks, e.g. taxi=40000,cliffwalking=40000 "
+                        "(the others: --moves)")
+
+
+def _budgets(text: str) -> dict[str, int]:
+    try:
+        pairs = [item.split("=") for item in text.split(",") if item.strip()]
+        out = {k.strip(): int(v) for k, v in pairs}
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected TASK=MOVES,...: {text!r}") from None
+    unknown = [k for k in out if k not in TASKS]
+    if unknown or any(v < 1 for v in out.values()):
+        raise argparse.ArgumentTypeError(f"unknown tasks {unknown} or a budget below 1 in {text!r}")
+    return out
 
 
 def late_figures(outcomes: list[tuple[int, bool]], share: float = LATE) -> dict:
@@ -196,6 +214,7 @@ def run(ctx) -> dict:
     budget = {t: ctx.moves for t in tasks if t != "arm"}
     if arm_moves or "arm" in tasks:
         budget["arm"] = arm_moves or ctx.moves
+    budget.update({t: n for t, n in (getattr(args, "task_moves", None) or {}).items() if t in budget})
     skipped = {}
     if not sb3_available():
         skipped = {k: "Stable-Baselines3 is not installed (pip install -e '.[baselines]')" for k in learners
@@ -204,8 +223,10 @@ def run(ctx) -> dict:
     seeds = [ctx.seed + k for k in range(n_seeds)]
     plan = [(t, k, s) for t in budget for k in learners for s in seeds]
     runs: dict = {t: {k: [] for k in learners} for t in budget}
+    # Each run may use the time left in proportion to its budget among the runs still to go.
     for i, (task, learner, seed) in enumerate(plan):
-        runs[task][learner].append(one_run(ctx, task, learner, seed, budget[task], share=1.0 / (len(plan) - i)))
+        share = budget[task] / sum(budget[t] for t, _, _ in plan[i:])
+        runs[task][learner].append(one_run(ctx, task, learner, seed, budget[task], share=share))
     table = {t: {k: {"late_success_rate": spread([r["late_success_rate"] for r in rs]),
                      "late_moves_per_success": spread([r["late_moves_per_success"] for r in rs]),
                      "final_p": spread([r["p"] for r in rs]),
