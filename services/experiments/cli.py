@@ -104,7 +104,9 @@ def flags(args) -> list[str]:
         if value is None or value is False:
             continue
         parts.append(f"--{name.replace('_', '-')}")
-        if value is not True:
+        if isinstance(value, dict):
+            parts.append(",".join(f"{k}={v}" for k, v in value.items()))
+        elif value is not True:
             parts.append(",".join(map(str, value)) if isinstance(value, (list, tuple)) else str(value))
     return parts
 
