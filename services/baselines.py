@@ -11,10 +11,17 @@ learner seeded with seed + 1, the move budget (training stops at exactly that ma
 ``metrics.jsonl`` rows and Fig. 4 (the metrics are written from an SB3 callback).
 Hyperparameters are SB3's defaults with ``MlpPolicy``, untuned; torch runs one thread, as
 the serial runner runs one core.
+
+In the experiments that measure trained learners on a new goal or under a fault, a copy of a
+trained model (:meth:`Sb3Learner.clone`: saved to memory and loaded on the new env) goes on
+learning there with SB3's own loop (:meth:`Sb3Learner.learn_phase`), as the S-Learning
+library goes on ingesting and Q-learning goes on updating. PPO updates once per rollout of
+``n_steps`` (2,048) moves and A2C every 5 moves: a PPO phase shorter than a rollout only acts.
 """
 
 from __future__ import annotations
 
+import io
 import time
 from typing import Any, Callable
 
@@ -36,8 +43,15 @@ def available() -> bool:
     return True
 
 
+def _algo(kind: str):
+    import stable_baselines3
+
+    return {"ppo": stable_baselines3.PPO, "a2c": stable_baselines3.A2C}[kind]
+
+
 class Sb3Learner:
-    """A PPO or A2C model behind the learner interface (acting only: it learns in ``learn``)."""
+    """A PPO or A2C model behind the learner interface (acting only: it learns in SB3's
+    ``learn``, during training and in :meth:`learn_phase`). The peers of section I.A."""
 
     def __init__(self, kind: str, world, agent: Agent, seed: int | None = None):
         if kind not in SB3_LEARNERS:
@@ -50,12 +64,34 @@ class Sb3Learner:
         self._state = None
 
     def build(self, env) -> None:
-        import stable_baselines3
         import torch
 
         torch.set_num_threads(1)
-        algo = {"ppo": stable_baselines3.PPO, "a2c": stable_baselines3.A2C}[self.name]
-        self.model = algo("MlpPolicy", env, seed=self.seed, device="cpu", verbose=0)
+        self.model = _algo(self.name)("MlpPolicy", env, seed=self.seed, device="cpu", verbose=0)
+
+    def clone(self, env, seed: int) -> "Sb3Learner":
+        """A copy with this model's trained weights and optimiser state, on ``env``, seeded with
+        ``seed``: every copy starts from the same training, and none changes this one."""
+        buf = io.BytesIO()
+        self.model.save(buf)
+        buf.seek(0)
+        twin = Sb3Learner(self.name, self.world, self.agent, seed=seed)
+        twin.model = _algo(self.name).load(buf, env=env, device="cpu")
+        twin.model.set_random_seed(seed)
+        return twin
+
+    def learn_phase(self, env, on_move: Callable[[bool], None], more: Callable[[], bool], moves: int) -> None:
+        """Go on learning on ``env`` with SB3's own loop, from a fresh task.
+
+        ``on_move`` hears after every move whether it reached the goals; at the end of every
+        task ``more`` says whether to start another (at most about ``moves`` in all).
+        """
+        self.model.set_env(env)  # and a reset: the phase starts with a task of its own
+        # The callback ends the phase at the end of a task; SB3's budget only has to outlast
+        # the last task, which may start at move ``moves - 1``.
+        slack = int(getattr(env, "max_moves", 0) or 0) or moves
+        self.model.learn(total_timesteps=moves + slack, callback=_phase_callback(on_move, more),
+                         reset_num_timesteps=False)
 
     def begin_episode(self, state: np.ndarray, progress: float = 0.0) -> None:
         self._state = state
@@ -90,6 +126,19 @@ def _callback(runner: "Sb3Runner", budget: int, stop: Callable[[], bool] | None)
             return runner.moves < budget and not (stop and stop())
 
     return Progress()
+
+
+def _phase_callback(on_move: Callable[[bool], None], more: Callable[[], bool]):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Phase(BaseCallback):
+        """Tells every move's outcome; at the end of a task, goes on only while ``more()``."""
+
+        def _on_step(self) -> bool:
+            on_move(bool(self.locals["infos"][0]["reached"]))
+            return not self.locals["dones"][0] or more()
+
+    return Phase()
 
 
 class Sb3Runner(SerialRunner):

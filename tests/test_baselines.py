@@ -85,3 +85,31 @@ def test_slearn_learn_ppo_writes_metrics_and_fig4(tmp_path):
     assert json.loads(lines[-1])["moves"] == 600
     assert json.loads((out / "summary.json").read_text())["learner"] == "ppo"
     assert (out / "progress.png").stat().st_size > 5_000
+
+
+@pytest.mark.parametrize("learner, phase_moves", [("ppo", 2100), ("a2c", 60)])  # PPO updates after 2,048 moves
+def test_a_clone_starts_from_the_trained_weights_and_learns_alone(learner, phase_moves):
+    pytest.importorskip("stable_baselines3", reason="needs the baselines extra: pip install -e '.[baselines]'")
+    import torch
+
+    from slearn.services.experiments.common import clone_learner, phase
+
+    runner, _ = run(learner, "grid1d", 300, seed=5)
+    original = runner.learner
+    twin = clone_learner(runner, seed=9)
+    assert isinstance(twin, baselines.Sb3Learner) and twin.model is not original.model
+    obs, _ = runner.world.reset(options={"progress": 0.0})
+    act = lambda who: who.model.predict(obs, deterministic=True)[0].tolist()
+    assert act(twin) == act(original)
+    weights = lambda who: {k: v.clone() for k, v in who.model.policy.state_dict().items()}
+    before = weights(original)
+    assert all(torch.equal(before[k], v) for k, v in weights(twin).items())
+
+    tally = phase(runner, twin, phase_moves, p=0.0)
+    assert phase_moves <= tally["moves"] < phase_moves + runner.world.max_moves
+    assert isinstance(tally["moves"], int) and 0 <= tally["successes"] <= tally["moves"]
+    assert twin.model.num_timesteps == 300 + tally["moves"]  # SB3's own loop ran every move of the phase
+    after_twin, after_original = weights(twin), weights(original)
+    assert any(not torch.equal(before[k], v) for k, v in after_twin.items())
+    assert all(torch.equal(before[k], v) for k, v in after_original.items())
+    assert original.model.num_timesteps == 300

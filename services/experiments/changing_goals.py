@@ -26,7 +26,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from slearn.services.experiments.common import clone_learner, eval_progress, phase, plot_panels, run_result, train
+from slearn.services.experiments.common import (clone_learner, eval_progress, phase, pick_learners, plot_panels,
+                                                 run_result, train, train_shares)
 from slearn.services.experiments.seeds import DEFAULT_SUMMARY
 from slearn.services.runner_serial import make_learner
 from slearn.shared.goals import ChannelGoal, GoalSet
@@ -34,7 +35,13 @@ from slearn.shared.goals import ChannelGoal, GoalSet
 FULL = {"world": "arm", "moves": 100_000, "phase_moves": 5_000, "min_distance": 3}
 QUICK = {"world": "planar", "moves": 6_000, "phase_moves": 1_500, "min_distance": 1}
 SUMMARY = {**DEFAULT_SUMMARY, "phases.*.*.success_rate": "value", "phases.*.*.first_success": "reach"}
-NAMES = {"slearn": "S-Learning", "slearn_chain": "S-Learning + chains", "qlearn": "Q-learning", "random": "random"}
+NAMES = {"slearn": "S-Learning", "slearn_chain": "S-Learning + chains", "qlearn": "Q-learning", "ppo": "PPO",
+         "a2c": "A2C", "random": "random"}
+LEARNERS = ("slearn", "qlearn", "ppo", "a2c")
+DEFAULT_LEARNERS = ("slearn", "qlearn", "ppo")
+EXTRA_FLAGS = ("learners",)
+TRAINING_SHARE = 0.76
+"""The share of the command's time the training runs may take; the phases have the rest."""
 
 
 def region_goal(library, world, p: float, min_distance: float, starts: int = 50) -> tuple[ChannelGoal, dict]:
@@ -64,32 +71,44 @@ def region_goal(library, world, p: float, min_distance: float, starts: int = 50)
     return ChannelGoal((channel,), name=f"arm over plan-view pixel ({y}, {x})"), info
 
 
+def add_arguments(p) -> None:
+    p.add_argument("--learners", help="learners to train and measure, comma separated, of " + ", ".join(LEARNERS)
+                   + f" (default: {','.join(DEFAULT_LEARNERS)}; ppo and a2c need the baselines extra, without "
+                     "it they are skipped and the result says so; slearn is always needed: the new goal "
+                     "comes from its library)")
+
+
 def run(ctx) -> dict:
     P = ctx.params
+    learners, skipped = pick_learners(getattr(ctx.args, "learners", None), LEARNERS, DEFAULT_LEARNERS)
+    if "slearn" not in learners:
+        raise SystemExit("changing-goals needs slearn among the learners: the new goal is chosen from its library")
     runners, training = {}, {}
     try:
-        for k, learner in enumerate(("slearn", "qlearn")):
-            runners[learner], summary = train(ctx, learner, share=0.4 if k == 0 else 0.6)
+        for learner, share in zip(learners, train_shares(len(learners), TRAINING_SHARE)):
+            runners[learner], summary = train(ctx, learner, share=share)
             training[learner] = run_result(runners[learner], summary)
-        # Where S-Learning's library has trails from (its final p); Q-learning is measured there
-        # too: it must learn the new goal again in either case.
+        # Where S-Learning's library has trails from (its final p); the others are measured there
+        # too: they must learn the new goal again in either case.
         p = eval_progress(training["slearn"])
-        s_run, q_run = runners["slearn"], runners["qlearn"]
+        s_run = runners["slearn"]
         grasp = s_run.agent.goals
         goal, goal_info = region_goal(s_run.library, s_run.world, p, P["min_distance"])
         new = GoalSet([goal])
         ctx.log(f"new goal: {goal.name} (in {goal_info['stored_state_fraction']:.1%} of stored states), p {p}")
         chained = clone_learner(s_run, ctx.seed + 8, {"daisy_chain": True})  # before the library learns on
-        learners = {"slearn": (s_run, s_run.learner), "slearn_chain": (s_run, chained), "qlearn": (q_run, q_run.learner),
-                    "random": (q_run, make_learner("random", q_run.world, q_run.agent, None, q_run.cfg, ctx.seed + 7))}
+        r_run = runners.get("qlearn", s_run)
+        measured = {"slearn": (s_run, s_run.learner), "slearn_chain": (s_run, chained),
+                    **{n: (runners[n], runners[n].learner) for n in learners if n != "slearn"},
+                    "random": (r_run, make_learner("random", r_run.world, r_run.agent, None, r_run.cfg, ctx.seed + 7))}
+        # Every learner's reward on the new goal is its runner's Agent goals (SB3's too: CurriculumEnv).
+        plan = [("new_goal", n) for n in measured] + [("grasp_again", n) for n in learners]
         phases = {"new_goal": {}, "grasp_again": {}}
-        for name, (runner, learner) in learners.items():
-            runner.agent.set_goals(new)
-            phases["new_goal"][name] = phase(runner, learner, P["phase_moves"], p, stop=ctx.stop_at(0.3))
+        for k, (which, name) in enumerate(plan):
+            runner, learner = measured[name]
+            runner.agent.set_goals(new if which == "new_goal" else grasp)
+            phases[which][name] = phase(runner, learner, P["phase_moves"], p, stop=ctx.stop_at(1.0 / (len(plan) - k)))
             runner.agent.set_goals(grasp)
-        for name in ("slearn", "qlearn"):
-            runner, learner = learners[name]
-            phases["grasp_again"][name] = phase(runner, learner, P["phase_moves"], p, stop=ctx.stop_at(0.5))
         q_lib = {"slearn_library_after": s_run.library.stats()["success_sequences"]}
     finally:
         for r in runners.values():
@@ -107,4 +126,4 @@ def run(ctx) -> dict:
     head = "; ".join(f"{NAMES[n]}: first success at move {ng[n]['first_success']}, "
                      f"{100 * ng[n]['success_rate']:.1f} per 100 moves" for n in order)
     return {"training": training, "eval_progress": p, "goal": goal.to_dict(), "goal_choice": goal_info,
-            "phases": phases, **q_lib, "headline": head}
+            "learners": learners, "skipped": skipped, "phases": phases, **q_lib, "headline": head}

@@ -1,7 +1,8 @@
 """What the experiments share: their context, seeded training runs, phases at a fixed p, plots.
 
 Training is :class:`slearn.services.runner_serial.SerialRunner` (the same Engine library, Planner,
-curriculum and World as `slearn learn`), one move budget per run and a wall-clock cap so a
+curriculum and World as `slearn learn`; SB3's PPO and A2C run their own loop on the same World
+and Eq. 2, :class:`slearn.services.baselines.Sb3Runner`), one move budget per run and a wall-clock cap so a
 command always ends in time (a run cut by the cap says so in the result: ``stopped_early``).
 Every run starts from the command's settings (``--settings FILE``, the sections of
 `slearn learn --settings`; none: the defaults), and a variant's overrides (a Planner field,
@@ -25,9 +26,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from slearn.services.runner_serial import LearnConfig, SerialRunner, make_learner, run_episode
+from slearn.services.baselines import EXTRA_HINT, Sb3Learner
+from slearn.services.baselines import available as sb3_available
+from slearn.services.runner_serial import SB3_LEARNERS, LearnConfig, SerialRunner, make_learner, make_runner, run_episode
 from slearn.shared.control import Control
 from slearn.shared.curriculum import Curriculum, CurriculumConfig
+from slearn.shared.curriculum_env import CurriculumEnv
 from slearn.shared.library import SequenceLibrary
 from slearn.shared.metrics import ProgressPrinter, save_figure
 
@@ -108,7 +112,7 @@ def train(ctx: Context, learner: str = "slearn", label: str | None = None, moves
     if world_config:
         cfg.world_config = {**cfg.world_config, **world_config}
     label = label or learner
-    runner = SerialRunner(cfg, ctx.out / label, ctx.printer())
+    runner = make_runner(cfg, ctx.out / label, ctx.printer())
     ctx.log(f"{label}: {learner} on {cfg.world}, {budget:,} moves, seed {cfg.seed}")
     summary = runner.run(stop=ctx.stop_at(share))
     summary["stopped_early"] = summary["moves"] < budget
@@ -116,6 +120,24 @@ def train(ctx: Context, learner: str = "slearn", label: str | None = None, moves
     ctx.log(f"{label}: p {summary['p']:.2f} (max {summary['max_p']:.2f}) after {summary['moves']:,} moves, "
             f"{summary['seconds']:.0f} s")
     return runner, summary
+
+
+def pick_learners(text: str | None, known: tuple[str, ...], default: tuple[str, ...]) -> tuple[list[str], dict[str, str]]:
+    """The learners of a comparison: ``text`` (comma separated, from ``--learners``) or
+    ``default``, less Stable-Baselines3's when the extra is not installed; and those skipped,
+    with why."""
+    names = [x.strip() for x in text.split(",") if x.strip()] if text else list(default)
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise SystemExit(f"unknown learners {', '.join(unknown)}; known: {', '.join(known)}")
+    skipped = {} if sb3_available() else {n: EXTRA_HINT for n in names if n in SB3_LEARNERS}
+    return [n for n in names if n not in skipped], skipped
+
+
+def train_shares(n: int, share: float) -> list[float]:
+    """Each of ``n`` training runs in turn gets ``share / n`` of the command's time, as a
+    share of the time left when it starts (the rest is for what follows the training)."""
+    return [share / (n - k * share) for k in range(n)]
 
 
 def with_fields(config, fields: dict[str, Any] | None):
@@ -174,14 +196,22 @@ def json_default(o):
 
 # -- trained learners: copies, and phases at a fixed progress ---------------------------------
 
+def held(runner: SerialRunner, p: float) -> Curriculum:
+    """The runner's curriculum rule held at progress ``p`` (Eq. 2 with alpha = 0)."""
+    cc = runner.cfg.curriculum
+    return Curriculum(CurriculumConfig(alpha=0.0, n_t=cc.n_t, window=cc.window, p_start=p))
+
+
 def clone_learner(runner: SerialRunner, seed: int, planner: dict[str, Any] | None = None):
-    """A fresh learner with the trained one's knowledge (library copy or Q-table copy),
-    optionally with some PlannerConfig fields changed."""
+    """A fresh learner with the trained one's knowledge (library copy, Q-table copy, or the
+    SB3 model's weights), optionally with some PlannerConfig fields changed (S-Learning)."""
     cfg = dataclasses.replace(runner.cfg, planner=with_fields(runner.cfg.planner, planner))
     if cfg.learner == "slearn":
         lib = runner.library
         library = SequenceLibrary.from_snapshot(lib.snapshot(), lib.n_channels, lib.config)
         return make_learner("slearn", runner.world, runner.agent, library, cfg, seed=seed)
+    if isinstance(runner.learner, Sb3Learner):
+        return runner.learner.clone(CurriculumEnv(runner.world, runner.agent, held(runner, runner.curriculum.p)), seed)
     learner = make_learner(cfg.learner, runner.world, runner.agent, None, cfg, seed=seed)
     if hasattr(runner.learner, "q"):
         learner.q = copy.deepcopy(runner.learner.q)
@@ -192,18 +222,18 @@ def phase(runner: SerialRunner, learner, moves: int, p: float, until_threshold: 
           stop: Callable[[], bool] | None = None, first: int | None = None) -> dict[str, Any]:
     """Run ``learner`` on the runner's World at fixed progress ``p`` for ``moves`` moves.
 
-    The learner keeps learning (an S-Learning library ingests every episode). Returns the
-    successes, success rate, the move of the first success and the move at which the
-    threshold of Eq. 2 (n_t successes in the last ``window`` moves) was first met
+    The learner keeps learning (an S-Learning library ingests every episode, Q-learning
+    updates every move, an SB3 model learns in SB3's own loop on the World wrapped in Eq. 2
+    held at ``p``, rewarded by the runner's Agent goals). A phase ends at the end of a task.
+    Returns the successes, success rate, the move of the first success and the move at
+    which the threshold of Eq. 2 (n_t successes in the last ``window`` moves) was first met
     (``threshold_at``); with ``until_threshold`` the phase ends there. With ``first`` it
     also counts the successes of the first ``first`` moves (``early_rate``), and runs at
     least that many moves even when the threshold comes sooner, so that the rate is
     always over ``first`` moves (or all of ``moves``, if fewer).
     """
-    cc = runner.cfg.curriculum
-    cur = Curriculum(CurriculumConfig(alpha=0.0, n_t=cc.n_t, window=cc.window, p_start=p))
-    library = getattr(learner, "library", None)
-    control = Control(learner, cur)
+    n_t = runner.cfg.curriculum.n_t
+    cur = held(runner, p)
     tally = {"moves": 0, "successes": 0, "first_success": None, "threshold_at": None, "early": 0}
 
     def on_move(reached: bool) -> None:
@@ -213,19 +243,24 @@ def phase(runner: SerialRunner, learner, moves: int, p: float, until_threshold: 
             tally["early"] += first is not None and tally["moves"] <= first
             if tally["first_success"] is None:
                 tally["first_success"] = tally["moves"]
-        if tally["threshold_at"] is None and cur.n_s >= cc.n_t:
+        if tally["threshold_at"] is None and cur.n_s >= n_t:
             tally["threshold_at"] = tally["moves"]
 
-    def done() -> bool:
-        return (until_threshold and tally["threshold_at"] is not None
-                and tally["moves"] >= (first or 0))
+    def more() -> bool:  # asked before every task
+        if tally["moves"] >= moves or (stop is not None and stop()):
+            return False
+        return not (until_threshold and tally["threshold_at"] is not None and tally["moves"] >= (first or 0))
 
-    while tally["moves"] < moves and not done():
-        if stop is not None and stop():
-            break
-        episode = run_episode(runner.world, control, on_move).episode
-        if episode is not None and library is not None:
-            library.ingest(episode)
+    if isinstance(learner, Sb3Learner):
+        if more():
+            learner.learn_phase(CurriculumEnv(runner.world, runner.agent, cur), on_move, more, moves)
+    else:
+        library = getattr(learner, "library", None)
+        control = Control(learner, cur)
+        while more():
+            episode = run_episode(runner.world, control, on_move).episode
+            if episode is not None and library is not None:
+                library.ingest(episode)
     tally["success_rate"] = tally["successes"] / max(tally["moves"], 1)
     early = tally.pop("early")
     if first is not None:

@@ -22,7 +22,8 @@ at most); 17.8 minutes measured, capped at 38.
 
 from __future__ import annotations
 
-from slearn.services.experiments.common import clone_learner, eval_progress, phase, plot_panels, run_result, train
+from slearn.services.experiments.common import (clone_learner, eval_progress, phase, pick_learners, plot_panels,
+                                                 run_result, train, train_shares)
 from slearn.services.experiments.seeds import DEFAULT_SUMMARY
 from slearn.services.world import faults as F
 
@@ -36,23 +37,37 @@ FAULTS = {
     "misaligned camera": F.CameraMisalignment(shift_x=0.03, shift_y=0.0, rotation=0.05),
     "obstruction": F.Obstruction(position=(0.5, -0.09, 0.1), half_extents=(0.03, 0.02, 0.1), visible=True),
 }
-NAMES = {"slearn": "S-Learning", "qlearn": "Q-learning"}
-COLORS = ["#9ecae1", "#08519c", "#fdae6b", "#a63603", "#a1d99b", "#006d2c"]
+NAMES = {"slearn": "S-Learning", "qlearn": "Q-learning", "ppo": "PPO", "a2c": "A2C", "slearn_own": "S-Learning"}
+LEARNERS = ("slearn", "qlearn", "ppo", "a2c")
+DEFAULT_LEARNERS = ("slearn", "qlearn", "ppo")
+EXTRA_FLAGS = ("learners",)
+TRAINING_SHARE = 0.615
+"""The share of the command's time the training runs may take; the fault measurements have the rest."""
+COLORS = {"slearn": ("#9ecae1", "#08519c"), "qlearn": ("#fdae6b", "#a63603"), "slearn_own": ("#a1d99b", "#006d2c"),
+          "ppo": ("#bcbddc", "#54278f"), "a2c": ("#d9d9d9", "#525252")}
+"""Per case: its bar before the fault (light) and right after it (dark)."""
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--learners", help="learners to train and measure, comma separated, of " + ", ".join(LEARNERS)
+                   + f" (default: {','.join(DEFAULT_LEARNERS)}; ppo and a2c need the baselines extra, without "
+                     "it they are skipped and the result says so)")
 
 
 def run(ctx) -> dict:
     P = ctx.params
     if ctx.world != "arm":
         raise SystemExit("the robustness experiment needs the arm world (the planar world has no faults)")
+    learners, skipped = pick_learners(getattr(ctx.args, "learners", None), LEARNERS, DEFAULT_LEARNERS)
     runners, training, results = {}, {}, {f: {} for f in FAULTS}
     try:
-        for k, learner in enumerate(NAMES):
-            runners[learner], summary = train(ctx, learner, share=0.3 if k == 0 else 0.45)
+        for learner, share in zip(learners, train_shares(len(learners), TRAINING_SHARE)):
+            runners[learner], summary = train(ctx, learner, share=share)
             training[learner] = run_result(runners[learner], summary)
         p = eval_progress(*training.values())
-        # Both learners at a progress both trained at; S-Learning also where it got to, if further.
-        cases = {"slearn": (runners["slearn"], p), "qlearn": (runners["qlearn"], p)}
-        p_own = eval_progress(training["slearn"])
+        # Every learner at a progress all trained at; S-Learning also where it got to, if further.
+        cases = {n: (runners[n], p) for n in learners}
+        p_own = eval_progress(training["slearn"]) if "slearn" in training else p
         if p_own >= p + 5:
             cases["slearn_own"] = (runners["slearn"], p_own)
         n_cases = len(FAULTS) * len(cases)
@@ -71,7 +86,7 @@ def run(ctx) -> dict:
     head = "; ".join(f"{f}: " + ", ".join(f"{c} {100 * r[c]['before']:.0f}->{100 * r[c]['right_after']:.0f} "
                                           f"(back at {r[c]['recovered_at']})" for c in cases)
                      for f, r in results.items())
-    return {"training": training, "eval_progress": p, "cases": progress,
+    return {"training": training, "learners": learners, "skipped": skipped, "eval_progress": p, "cases": progress,
             "faults": {f: F.to_dict(x) for f, x in FAULTS.items()}, "results": results,
             "headline": head + " (successes per 100 moves; back at: moves to 5 in 100)"}
 
@@ -81,25 +96,26 @@ def plot(path, results: dict, cases: dict, recover: int, where: str):
     own p, in panels of their own (their rates differ tenfold), and the moves to recover.
     ``results`` and ``cases`` are the result's ``results`` and ``cases``."""
     groups = list(results)
-    label = {c: f"{NAMES.get(c, 'S-Learning')} at p = {p}" for c, p in cases.items()}
+    label = {c: f"{NAMES[c]} at p = {p}" for c, p in cases.items()}
 
-    def rates(case_names, colors):  # headroom above the bars for the legend
-        bars = {}
+    def rates(case_names):  # headroom above the bars for the legend
+        bars, colors = {}, []
         for c in case_names:
             bars[f"{label[c]}, before"] = [100 * results[f][c]["before"] for f in groups]
             bars[f"{label[c]}, right after"] = [100 * results[f][c]["right_after"] for f in groups]
+            colors += COLORS[c]
         top = max([5.0] + [v for vs in bars.values() for v in vs])
         return {"ylabel": "successes / 100 moves", "groups": groups, "bars": bars, "ylim": (0, 1.45 * top),
-                "hlines": {"threshold": 5}, "colors": colors[: len(bars)]}
+                "hlines": {"threshold": 5}, "colors": colors}
 
-    shared = [c for c in ("slearn", "qlearn") if c in cases]
-    panels = [{"title": "before and over the first moves with the fault", **rates(shared, COLORS)}]
+    shared = [c for c in cases if c != "slearn_own"]
+    panels = [{"title": "before and over the first moves with the fault", **rates(shared)}]
     if "slearn_own" in cases:
-        panels.append({"title": f"S-Learning at its own p = {cases['slearn_own']}", **rates(["slearn_own"], COLORS[4:])})
+        panels.append({"title": f"S-Learning at its own p = {cases['slearn_own']}", **rates(["slearn_own"])})
     panels.append({"title": f"moves to 5 in 100 again (none: not within {recover:,})", "ylabel": "moves",
                    "ylim": (0, 1.35 * recover),
                    "groups": groups, "bars": {label[c]: [results[f][c]["recovered_at"] for f in groups] for c in cases},
-                   "colors": COLORS[1::2][: len(cases)]})
+                   "colors": [COLORS[c][1] for c in cases]})
     plot_panels(path, panels, title=f"Robustness to World faults, {where}")
 
 
