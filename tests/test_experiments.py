@@ -11,7 +11,7 @@ import json
 
 import pytest
 
-from slearn.services import cli
+from slearn.services import baselines, cli
 from slearn.services.experiments.cli import EXPERIMENTS
 
 
@@ -96,14 +96,38 @@ def test_daisy_chain(tmp_path):
     assert 0 < chains["found"] <= chains["searches"] and chains["mean_jumps"] >= 1 and chains["mean_moves"] >= 2
 
 
+def sb3_peers(r: dict) -> set[str]:
+    """PPO, in the default learners, when the baselines extra is installed; else skipped, and said so."""
+    if baselines.available():
+        assert r["learners"] == ["slearn", "qlearn", "ppo"] and r["skipped"] == {}
+        return {"ppo"}
+    assert r["learners"] == ["slearn", "qlearn"] and "baselines" in r["skipped"]["ppo"]
+    return set()
+
+
+def check_sb3_phase(ph: dict) -> None:
+    assert isinstance(ph["moves"], int) and ph["moves"] > 0 and 0 <= ph["successes"] <= ph["moves"]
+    assert ph["first_success"] is None or 1 <= ph["first_success"] <= ph["moves"]
+
+
+# With PPO among the learners a quick run takes longer; the cap only cuts runs short on a busy
+# machine, and these tests assert learning, so they get more room than the quick default.
+ROOM = ("--minutes", "8")
+
+
 def test_changing_goals(tmp_path):
-    r = run_quick("changing-goals", tmp_path)
+    r = run_quick("changing-goals", tmp_path, *ROOM)
+    peers = sb3_peers(r)
     assert r["goal"]["kind"] == "channels" and len(r["goal"]["active"]) == 1
     assert r["goal_choice"]["stored_state_fraction"] > 0
     new, again = r["phases"]["new_goal"], r["phases"]["grasp_again"]
-    assert set(new) == {"slearn", "slearn_chain", "qlearn", "random"} and set(again) == {"slearn", "qlearn"}
+    assert set(new) == {"slearn", "slearn_chain", "qlearn", "random"} | peers and set(again) == {"slearn", "qlearn"} | peers
+    assert set(r["training"]) == {"slearn", "qlearn"} | peers
     for ph in (*new.values(), *again.values()):
         assert ph["moves"] >= r["training"]["slearn"]["budget"] // 10 and ph["p"] == r["eval_progress"]
+    for name in peers:
+        check_run(r["training"][name], name)
+        check_sb3_phase(new[name]), check_sb3_phase(again[name])
     # The library serves the new goal at once: far better than Q-learning and random commands.
     assert new["slearn"]["first_success"] is not None
     assert new["slearn"]["success_rate"] > 1.5 * max(new["qlearn"]["success_rate"], new["random"]["success_rate"])
@@ -111,18 +135,33 @@ def test_changing_goals(tmp_path):
 
 
 def test_robustness(tmp_path):
-    r = run_quick("robustness", tmp_path)
+    r = run_quick("robustness", tmp_path, *ROOM)
+    peers = sb3_peers(r)
     assert set(r["results"]) == {"frozen joint", "failed sensor", "misaligned camera", "obstruction"}
     for per in r["results"].values():
-        for learner in ("slearn", "qlearn"):
+        assert {"slearn", "qlearn"} | peers <= set(per)
+        for learner in ("slearn", "qlearn", *peers):
             case = per[learner]
             assert 0 <= case["before"] <= 1 and 0 <= case["right_after"] <= 1
             assert case["before_phase"]["moves"] >= 100 and case["after_phase"]["moves"] >= 1
             assert case["recovered_at"] is None or case["recovered_at"] <= case["moves_after"]
+        for learner in peers:
+            check_sb3_phase(per[learner]["before_phase"]), check_sb3_phase(per[learner]["after_phase"])
+    # Every learner is measured at a progress all of them trained at.
+    assert r["cases"]["slearn"] == r["eval_progress"] == round(max(0.0, min(t["p"] for t in r["training"].values())), 2)
     # Trained S-Learning succeeds more often than trained Q-learning before the faults.
     mean = lambda k: sum(per[k]["before"] for per in r["results"].values()) / len(r["results"])
     assert mean("slearn") > mean("qlearn")
     assert r["training"]["slearn"]["library"]["success_sequences"] > 0
+
+
+def test_learners_flag(tmp_path):
+    with pytest.raises(SystemExit, match="unknown learners nope"):
+        cli.main(["experiment", "robustness", "--quick", "--learners", "slearn,nope", "--out", str(tmp_path / "x"),
+                  "--quiet"])
+    with pytest.raises(SystemExit, match="needs slearn"):
+        cli.main(["experiment", "changing-goals", "--quick", "--learners", "qlearn", "--out", str(tmp_path / "y"),
+                  "--quiet"])
 
 
 def test_pooling(tmp_path):

@@ -1,25 +1,43 @@
 """Changing goals (section I.A, the dynamic TD problem): after the grasp, a goal the learners never had.
 
-Both learners train on the grasp from nothing (same World, seeds, curriculum, budget).
+Every learner trains on the grasp from nothing (same World, seeds, curriculum, budget).
 Then the Agent switches the goal to another previously visited state, expressed in raw
 channels: one plan-view pixel of the table that the library's stored states show the arm
 over (the most often visited one at least ``min_distance`` pixels from every pixel the arm
-covers at 50 start poses, so a start does not already satisfy it). Both are measured at
+covers at 50 start poses, so a start does not already satisfy it). Each is measured at
 the same fixed progress for ``phase_moves`` moves: moves to the first success, success
-rate, and the move at which they meet the curriculum's threshold (5 successes in 100
+rate, and the move at which it meets the curriculum's threshold (5 successes in 100
 moves), beside random commands on the same goal (the measure of how hard the new goal
-is). Then the goal switches back to the grasp for another ``phase_moves`` moves.
+is). Then the goal switches back to the grasp for another ``phase_moves`` moves. Every
+learner goes on learning through both phases, as in service.
 
-S-Learning judges its stored trails against the new goal at once (``GoalView``): a trail
-that passed over the pixel is a plan to it. Q-learning's values are for the grasp; it must
-learn the new goal again. A copy of the trained library with daisy-chaining
-(``PlannerConfig.daisy_chain``, section II.B) is measured on the new goal too. All are
-measured at S-Learning's final p, the start poses its stored trails come from: at a lower
-p, from poses near the grasp, the trails lead to the block and away from any other place,
-so there would be nothing to reuse.
+The learners (``--learners``, default slearn,qlearn,ppo):
+  slearn   S-Learning, the paper's: the Engine's sequence library and the Planner. It judges
+           its stored trails against the new goal at once (``GoalView``): a trail that
+           passed over the pixel is a plan to it. A copy of the trained library with
+           daisy-chaining (``PlannerConfig.daisy_chain``, section II.B) is measured on the
+           new goal too (slearn_chain). Always run: the new goal comes from its library.
+  qlearn   tabular Q-learning over the exact states, reward 1 at the goals. Its values are
+           for the grasp; it must learn the new goal again, updating every move.
+  ppo, a2c Stable-Baselines3's PPO and A2C (MlpPolicy, SB3's default settings; the
+           ``baselines`` extra, else skipped and the result says so). In each phase the
+           trained model goes on learning with SB3's own loop on the same World wrapped in
+           Eq. 2 held at the phase's p; its reward is 1 when the Agent's goals (the new goal,
+           then the grasp) are reached. PPO updates once per 2,048 moves, A2C every 5.
+All are measured at S-Learning's final p, the start poses its stored trails come from: at
+a lower p, from poses near the grasp, the trails lead to the block and away from any other
+place, so there would be nothing to reuse.
 
-Budget: 100,000 training moves per learner on the arm world (two runs of about 8-11
-minutes), then 6 phases of 5,000 moves; 16.4 minutes measured, capped at 38.
+Budget: 100,000 training moves per learner on the arm world, then 2 phases of 5,000 moves
+per learner (and 3 more: slearn_chain, random); capped at 38 minutes. S-Learning and
+Q-learning: two runs of about 8-11 minutes, the phases about 2 minutes (16.4 minutes
+measured without PPO). PPO adds about 11 minutes (training 10, phases 1):
+`slearn learn --world arm --learner ppo --moves 3000` took 10-38 s here (80-290 moves/s
+as the machine's load varied: 350-400 moves/s acting, 3-7 s per update of 2,048 moves),
+10,000 moves 62 s (161 moves/s). A2C, which updates every 5 moves, ran at 65 moves/s
+(2,000 moves in 31 s): its 100,000 moves take about 25 minutes, so with a2c give the
+command `--minutes 70`. A run that cannot finish in its share of the cap stops early and
+says so (``stopped_early``).
 """
 
 from __future__ import annotations
@@ -40,8 +58,6 @@ NAMES = {"slearn": "S-Learning", "slearn_chain": "S-Learning + chains", "qlearn"
 LEARNERS = ("slearn", "qlearn", "ppo", "a2c")
 DEFAULT_LEARNERS = ("slearn", "qlearn", "ppo")
 EXTRA_FLAGS = ("learners",)
-TRAINING_SHARE = 0.76
-"""The share of the command's time the training runs may take; the phases have the rest."""
 
 
 def region_goal(library, world, p: float, min_distance: float, starts: int = 50) -> tuple[ChannelGoal, dict]:
@@ -85,7 +101,7 @@ def run(ctx) -> dict:
         raise SystemExit("changing-goals needs slearn among the learners: the new goal is chosen from its library")
     runners, training = {}, {}
     try:
-        for learner, share in zip(learners, train_shares(len(learners), TRAINING_SHARE)):
+        for learner, share in zip(learners, train_shares(len(learners))):
             runners[learner], summary = train(ctx, learner, share=share)
             training[learner] = run_result(runners[learner], summary)
         # Where S-Learning's library has trails from (its final p); the others are measured there

@@ -134,9 +134,10 @@ def pick_learners(text: str | None, known: tuple[str, ...], default: tuple[str, 
     return [n for n in names if n not in skipped], skipped
 
 
-def train_shares(n: int, share: float) -> list[float]:
-    """Each of ``n`` training runs in turn gets ``share / n`` of the command's time, as a
-    share of the time left when it starts (the rest is for what follows the training)."""
+def train_shares(n: int, share: float = 0.8) -> list[float]:
+    """Time caps of ``n`` training runs made one after the other, as shares of the time left
+    when each starts: each may take ``share / n`` of the command's time, and what one leaves
+    goes to the next; the rest of the time is for what follows the training (the phases)."""
     return [share / (n - k * share) for k in range(n)]
 
 

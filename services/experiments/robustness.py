@@ -1,23 +1,42 @@
 """Robustness (the paper's title and section I): each World fault in turn, from trained learners.
 
 "Robot responders would be robust to failed sensors, frozen actuators, misaligned cameras,
-and joint obstructions." Both learners train on the grasp from nothing (same World, seeds,
-curriculum, budget). Then, for each fault, a copy of each trained learner (library or
-Q-table) is measured at a fixed progress (the lower of the two final p): success rate
-over ``before`` moves without the fault; the fault goes in (``world.set_faults``); success
-rate over the first ``before`` moves with it ("right after"), and the moves until the
-curriculum's threshold (5 successes in the last 100 moves) is met again, up to ``recover``
-moves. Both keep learning throughout, as they would in service. When S-Learning got
-further than Q-learning (by 5 or more), it is measured at its own final p as well.
+and joint obstructions." Every learner trains on the grasp from nothing (same World, seeds,
+curriculum, budget). Then, for each fault, a copy of each trained learner (library,
+Q-table or SB3 weights) is measured at a fixed progress (the lowest of the learners' final
+p, one all of them trained at): success rate over ``before`` moves without the fault; the
+fault goes in (``world.set_faults``); success rate over the first ``before`` moves with it
+("right after"), and the moves until the curriculum's threshold (5 successes in the last
+100 moves) is met again, up to ``recover`` moves. Every copy keeps learning throughout, as
+it would in service. When S-Learning got further than that p (by 5 or more), it is measured
+at its own final p as well.
+
+The learners (``--learners``, default slearn,qlearn,ppo):
+  slearn   S-Learning, the paper's: the Engine's sequence library and the Planner; its copy
+           (a library snapshot) goes on ingesting every task.
+  qlearn   tabular Q-learning over the exact states, reward 1 at the goal; its copy (the
+           Q-table) goes on updating every move.
+  ppo, a2c Stable-Baselines3's PPO and A2C (MlpPolicy, SB3's default settings; the
+           ``baselines`` extra, else skipped and the result says so). The copy (the model
+           saved to memory and loaded on the World) goes on learning with SB3's own loop on
+           the World wrapped in Eq. 2 held at the fixed p. PPO updates once per 2,048 moves,
+           so over 1,000 moves before a fault it only acts; A2C updates every 5 moves.
 
 The faults (``services/world/faults.py``): joint 2 (shoulder) frozen where each start puts
 it; the vision sensor group failed (all 2500 pixels read 0); the camera knocked 3 cm and
 3 degrees out of place; a post (6 x 4 x 20 cm, seen by the camera) standing 9 cm beside
 the block, on the side the arm comes from.
 
-Budget: 100,000 training moves per learner on the arm world (two runs of about 8-11
-minutes), then per fault and case at most 1,000 + 5,000 moves (3 cases: about 10 minutes
-at most); 17.8 minutes measured, capped at 38.
+Budget: 100,000 training moves per learner on the arm world, then per fault and case at
+most 1,000 + 5,000 moves; capped at 38 minutes. S-Learning and Q-learning: two runs of
+about 8-11 minutes, their 12 fault measurements about 4 minutes (17.8 minutes measured
+without PPO). PPO adds about 12 minutes (training 10, its 4 fault measurements up to 2.5):
+`slearn learn --world arm --learner ppo --moves 3000` took 10-38 s here (80-290 moves/s
+as the machine's load varied: 350-400 moves/s acting, 3-7 s per update of 2,048 moves),
+10,000 moves 62 s (161 moves/s). A2C, which updates every 5 moves, ran at 65 moves/s
+(2,000 moves in 31 s): its 100,000 moves take about 25 minutes, so with a2c give the
+command `--minutes 70`. A run that cannot finish in its share of the cap stops early and
+says so (``stopped_early``).
 """
 
 from __future__ import annotations
@@ -41,8 +60,6 @@ NAMES = {"slearn": "S-Learning", "qlearn": "Q-learning", "ppo": "PPO", "a2c": "A
 LEARNERS = ("slearn", "qlearn", "ppo", "a2c")
 DEFAULT_LEARNERS = ("slearn", "qlearn", "ppo")
 EXTRA_FLAGS = ("learners",)
-TRAINING_SHARE = 0.615
-"""The share of the command's time the training runs may take; the fault measurements have the rest."""
 COLORS = {"slearn": ("#9ecae1", "#08519c"), "qlearn": ("#fdae6b", "#a63603"), "slearn_own": ("#a1d99b", "#006d2c"),
           "ppo": ("#bcbddc", "#54278f"), "a2c": ("#d9d9d9", "#525252")}
 """Per case: its bar before the fault (light) and right after it (dark)."""
@@ -61,7 +78,7 @@ def run(ctx) -> dict:
     learners, skipped = pick_learners(getattr(ctx.args, "learners", None), LEARNERS, DEFAULT_LEARNERS)
     runners, training, results = {}, {}, {f: {} for f in FAULTS}
     try:
-        for learner, share in zip(learners, train_shares(len(learners), TRAINING_SHARE)):
+        for learner, share in zip(learners, train_shares(len(learners))):
             runners[learner], summary = train(ctx, learner, share=share)
             training[learner] = run_result(runners[learner], summary)
         p = eval_progress(*training.values())
