@@ -30,13 +30,11 @@ the block, on the side the arm comes from.
 Budget: 100,000 training moves per learner on the arm world, then per fault and case at
 most 1,000 + 5,000 moves; capped at 38 minutes. S-Learning and Q-learning: two runs of
 about 8-11 minutes, their 12 fault measurements about 4 minutes (17.8 minutes measured
-without PPO). PPO adds about 12 minutes (training 10, its 4 fault measurements up to 2.5):
-`slearn learn --world arm --learner ppo --moves 3000` took 10-38 s here (80-290 moves/s
-as the machine's load varied: 350-400 moves/s acting, 3-7 s per update of 2,048 moves),
-10,000 moves 62 s (161 moves/s). A2C, which updates every 5 moves, ran at 65 moves/s
-(2,000 moves in 31 s): its 100,000 moves take about 25 minutes, so with a2c give the
-command `--minutes 70`. A run that cannot finish in its share of the cap stops early and
-says so (``stopped_early``).
+without PPO). PPO adds about 12 minutes: about 10 for its training at about 160 moves/s
+on the arm, up to 2.5 for its 4 fault measurements. A2C trains at about 65 moves/s, 25
+minutes for 100,000 moves: with a2c give the command `--minutes 70` (the measurements:
+`slearn experiment changing-goals --help`). A run that cannot finish in its share of the
+cap stops early and says so (``stopped_early``).
 """
 
 from __future__ import annotations
