@@ -22,10 +22,9 @@ from __future__ import annotations
 import numpy as np
 
 from slearn.services.experiments.ablation import VARIANTS
-from slearn.services.experiments.common import run_result, train
+from slearn.services.experiments.common import held, run_result, train
 from slearn.services.runner_serial import run_episode
 from slearn.shared.control import Control
-from slearn.shared.curriculum import Curriculum, CurriculumConfig
 from slearn.shared.metrics import save_figure
 
 FULL = {"world": "arm", "moves": 150_000, "hold": 60.0, "episodes": 1_500}
@@ -46,9 +45,9 @@ def add_arguments(p) -> None:
     p.add_argument("--episodes", type=int, help="attempts at the held p (default: 1,500; --quick: 60)")
 
 
-def held(runner, p: float, episodes: int, stop) -> list[dict]:
+def attempts(runner, p: float, episodes: int, stop) -> list[dict]:
     """``episodes`` attempts at a fixed p by the trained learner, which goes on learning."""
-    control = Control(runner.learner, Curriculum(CurriculumConfig(alpha=0.0, p_start=p)))
+    control = Control(runner.learner, held(runner, p))
     world, library, rows = runner.world, runner.library, []
     for _ in range(episodes):
         if stop():
@@ -108,7 +107,7 @@ def run(ctx) -> dict:
         kw = {key: v for key, v in VARIANTS[name].items() if key != "name"}
         runner, summary = train(ctx, label=name, share=0.8 / (len(names) - k), **kw)
         try:
-            rows = held(runner, hold, episodes, ctx.stop_at(1.0 / (len(names) - k)))
+            rows = attempts(runner, hold, episodes, ctx.stop_at(1.0 / (len(names) - k)))
             by_fraction = bins(rows, "fraction", edges)
             runs[name] = {**run_result(runner, summary), "hold": hold, "held_episodes": len(rows),
                           "lift_end": lift_end(runner.world),
