@@ -28,8 +28,6 @@ VARIANTS = {
     "joint-band-5": {"world_config": {"joint_code_width": 5}, "name": "5-channel joint bands"},
     "joint-band-21": {"world_config": {"joint_code_width": 21},
                       "name": "21-channel joint bands: the joints about a third of the active channels"},
-    "joint-band-41": {"world_config": {"joint_code_width": 41},
-                      "name": "41-channel joint bands: the joints about half of the active channels"},
     "avoid-failures": {"planner": {"avoid_predicted_failures": True}, "name": "explore instead of replaying a predicted failure"},
     "sparse-explore": {"planner": {"explore_moving": 2 / 7}, "name": "random commands that move two joints on average"},
 }
