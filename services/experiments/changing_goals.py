@@ -29,9 +29,10 @@ a lower p, from poses near the grasp, the trails lead to the block and away from
 place, so there would be nothing to reuse.
 
 Budget: 100,000 training moves per learner on the arm world, then 2 phases of 5,000 moves
-per learner (and 3 more: slearn_chain, random); capped at 38 minutes. S-Learning and
-Q-learning: two runs of about 8-11 minutes, the phases about 2 minutes (16.4 minutes
-measured without PPO). PPO adds about 11 minutes (training 10, phases 1):
+per learner (and 3 more: slearn_chain, random); capped at 38 minutes. With
+``--moves 60000`` and the default learners a seed took 7.4 minutes with a core to itself
+and 17 beside four other jobs (docs/results.md, section 4); S-Learning and Q-learning train
+at 1,000-2,500 moves/s alone, and PPO sets the time:
 `slearn learn --world arm --learner ppo --moves 3000` took 10-38 s here (80-290 moves/s
 as the machine's load varied: 350-400 moves/s acting, 3-7 s per update of 2,048 moves),
 10,000 moves 62 s (161 moves/s). A2C, which updates every 5 moves, ran at 65 moves/s

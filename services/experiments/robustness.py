@@ -28,10 +28,10 @@ it; the vision sensor group failed (all 2500 pixels read 0); the camera knocked 
 the block, on the side the arm comes from.
 
 Budget: 100,000 training moves per learner on the arm world, then per fault and case at
-most 1,000 + 5,000 moves; capped at 38 minutes. S-Learning and Q-learning: two runs of
-about 8-11 minutes, their 12 fault measurements about 4 minutes (17.8 minutes measured
-without PPO). PPO adds about 12 minutes: about 10 for its training at about 160 moves/s
-on the arm, up to 2.5 for its 4 fault measurements. A2C trains at about 65 moves/s, 25
+most 1,000 + 5,000 moves; capped at 38 minutes. With ``--moves 60000`` and the default
+learners a seed took 7.5 minutes with a core to itself and 16.5 beside four other jobs
+(docs/results.md, section 5); PPO's training, at about 160 moves/s on the arm, sets the
+time. A2C trains at about 65 moves/s, 25
 minutes for 100,000 moves: with a2c give the command `--minutes 70` (the measurements:
 `slearn experiment changing-goals --help`). A run that cannot finish in its share of the
 cap stops early and says so (``stopped_early``).
