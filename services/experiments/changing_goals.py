@@ -30,8 +30,8 @@ place, so there would be nothing to reuse.
 
 Budget: 100,000 training moves per learner on the arm world, then 2 phases of 5,000 moves
 per learner (and 3 more: slearn_chain, random); capped at 38 minutes. With
-``--moves 60000`` and the default learners a seed took 7.4 minutes with a core to itself
-and 17 beside four other jobs (docs/results.md, section 4); S-Learning and Q-learning train
+``--moves 60000`` and the default learners a seed took 7.4 to 17 minutes here, as the
+load of other jobs varied (docs/results.md, section 4); S-Learning and Q-learning train
 at 1,000-2,500 moves/s alone, and PPO sets the time:
 `slearn learn --world arm --learner ppo --moves 3000` took 10-38 s here (80-290 moves/s
 as the machine's load varied: 350-400 moves/s acting, 3-7 s per update of 2,048 moves),

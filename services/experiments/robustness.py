@@ -29,7 +29,7 @@ the block, on the side the arm comes from.
 
 Budget: 100,000 training moves per learner on the arm world, then per fault and case at
 most 1,000 + 5,000 moves; capped at 38 minutes. With ``--moves 60000`` and the default
-learners a seed took 7.5 minutes with a core to itself and 16.5 beside four other jobs
+learners a seed took 7.5 to 16.5 minutes here, as the load of other jobs varied
 (docs/results.md, section 5); PPO's training, at about 160 moves/s on the arm, sets the
 time. A2C trains at about 65 moves/s, 25
 minutes for 100,000 moves: with a2c give the command `--minutes 70` (the measurements:
