@@ -47,8 +47,7 @@ import time
 
 import numpy as np
 
-from slearn.services.baselines import available as sb3_available
-from slearn.services.experiments.common import run_result
+from slearn.services.experiments.common import pick_learners, run_result
 from slearn.services.experiments.seeds import RUN_FIGURES, summarise
 from slearn.services.runner_serial import SB3_LEARNERS, make_runner
 from slearn.shared.curriculum_env import EpisodeLog
@@ -205,21 +204,16 @@ def _list(text, default) -> list[str]:
 def run(ctx) -> dict:
     args = ctx.args
     tasks = _list(getattr(args, "tasks", None), ctx.params["tasks"])
-    learners = _list(getattr(args, "learners", None), LEARNERS)
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise SystemExit(f"unknown tasks {', '.join(unknown)}; known: {', '.join(TASKS)}")
+    learners, skipped = pick_learners(getattr(args, "learners", None), LEARNERS, LEARNERS)
     n_seeds = getattr(args, "n_seeds", None) or ctx.params["seeds"]
     arm_moves = getattr(args, "arm_moves", None)
-    for name in (*tasks, *learners):
-        if name not in TASKS and name not in LEARNERS:
-            raise SystemExit(f"unknown task or learner {name!r}; tasks: {', '.join(TASKS)}; learners: {', '.join(LEARNERS)}")
     budget = {t: ctx.moves for t in tasks if t != "arm"}
     if arm_moves or "arm" in tasks:
         budget["arm"] = arm_moves or ctx.moves
     budget.update({t: n for t, n in (getattr(args, "task_moves", None) or {}).items() if t in budget})
-    skipped = {}
-    if not sb3_available():
-        skipped = {k: "Stable-Baselines3 is not installed (pip install -e '.[baselines]')" for k in learners
-                   if k in SB3_LEARNERS}
-        learners = [k for k in learners if k not in SB3_LEARNERS]
     seeds = [ctx.seed + k for k in range(n_seeds)]
     plan = [(t, k, s) for t in budget for k in learners for s in seeds]
     runs: dict = {t: {k: [] for k in learners} for t in budget}

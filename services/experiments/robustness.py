@@ -31,9 +31,8 @@ Budget: 100,000 training moves per learner on the arm world, then per fault and 
 most 1,000 + 5,000 moves; capped at 38 minutes. With ``--moves 60000`` and the default
 learners a seed took 7.5 to 16.5 minutes here, as the load of other jobs varied
 (docs/results.md, section 5); PPO's training, at about 160 moves/s on the arm, sets the
-time. A2C trains at about 65 moves/s, 25
-minutes for 100,000 moves: with a2c give the command `--minutes 70` (the measurements:
-`slearn experiment changing-goals --help`). A run that cannot finish in its share of the
+time. A2C trains at about 65 moves/s, 25 minutes for 100,000 moves: with a2c give the
+command `--minutes 70` (the measurements: `slearn experiment changing-goals --help`). A run that cannot finish in its share of the
 cap stops early and says so (``stopped_early``).
 """
 
