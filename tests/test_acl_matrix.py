@@ -49,9 +49,10 @@ EXPECTED = M.matrix(SECTION)
 INGEST = keys.key(keys.DEFAULT_NAMESPACE, keys.ENGINE_INGEST, keys.DEFAULT_ENGINE)
 QUIET = 1.0  # an identity that may receive nothing at all: how long nothing must arrive
 T = "transport/link/tls/"
-# Several queryables answer on one key (the observer, the engine, the identity): keep every
-# reply, not zenoh's default of the latest one per key.
-ALL = {"consolidation": zenoh.ConsolidationMode.NONE}
+# Several queryables answer on one key (the observer, the engine, the identity): ask every one
+# of them (zenoh's default target, BEST_MATCHING, may pick the engine alone) and keep every
+# reply (not zenoh's default of the latest one per key).
+ALL = {"consolidation": zenoh.ConsolidationMode.NONE, "target": zenoh.QueryTarget.ALL}
 
 
 def test_every_identity_that_may_put_is_told_of_the_subscribers():
@@ -145,7 +146,7 @@ class Net:
             wait_for(lambda: any(p == mark for _, p in self.heard), what=f"{who}'s marker")
         else:
             gets = [key for key in KEYS if "get" in EXPECTED[(who, key)]]
-            list(s.get(gets[0], payload=mark, timeout=10))
+            list(s.get(gets[0], payload=mark, timeout=10, **ALL))
             wait_for(lambda: any(p == mark for _, p in self.asked), what=f"{who}'s marker")
 
     def library(self) -> tuple[int, int]:
