@@ -10,6 +10,7 @@ form, never a list of Python ints.
 
 from __future__ import annotations
 
+from collections import abc
 from dataclasses import dataclass
 from typing import Iterable, Sequence
 
@@ -149,6 +150,12 @@ class ChannelLayout:
             return arr
         raise ValueError(f"unknown state form {form!r}")
 
+    def _decode_at(self, i: int, form: str, data: bytes) -> np.ndarray:
+        try:
+            return self.decode(form, data)
+        except ValueError as e:
+            raise ValueError(f"[{i}]: {e}") from None
+
     def describe(self, state: np.ndarray) -> dict[str, list[int]]:
         """Active channels per group, relative to each group's offset (for people and tools)."""
         out: dict[str, list[int]] = {}
@@ -169,6 +176,62 @@ def unpack(packed: np.ndarray, n_channels: int) -> np.ndarray:
     """Sorted active channel indices of a packed state."""
     bits = np.unpackbits(np.asarray(packed, dtype=np.uint8), count=n_channels)
     return np.flatnonzero(bits.view(bool))  # 0/1 bytes as bools: numpy finds those fastest
+
+
+class WireStates(abc.Sequence):
+    """The states of one message, each checked as :meth:`ChannelLayout.decode` checks it and
+    the packed ones unpacked together on the first read (the Engine reads only the last state of
+    most episodes, and that one's goal flag straight from its packed bits)."""
+
+    def __init__(self, layout: ChannelLayout, forms: Sequence[str], datas: Sequence[bytes]):
+        self.layout = layout
+        self._items: list = [None] * len(forms)
+        self._packed = [i for i, f in enumerate(forms) if f == PACKED]
+        self._row_of = {i: k for k, i in enumerate(self._packed)}
+        for i in self._packed:
+            if not isinstance(datas[i], bytes) or len(datas[i]) != layout.n_bytes:
+                layout._decode_at(i, forms[i], datas[i])  # raises, naming it
+        self.rows = np.frombuffer(b"".join(datas[i] for i in self._packed), dtype=np.uint8).reshape(
+            len(self._packed), layout.n_bytes)
+        tail = layout.n_bytes * 8 - layout.size
+        if tail and len(self._packed) and np.any(self.rows[:, -1] & ((1 << tail) - 1)):
+            bad = self._packed[int(np.flatnonzero(self.rows[:, -1] & ((1 << tail) - 1))[0])]
+            layout._decode_at(bad, forms[bad], datas[bad])
+        for i, f in enumerate(forms):
+            if f != PACKED:
+                self._items[i] = layout._decode_at(i, f, datas[i])
+        self._unpacked = not self._packed
+
+    def packed_row(self, i: int) -> np.ndarray | None:
+        """State ``i`` as its packed bits (one row of ``ceil(size / 8)`` bytes), None if it came sparse."""
+        k = self._row_of.get(range(len(self))[i])
+        return None if k is None else self.rows[k]
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __getitem__(self, i):
+        if not self._unpacked:
+            for k, state in zip(self._packed, unpack_rows(self.rows, self.layout.size, self.layout.dtype)):
+                self._items[k] = state
+            self._unpacked = True
+        return self._items[i]
+
+
+def unpack_rows(rows: np.ndarray, n_channels: int, dtype) -> list[np.ndarray]:
+    """``[unpack(r, n_channels) for r in rows]`` as ``dtype``, in one pass (numba's when it is there)."""
+    from slearn.shared.index import _numba_kernels
+
+    nb = _numba_kernels("auto")
+    if nb is not None:
+        out = np.empty(rows.shape[0] * n_channels, dtype=np.int64)
+        ends = nb.unpack_states(rows, n_channels, out).tolist()
+        flat = out[: ends[-1]].astype(dtype)
+        return [flat[a:b] for a, b in zip([0, *ends[:-1]], ends)]
+    flat = np.flatnonzero(np.unpackbits(rows, axis=1, count=n_channels).view(bool))  # 1-D: numpy's fastest
+    cuts = np.searchsorted(flat, np.arange(1, len(rows)) * n_channels)
+    starts = np.repeat(np.arange(len(rows)) * n_channels, np.diff(cuts, prepend=0, append=len(flat)))
+    return np.split((flat - starts).astype(dtype), cuts)
 
 
 def arm_layout() -> ChannelLayout:

@@ -69,9 +69,18 @@ class Curriculum:
     def update_episode(self, moves: int, reached: bool) -> float:
         """Record the moves of one episode in order: each but the last missed the goals, the last
         reached them when ``reached``; the new p."""
-        for i in range(moves):
-            self.update(reached and i == moves - 1)
-        return self.p
+        c, window = self.config, self._window
+        p, n_s = self.p, self.n_s
+        for i in range(moves):  # update()'s loop without its calls: the Engine runs it for every pooled move
+            success = reached and i == moves - 1
+            if len(window) == window.maxlen and window[0]:
+                n_s -= 1
+            window.append(success)
+            n_s += success
+            p = step(p, n_s, c.alpha, c.n_t, c.p_min, c.p_max)
+        self.p, self.n_s = p, n_s
+        self.moves += moves
+        return p
 
     def state(self) -> dict:
         """What restores this curriculum (:meth:`restore`): p, the moves counted, the window."""

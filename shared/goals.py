@@ -32,6 +32,11 @@ def _bit_columns(channels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return channels >> 3, (0x80 >> (channels & 7)).astype(np.uint8)
 
 
+def _present(state: np.ndarray, channel: int) -> bool:
+    i = int(np.searchsorted(state, channel))
+    return i < len(state) and int(state[i]) == channel
+
+
 @dataclass(frozen=True)
 class ChannelGoal:
     """A portion of a state: every channel of ``active`` on, every channel of ``inactive`` off."""
@@ -47,9 +52,10 @@ class ChannelGoal:
             raise ValueError("a channel goal needs at least one channel")
 
     def satisfied(self, state: np.ndarray) -> bool:
-        on = np.isin(np.asarray(self.active), state, assume_unique=True).all() if self.active else True
-        off = not np.isin(np.asarray(self.inactive), state, assume_unique=True).any() if self.inactive else True
-        return bool(on and off)
+        """Whether every ``active`` channel is on and every ``inactive`` one off in ``state``
+        (sorted channel indices, as every state is)."""
+        state = np.asarray(state)
+        return all(_present(state, c) for c in self.active) and not any(_present(state, c) for c in self.inactive)
 
     def mask_packed(self, rows: np.ndarray) -> np.ndarray:
         ok = np.ones(len(rows), dtype=bool)

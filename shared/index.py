@@ -201,7 +201,7 @@ class _RowStore:
             raise ValueError(f"a state is a 1-d array of channel indices, got shape {arr.shape}")
         if arr.size == 0:
             return np.empty(0, np.int64)
-        if not np.issubdtype(arr.dtype, np.integer):
+        if arr.dtype.kind not in "iu":  # np.issubdtype(.., np.integer), without its microseconds
             raise ValueError(f"channel indices must be integers, got {arr.dtype}")
         if full:
             arr = arr.astype(np.int64)

@@ -87,6 +87,23 @@ def pack_states(sizes, channels, n_channels, out):
 
 
 @numba.njit(cache=True, nogil=True)
+def unpack_states(rows, n_channels, out):
+    """The inverse of pack_states: each packed row's channels, in order, into out; the sizes."""
+    sizes = np.zeros(rows.shape[0], np.int64)
+    k = 0
+    for i in range(rows.shape[0]):
+        for b in range(rows.shape[1]):
+            v = rows[i, b]
+            if v:
+                for j in range(8):
+                    if v & (0x80 >> j) and 8 * b + j < n_channels:
+                        out[k] = 8 * b + j
+                        k += 1
+        sizes[i] = k
+    return sizes
+
+
+@numba.njit(cache=True, nogil=True)
 def overlaps(words, rows, q_words):
     """N_s of the query with each given row."""
     out = np.empty(rows.shape[0], np.int64)

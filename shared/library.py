@@ -112,6 +112,11 @@ def position_key(seq_id, position):
     return np.asarray(seq_id, dtype=np.int64) * 1024 + position
 
 
+def suffix_key(kind_code: int, commands) -> int:
+    """One int for (kind, the commands left after a row): equal trails have equal keys."""
+    return hash((kind_code, np.ascontiguousarray(commands, dtype=np.int64).tobytes()))
+
+
 class SequenceLibrary:
     """The one shared, weighted sequence library (section II.A.4)."""
 
@@ -149,6 +154,10 @@ class SequenceLibrary:
         self._pred_pending: dict[int, list[int]] = {}
         self.longest = 0
         """Most rows of any sequence ever added."""
+        self._by_suffix: dict[int, list[int]] | None = None
+        """The writer's (``ingest``'s) map from a (kind, commands after a row) key to the rows
+        that have those commands left: the redundancy test's candidates without an index query.
+        Built on the first ingest, so replicas, which never ingest, do not hold it."""
 
     # -- reading -------------------------------------------------------------------
 
@@ -226,22 +235,42 @@ class SequenceLibrary:
         return changes
 
     def _redundant(self, states, commands, kind: str, source: tuple[int, int] | None = None) -> bool:
-        """Whether a stored ``kind`` sequence has a suffix equal to this trail (see module doc)."""
-        n = len(commands)
-        rows = self.index.query(states[0], self.config.duplicate_threshold)
-        if not rows.size:
-            return False
-        rows = rows[(self.row_left.view[rows] == n) & (self.row_kind.view[rows] == KIND_CODE[kind])]
+        """Whether a stored ``kind`` sequence has a suffix equal to this trail (see module doc).
+
+        The candidates are the rows with the same kind and the same commands left after them
+        (:meth:`_suffixes`); every state of the trail must then match the row's at its step.
+        """
+        rows = self._suffixes().get(suffix_key(KIND_CODE[kind], commands), ())
         for r in rows:
             seq = self.sequences[int(self.row_seq.view[r])]
             pos = int(self.row_pos.view[r])
             if source is not None and (seq.source, seq.source_offset + pos) != source:
                 continue
-            if not np.array_equal(seq.commands[pos:], commands):
+            if not np.array_equal(seq.commands[pos:], commands):  # a hash collision
                 continue
-            if all(self._state_matches(s, int(seq.rows[pos + k])) for k, s in enumerate(states[1:], 1)):
+            if all(self._state_matches(s, int(seq.rows[pos + k])) for k, s in enumerate(states)):
                 return True
         return False
+
+    def _suffixes(self) -> dict[int, list[int]]:
+        if self._by_suffix is None:
+            self._by_suffix = {}
+            for seq in self.sequences.values():
+                self._book_suffixes(seq, add=True)
+        return self._by_suffix
+
+    def _book_suffixes(self, seq: Sequence, add: bool) -> None:
+        """Enter (or take out) every row of ``seq`` that has commands left after it."""
+        code = KIND_CODE[seq.kind]
+        for pos in range(len(seq.commands)):
+            key = suffix_key(code, seq.commands[pos:])
+            if add:
+                self._by_suffix.setdefault(key, []).append(int(seq.rows[pos]))
+            else:
+                rows = self._by_suffix[key]
+                rows.remove(int(seq.rows[pos]))
+                if not rows:
+                    del self._by_suffix[key]
 
     def _state_matches(self, state: np.ndarray, row: int) -> bool:
         m = min(len(state), int(self.row_nnz.view[row]))
@@ -294,6 +323,8 @@ class SequenceLibrary:
         elif op == "remove":
             seq = self.sequences.pop(change["id"], None)
             if seq is not None:
+                if self._by_suffix is not None:
+                    self._book_suffixes(seq, add=False)
                 for r in seq.rows:
                     self.index.remove(int(r))
                 self.seq_weight.view[seq.id] = np.nan
@@ -365,6 +396,8 @@ class SequenceLibrary:
             worker=str(change.get("worker", "")),
         )
         self.sequences[seq_id] = seq
+        if self._by_suffix is not None:
+            self._book_suffixes(seq, add=True)
         self._link_predictors(seq_id, seq.rows, seq.kind)
         if seq.source >= 0:
             self._failures_of.setdefault(seq.source, set()).add(seq_id)

@@ -17,7 +17,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from slearn.shared.channels import PACKED, ChannelLayout
+from slearn.shared.channels import PACKED, ChannelLayout, WireStates
 from slearn.shared.episode import Episode, PlanOutcome
 from slearn.shared.goals import GoalSet, flag_goal
 from slearn.shared.keys import check_id
@@ -172,6 +172,18 @@ def decode_state(layout: ChannelLayout, obj: Any, what: str = "state") -> np.nda
         raise ProtocolError("schema", f"{what}: {e}") from None
 
 
+def decode_states(layout: ChannelLayout, objs: list, what: str = "states") -> WireStates:
+    """``[decode_state(layout, o, f"{what}[i]") ...]`` as :class:`WireStates`: all checked now,
+    the packed ones unpacked together when first read."""
+    for i, obj in enumerate(objs):
+        if not isinstance(obj, dict) or not isinstance(obj.get("f"), str) or not isinstance(obj.get("d"), bytes):
+            raise ProtocolError("schema", f"{what}[{i}] must be a map {{f: form, d: bytes}}")
+    try:
+        return WireStates(layout, [o["f"] for o in objs], [o["d"] for o in objs])
+    except ValueError as e:
+        raise ProtocolError("schema", f"{what}{e}") from None
+
+
 def encode_command(cmd: np.ndarray) -> bytes:
     return np.asarray(cmd, dtype=np.uint8).tobytes()
 
@@ -230,6 +242,12 @@ def episode_goals(msg: dict, layout: ChannelLayout) -> GoalSet | None:
         raise ProtocolError("schema", f"goals: {e}") from None
 
 
+def reaches(goals: GoalSet, states: WireStates) -> bool:
+    """Whether the last state satisfies ``goals``, read from its packed bits when it came packed."""
+    row = states.packed_row(-1)
+    return bool(goals.mask_packed(row[None, :])[0]) if row is not None else goals.satisfied(states[-1])
+
+
 def decode_episode(msg: dict, layout: ChannelLayout, n_actuators: int, n_magnitudes: int, max_moves: int = 1000):
     """An (episode id, Episode) from a validated map.
 
@@ -250,7 +268,7 @@ def decode_episode(msg: dict, layout: ChannelLayout, n_actuators: int, n_magnitu
     states_raw = field(msg, "states", list)
     if not 1 <= len(states_raw) <= max_moves + 1:
         raise ProtocolError("schema", f"an episode holds 1 to {max_moves + 1} states")
-    states = [decode_state(layout, s, f"states[{i}]") for i, s in enumerate(states_raw)]
+    states = decode_states(layout, states_raw)
     n = len(states) - 1
     commands = decode_commands(field(msg, "commands", bytes), n, n_actuators, n_magnitudes)
     plans = []
@@ -269,7 +287,7 @@ def decode_episode(msg: dict, layout: ChannelLayout, n_actuators: int, n_magnitu
             raise ProtocolError("schema", "goal is true but this world has no goal flag: name the goals (goals)")
     elif goal and n == 0:
         raise ProtocolError("schema", "goal is true but the episode made no move (a start state reaches no goal)")
-    elif goal != goals.satisfied(states[-1]):
+    elif goal != reaches(goals, states):
         which = "none of the goals in force" if goal else "the goals in force"
         raise ProtocolError("schema", f"goal is {str(goal).lower()} but the last state satisfies {which}"
                             + ("" if "goals" in msg else " (the goal flag: the episode names no goals)"))

@@ -73,3 +73,31 @@ def test_describe_and_bad_layouts():
         ChannelLayout([("a", 0)])
     with pytest.raises(ValueError):
         L.sparse([5])
+
+
+@pytest.mark.parametrize("numba", [True, False])
+def test_an_episodes_states_decode_together_as_each_alone(numba, monkeypatch):
+    """WireStates (the Engine's decoding: packed states unpacked in one pass, numba's or
+    numpy's) gives what decode gives state by state, and a bad state is named by its index."""
+    from slearn.shared import index
+    from slearn.shared.channels import WireStates
+
+    if not numba:
+        monkeypatch.setattr(index, "_numba_kernels", lambda backend: None)
+    layout = arm_layout()
+    rng = np.random.default_rng(0)
+    states = [np.sort(rng.choice(layout.size, k, replace=False)).astype(layout.dtype) for k in (0, 1, 290, 4141, 7)]
+    states.append(np.array([layout.size - 1], dtype=layout.dtype))  # the last channel: the tail byte
+    wire = [layout.encode(s, form) for s in states for form in (PACKED, SPARSE)]
+    got = WireStates(layout, [f for f, _ in wire], [d for _, d in wire])
+    assert len(got) == len(wire) and got.packed_row(1) is None and got.packed_row(0) is not None
+    for (f, d), s in zip(wire, got):
+        assert np.array_equal(s, layout.decode(f, d)) and s.dtype == layout.dtype
+    bad = [d for _, d in wire]
+    bad[4] = bad[4][:-1]
+    with pytest.raises(ValueError, match=r"^\[4\]: packed state must be"):
+        WireStates(layout, [f for f, _ in wire], bad)
+    bad = [d for _, d in wire]
+    bad[10] = bad[10][:-1] + bytes([bad[10][-1] | 1])  # a bit past the last channel
+    with pytest.raises(ValueError, match=r"^\[10\]: packed state has bits set past"):
+        WireStates(layout, [f for f, _ in wire], bad)

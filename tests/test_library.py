@@ -158,3 +158,52 @@ def test_packed_snapshot_encodes_the_same_library():
         assert [list(x) for x in a["states"]] == [list(x) for x in b["states"]]
         assert {k: v for k, v in a.items() if k not in ("states", "commands")} == \
             {k: v for k, v in b.items() if k not in ("states", "commands")}
+
+
+def redundant_by_definition(lib, states, commands, kind, source=None):
+    """The redundancy rule read straight off the module doc: some stored ``kind`` sequence has a
+    suffix of as many events, the same commands and every state matching (and, for a failure,
+    the same source position)."""
+    from slearn.shared.similarity import matches
+
+    for seq in lib.sequences.values():
+        stored = lib.states_of(seq)
+        pos = len(seq.commands) - len(commands)
+        if seq.kind != kind or pos < 0 or not np.array_equal(seq.commands[pos:], commands):
+            continue
+        if source is not None and (seq.source, seq.source_offset + pos) != source:
+            continue
+        if all(matches(s, stored[pos + k], lib.config.duplicate_threshold) for k, s in enumerate(states)):
+            return True
+    return False
+
+
+def test_the_redundancy_test_agrees_with_its_definition_through_adds_and_removals():
+    """Trails over a few overlapping states and two commands, so that redundant, near and
+    removed sequences are all common; each trail is judged before it is ingested."""
+    rng = np.random.default_rng(3)
+    base = [np.sort(rng.choice(200, 30, replace=False)) for _ in range(6)]
+
+    def noisy(k):  # a state of base k with a few channels swapped: sometimes still a match
+        s = set(base[k].tolist())
+        for c in rng.choice(sorted(s), rng.integers(0, 4), replace=False):
+            s.discard(int(c))
+            s.add(int(rng.integers(200, 400)))
+        return np.array(sorted(s), dtype=np.uint16)
+
+    lib = SequenceLibrary(N, LibraryConfig(store_failures=True))
+    checked = {True: 0, False: 0}
+    for _ in range(600):
+        n = int(rng.integers(1, 5))
+        states = [noisy(int(k)) for k in rng.integers(0, 6, n)] + [np.append(noisy(0), GOAL).astype(np.uint16)]
+        commands = np.stack([rng.integers(0, 2, 2) for _ in range(n)]).astype(np.int64)
+        expect = redundant_by_definition(lib, states, commands, SUCCESS)
+        assert lib._redundant(states, commands, SUCCESS) == expect
+        checked[expect] += 1
+        plans = []
+        if lib.sequences and rng.random() < 0.5:  # weaken (and so prune) a stored sequence now and then
+            seq = lib.sequences[int(rng.choice(sorted(lib.sequences)[:3]))]
+            plans = [PlanOutcome(seq.id, 0, 0, len(seq.commands), 0, False)]
+        lib.ingest(Episode(states, commands, goal_reached=True, plans=plans, worker="w0"))
+    assert checked[True] > 50 and checked[False] > 50, checked
+    assert lib.counters.pruned > 10

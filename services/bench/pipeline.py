@@ -176,7 +176,7 @@ def engine_capacity(seconds: float, seed: int) -> dict:
     from slearn.shared.channels import arm_layout
 
     layout = arm_layout()
-    episodes = synthetic_episodes(4000, seed)
+    episodes = synthetic_episodes(16000, seed)  # enough that the first batches (warm-up) weigh little
     queries = ArmLikeStates(seed + 1).states(500)
     with tempfile.TemporaryDirectory() as tmp, Cluster(tmp, world="arm") as cluster:
         cluster.router()

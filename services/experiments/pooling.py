@@ -1,7 +1,10 @@
 """Pooling: 1, 2, 4 and 8 Worlds on one engine and one curriculum, p against total moves and wall time.
 
 Real services as `slearn up` starts them (:func:`slearn.services.runner_parallel.run`): a
-router, the Engine with the one library, one Planner and N World processes on loopback.
+router, the Engine with the one library, M Planner processes and N World processes on
+loopback. M is one per World up to the machine's cores (``--planners`` sets it): a Planner
+process serves its Worlds one move at a time, so one Planner for two Worlds leaves a core
+idle while it plans.
 The curriculum is the pool's (``--scope pool``, the default): Eq. 2 runs once over every
 World's moves, so N Worlds are one robot with N bodies and p can rise by 5 alpha per move
 of the pool. Pooling works if N Worlds reach a given p in about the total moves one World
@@ -42,9 +45,19 @@ def add_arguments(p) -> None:
                    help="the curriculum: one for the pool (default) or one per World")
     p.add_argument("--motion", choices=("kinematic", "dynamic"), default=None,
                    help="the arm world's motion (default: kinematic)")
+    p.add_argument("--planners", type=int, default=None,
+                   help="Planner processes of each configuration, at most one per World (default: one per "
+                        "World up to the CPU count)")
 
 
-EXTRA_FLAGS = ("workers", "scope", "motion")
+EXTRA_FLAGS = ("workers", "scope", "motion", "planners")
+
+
+def planners_for(workers: int, asked: int | None) -> int:
+    """The Planner processes a configuration of ``workers`` Worlds runs."""
+    import os
+
+    return max(1, min(workers, asked if asked else os.cpu_count() or 1))
 
 
 def settings_file(ctx) -> str:
@@ -68,14 +81,15 @@ def run_cluster(ctx, workers: int, minutes: float, settings: str) -> dict:
     from slearn.services import runner_parallel
 
     out = ctx.out / f"workers-{workers}"
-    args = SimpleNamespace(world=ctx.world, workers=workers, planners=1, moves=ctx.moves, minutes=minutes, port=0,
+    planners = planners_for(workers, getattr(ctx.args, "planners", None))
+    args = SimpleNamespace(world=ctx.world, workers=workers, planners=planners, moves=ctx.moves, minutes=minutes, port=0,
                            namespace=f"pool{workers}", seed=ctx.seed, settings=settings, rematch=False, out=str(out),
                            quiet=True)
-    ctx.log(f"{workers} worker(s): {ctx.moves:,} moves, at most {minutes:.1f} min")
+    ctx.log(f"{workers} worker(s), {planners} planner(s): {ctx.moves:,} moves, at most {minutes:.1f} min")
     summary = runner_parallel.run(args, threading.Event())
     rows = read_jsonl(out / "metrics.jsonl")
     res = {k: summary.get(k) for k in ("moves", "seconds", "moves_per_s", "p", "p_workers", "library", "exit_codes")}
-    res["workers"] = workers
+    res["workers"], res["planners"] = workers, planners
     res["pool"] = bool(rows and rows[-1].get("pool"))
     res["max_p"] = max((r["p"] for r in rows), default=0.0)
     res["moves_to"] = first_reach(rows, TARGETS, "moves")
