@@ -75,6 +75,21 @@ def test_wider_joint_code_is_an_option():
         w.close()
 
 
+def test_joint_code_widths_can_differ_per_joint_and_bad_ones_are_refused():
+    widths = (21, 21, 5, 1, 1, 1, 3)
+    w = ArmWorld(ArmConfig(joint_code_width=widths), seed=0)
+    try:
+        obs, _ = w.reset(seed=1)
+        for g, width in zip(w.layout.groups[1:8], widths):
+            active = np.flatnonzero(obs[g.offset : g.stop])
+            assert len(active) == width and np.all(np.diff(active) == 1)
+    finally:
+        w.close()
+    for bad in (0, (3, 3), (1,) * 6 + (0,), 2.5, True):
+        with pytest.raises(ValueError, match="joint_code_width"):
+            ArmWorld(ArmConfig(joint_code_width=bad), seed=0)
+
+
 def test_step_magnitudes_are_symmetric_with_zero_in_the_middle(world):
     m = world.magnitudes
     assert m.shape == (7, 33) and np.all(m[:, 16] == 0)

@@ -28,6 +28,10 @@ VARIANTS = {
     "joint-band-5": {"world_config": {"joint_code_width": 5}, "name": "5-channel joint bands"},
     "joint-band-21": {"world_config": {"joint_code_width": 21},
                       "name": "21-channel joint bands: the joints about a third of the active channels"},
+    "joint-band-scaled": {"world_config": {"joint_code_width": (21, 11, 7, 7, 7, 3, 1)},
+                          "name": "joint bands of one range fraction each (21 of joint 1's 600 channels, 1 of 40)"},
+    "band-21-avoid": {"world_config": {"joint_code_width": 21}, "planner": {"avoid_predicted_failures": True},
+                      "name": "21-channel joint bands, exploring instead of replaying a predicted failure"},
     "avoid-failures": {"planner": {"avoid_predicted_failures": True}, "name": "explore instead of replaying a predicted failure"},
     "sparse-explore": {"planner": {"explore_moving": 2 / 7}, "name": "random commands that move two joints on average"},
 }

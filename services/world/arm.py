@@ -113,8 +113,9 @@ class ArmConfig:
     """Dynamic motion: position-control gain of the joint motors (stiff, fast settling)."""
     max_joint_velocity: float = 3.0
     """Dynamic motion: joint speed limit during a move, rad/s (links nearly inertia-free, as in the paper)."""
-    joint_code_width: int = 1
-    """Active channels per joint position (1 in the paper); >1 turns on that many neighbours."""
+    joint_code_width: int | tuple[int, ...] = 1
+    """Active channels per joint position (1 in the paper); >1 turns on that many neighbours.
+    One number for every joint, or seven, one per joint from the base out."""
     arm_drawing: str = "hull"
     """How the plan view draws the arm: "hull" (the Panda's collision hulls, seen from above)
     or "stick" (its links as lines between the joints, as the paper's display drew its arm:
@@ -159,6 +160,11 @@ class ArmWorld(World):
             raise ValueError("n_magnitudes must be odd, so that the middle one is no step")
         if cfg.motion not in MOTIONS:
             raise ValueError(f"motion must be one of {sorted(MOTIONS)}, got {cfg.motion!r}")
+        widths = np.asarray(cfg.joint_code_width)
+        if widths.ndim > 1 or widths.size not in (1, N_CMD) or widths.dtype.kind not in "iu" or np.any(widths < 1):
+            raise ValueError(f"joint_code_width must be one whole number >= 1 or {N_CMD} of them, "
+                             f"got {cfg.joint_code_width!r}")
+        self._joint_widths = np.broadcast_to(widths, (N_CMD,)).astype(np.int64)
         if cfg.arm_drawing not in ("hull", "stick"):
             raise ValueError(f"arm_drawing must be 'hull' or 'stick', got {cfg.arm_drawing!r}")
         self._declare_spaces()
@@ -440,17 +446,16 @@ class ArmWorld(World):
         obs = np.zeros(self.layout.size, dtype=np.int8)
         obs[:2500] = self._visible_lut[labels].ravel()
         q, _, _ = self.joint_states()
-        width = self.config.joint_code_width
         offsets, sizes = self._joint_groups
         frac = (q - self.lower) / (self.upper - self.lower)
         # Bins are centred on the multiples of the bin width from the lower limit, so that the middle of a
         # joint's range (0 rad for the symmetric ones, where the start poses hold joints 1 and 5) is the
         # middle of a bin, not an edge that a rounding error would flip.
         bins = np.minimum(np.maximum(np.floor(frac * sizes + 0.5).astype(np.int64), 0), sizes - 1)
-        if width == 1:
+        if np.all(self._joint_widths == 1):
             obs[offsets + bins] = 1
         else:
-            for off, size, b in zip(offsets, sizes, bins):
+            for off, size, b, width in zip(offsets, sizes, bins, self._joint_widths):
                 obs[off + max(b - (width - 1) // 2, 0) : off + min(b + width // 2 + 1, size)] = 1
         obs[self.layout.offset("goal")] = int(self._goal)
         for fault in self._faults:
