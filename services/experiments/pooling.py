@@ -23,10 +23,13 @@ p = 25, 50 and 100 and the efficiency at each.
 
 from __future__ import annotations
 
+import json
+import statistics
 import threading
+from pathlib import Path
 from types import SimpleNamespace
 
-from slearn.services.experiments.common import curve, first_reach, plot_panels
+from slearn.services.experiments.common import curve, first_reach, json_default, median_curve, plot_panels
 from slearn.services.experiments.seeds import DEFAULT_SUMMARY
 from slearn.shared.metrics import read_jsonl
 
@@ -173,3 +176,60 @@ def run(ctx) -> dict:
                             for n, e in marks.items()) for m in map(str, MARKS))
     return {"runs": runs, "compare_at_p": at, "ratios_to_one_worker": ratios, "targets": list(TARGETS),
             "marks": marks, "scope": "pool" if one["pool"] else "world", "headline": head}
+
+
+def spread(values: list) -> dict:
+    """Median and range of the values that exist, and how many of how many do."""
+    have = [v for v in values if v is not None]
+    return {"median": statistics.median(have) if have else None, "min": min(have) if have else None,
+            "max": max(have) if have else None, "n": len(have), "of": len(values)}
+
+
+def aggregate(out: Path, doc: dict) -> str:
+    """Several seeds: pooling.json (per N and seed the moves and seconds to p = 25, 50, 100;
+    per N the medians, the pooling efficiency and the wall-time ratio to one World), pooling.png."""
+    ran = [r for r in doc["seeds"] if r["ok"]]
+    seeds, by_n = [], {}
+    for r in ran:
+        runs = r["results"]["runs"]
+        one = runs[min(runs, key=int)]
+        for n, run in runs.items():
+            rec = {"seed": r["seed"], "workers": int(n), "planners": run.get("planners"), "commit": r["commit"],
+                   "moves": run["moves"], "seconds": run["seconds"], "moves_per_s": run["moves_per_s"],
+                   "max_p": run["max_p"], "p": run["p"]}
+            for m in map(str, MARKS):
+                moves, base = run["moves_to"][m], one["moves_to"][m]
+                secs, base_s = run["seconds_to"][m], one["seconds_to"][m]
+                rec[f"moves_to_{m}"], rec[f"seconds_to_{m}"] = moves, secs
+                rec[f"efficiency_{m}"] = None if moves is None or base is None else base / max(moves, 1)
+                rec[f"wall_ratio_{m}"] = None if secs is None or base_s is None else secs / max(base_s, 1e-9)
+            seeds.append(rec)
+            by_n.setdefault(n, []).append(rec)
+    summary = {n: {k: spread([rec[k] for rec in recs]) for k in recs[0] if k not in ("seed", "workers", "commit")}
+               for n, recs in sorted(by_n.items(), key=lambda kv: int(kv[0]))}
+    (out / "pooling.json").write_text(json.dumps(
+        {"experiment": "pooling", "command": doc["command"], "settings": doc.get("settings"), "seeds": seeds,
+         "summary": summary, "marks": list(MARKS)}, indent=1, default=json_default))
+    panels = []
+    for x, title, xlabel in (("moves", "p against total moves", "moves (all Worlds)"),
+                             ("moves_per_worker", "p against moves per World", "moves / Worlds"),
+                             ("seconds", "p against wall time", "wall time (s)")):
+        lines, styles = {}, {}
+        for k, n in enumerate(summary):
+            curves = [(r["results"]["runs"][n]["curve"][x], r["results"]["runs"][n]["curve"]["p"]) for r in ran]
+            for (xs, ys), r in zip(curves, ran):
+                lines[f"_{n} seed {r['seed']}"] = (xs, ys)  # "_": no legend entry
+                styles[f"_{n} seed {r['seed']}"] = {"lw": 0.6, "alpha": 0.45, "color": f"C{k}"}
+            label = f"{n} World{'s' if n != '1' else ''} (median of {len(curves)})"
+            lines[label] = median_curve(curves)
+            styles[label] = {"lw": 2.4, "color": f"C{k}"}
+        panels.append({"title": title, "xlabel": xlabel, "ylabel": "progress p", "ylim": (0, 100), "lines": lines,
+                       "styles": styles})
+    plot_panels(out / "pooling.png", panels, title=f"Pooling: {len(ran)} seeds, one Engine, the pool's curriculum")
+    parts = []
+    for n, s in summary.items():
+        e, w = s["efficiency_50"], s["wall_ratio_50"]
+        parts.append(f"{n}w: p 50 in {s['moves_to_50']['n']} of {s['moves_to_50']['of']}"
+                     + (f", efficiency {e['median']:.2f}" if e["median"] is not None else "")
+                     + (f", wall {w['median']:.2f} of one World's" if w["median"] is not None and n != "1" else ""))
+    return "to p 50 (medians): " + "; ".join(parts)
