@@ -335,7 +335,7 @@ def decode_change(obj: Any, layout: ChannelLayout, n_actuators: int, n_magnitude
     kind = field(obj, "kind", str)
     if kind not in SEQUENCE_KINDS:
         raise ProtocolError("schema", f"kind must be one of {SEQUENCE_KINDS}")
-    states = [decode_state(layout, s) for s in field(obj, "states", list)]
+    states = decode_states(layout, field(obj, "states", list))
     if not states:
         raise ProtocolError("schema", "a sequence holds at least one state")
     return {
