@@ -8,6 +8,7 @@ above its start, above Q-learning, above random commands), never on a figure of 
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 
@@ -192,6 +193,21 @@ def test_pooling(tmp_path):
     # The pool's curriculum by default: one p, and the moves it had counted at each mark.
     assert r["scope"] == "pool" and all(run["pool"] for run in r["runs"].values())
     assert set(r["marks"]["2"]) == {"25", "50", "100"} and r["marks"]["1"]["25"]["efficiency"] in (None, 1.0)
+    assert r["runs"]["1"]["planners"] == 1 and r["runs"]["2"]["planners"] == min(2, os.cpu_count())
+    # What `--seeds` writes from its seeds' results (here this one run, as seeds 0 and 1).
+    from slearn.services.experiments import pooling
+
+    doc = {"command": "slearn experiment pooling --quick --seeds 0,1",
+           "seeds": [{"ok": True, "seed": s, "commit": None, "results": r} for s in (0, 1)]}
+    assert pooling.aggregate(tmp_path, doc).startswith("to p 50 (medians)")
+    out = json.loads((tmp_path / "pooling.json").read_text())
+    assert {(x["workers"], x["seed"]) for x in out["seeds"]} == {(1, 0), (2, 0), (1, 1), (2, 1)}
+    one, two = out["summary"]["1"], out["summary"]["2"]
+    assert one["moves_to_25"]["of"] == 2 and one["efficiency_25"]["median"] in (None, 1.0)
+    assert two["moves_per_s"]["median"] == r["runs"]["2"]["moves_per_s"]
+    assert (two["wall_ratio_25"]["median"] is None) == (r["runs"]["2"]["seconds_to"]["25"] is None
+                                                        or r["runs"]["1"]["seconds_to"]["25"] is None)
+    assert 5_000 < (tmp_path / "pooling.png").stat().st_size < 300_000
 
 
 def test_pooling_sim(tmp_path):
