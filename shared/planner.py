@@ -44,10 +44,12 @@ class PlannerConfig:
     """"Carelessness" (section II.C): the chance that two subsequent commands of a plan are
     executed as one (the World's ``combine``), which drives sequences toward their optimal
     length: a shorter trail that still reaches the goal is new, so it is stored and preferred."""
-    avoid_predicted_failures: bool = False
+    avoid_predicted_failures: bool = True
     """When every plan that matches is one a stored failure record predicts to fail from
-    here, explore (a random command) instead of replaying it. Not the paper's; it is meant
-    for the early plateau (docs/results.md, sections 1 and 3)."""
+    here, explore (a random command) instead of replaying it (false: replay it). The paper
+    stores failures "allowing future prediction of the same failure" but does not say what
+    a prediction changes; with 21-channel joint bands exploring ends the early plateau on
+    every seed measured (docs/results.md, section 1e)."""
     explore_moving: float = 1.0
     """When exploring: the chance that the random command moves each actuator (1.0: every
     actuator gets a uniformly random magnitude, zero included; below 1, the others hold;

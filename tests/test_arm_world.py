@@ -58,8 +58,9 @@ def test_channels_are_table_one(world):
     assert world.describe()["layout"] == arm_layout().to_list()
     obs, info = world.reset(seed=1)
     assert obs.shape == (4141,) and obs.dtype == np.int8 and set(np.unique(obs)) <= {0, 1}
-    for g in world.layout.groups[1:8]:  # one active channel per joint by default
-        assert obs[g.offset : g.stop].sum() == 1
+    for g in world.layout.groups[1:8]:  # a band of neighbouring channels per joint by default
+        active = np.flatnonzero(obs[g.offset : g.stop])
+        assert 1 <= len(active) <= 21 and np.all(np.diff(active) == 1)
     assert obs[world.layout.offset("goal")] == 0 and info["goal"] is False
     assert 50 < obs[:2500].sum() < 1000  # the arm and the block, not the table
 
@@ -511,8 +512,10 @@ def test_bench_sensors_tells_what_eq1_separates(capsys):
         assert r["active"] > 0 and all(0.0 <= v <= 1.0 for part in ("lifted", "block_moved") for v in r[part].values())
         lifted = list(r["lifted"].values())
         assert lifted == sorted(lifted, reverse=True)  # the higher the hand, the less alike
-    # From the far pose the default's hulls fill the view, and the block hardly counts;
-    # in the 0.6 m window the arm is out of view there, and the block is most of the state.
-    assert figures["default"]["far_block_moved"]["5 cm"] >= 0.93 > figures["window-0.6"]["far_block_moved"]["5 cm"]
+    # From the far pose the default's hulls fill the view, and the block hardly counts; in
+    # the 0.6 m window the arm is out of view there, and the block counts more (beside the
+    # joint bands, which are then most of the state).
+    far = {name: r["far_block_moved"]["5 cm"] for name, r in figures.items()}
+    assert far["default"] >= 0.93 and far["window-0.6"] < far["default"]
     with pytest.raises(SystemExit, match="unknown variants"):
         bench.main(types.SimpleNamespace(variants="nope", json=False))

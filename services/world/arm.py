@@ -113,9 +113,11 @@ class ArmConfig:
     """Dynamic motion: position-control gain of the joint motors (stiff, fast settling)."""
     max_joint_velocity: float = 3.0
     """Dynamic motion: joint speed limit during a move, rad/s (links nearly inertia-free, as in the paper)."""
-    joint_code_width: int | tuple[int, ...] = 1
-    """Active channels per joint position (1 in the paper); >1 turns on that many neighbours.
-    One number for every joint, or seven, one per joint from the base out."""
+    joint_code_width: int | tuple[int, ...] = 21
+    """Active channels per joint position: a band of that many neighbours (the paper gives only
+    the channel counts; 1 is one channel per position). One number for every joint, or seven,
+    one per joint from the base out. 21 makes the joints about a third of the active
+    channels, so Eq. 1 weighs the arm's pose (docs/world.md; docs/results.md, section 1e)."""
     arm_drawing: str = "hull"
     """How the plan view draws the arm: "hull" (the Panda's collision hulls, seen from above)
     or "stick" (its links as lines between the joints, as the paper's display drew its arm:
