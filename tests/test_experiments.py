@@ -203,7 +203,7 @@ def test_pooling(tmp_path):
     out = json.loads((tmp_path / "pooling.json").read_text())
     assert {(x["workers"], x["seed"]) for x in out["seeds"]} == {(1, 0), (2, 0), (1, 1), (2, 1)}
     one, two = out["summary"]["1"], out["summary"]["2"]
-    assert one["moves_to_25"]["of"] == 2 and one["efficiency_25"]["median"] in (None, 1.0)
+    assert one["moves_to_25"]["n"] == 2 and one["efficiency_25"]["median"] in (None, 1.0)
     assert two["moves_per_s"]["median"] == r["runs"]["2"]["moves_per_s"]
     assert (two["wall_ratio_25"]["median"] is None) == (r["runs"]["2"]["seconds_to"]["25"] is None
                                                         or r["runs"]["1"]["seconds_to"]["25"] is None)

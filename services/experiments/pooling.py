@@ -24,13 +24,13 @@ p = 25, 50 and 100 and the efficiency at each.
 from __future__ import annotations
 
 import json
-import statistics
+import os
 import threading
 from pathlib import Path
 from types import SimpleNamespace
 
 from slearn.services.experiments.common import curve, first_reach, json_default, median_curve, plot_panels
-from slearn.services.experiments.seeds import DEFAULT_SUMMARY
+from slearn.services.experiments.seeds import DEFAULT_SUMMARY, spread
 from slearn.shared.metrics import read_jsonl
 
 FULL = {"world": "arm", "moves": 60_000, "workers": [1, 2, 4, 8]}
@@ -58,8 +58,6 @@ EXTRA_FLAGS = ("workers", "scope", "motion", "planners")
 
 def planners_for(workers: int, asked: int | None) -> int:
     """The Planner processes a configuration of ``workers`` Worlds runs."""
-    import os
-
     return max(1, min(workers, asked if asked else os.cpu_count() or 1))
 
 
@@ -178,13 +176,6 @@ def run(ctx) -> dict:
             "marks": marks, "scope": "pool" if one["pool"] else "world", "headline": head}
 
 
-def spread(values: list) -> dict:
-    """Median and range of the values that exist, and how many of how many do."""
-    have = [v for v in values if v is not None]
-    return {"median": statistics.median(have) if have else None, "min": min(have) if have else None,
-            "max": max(have) if have else None, "n": len(have), "of": len(values)}
-
-
 def aggregate(out: Path, doc: dict) -> str:
     """Several seeds: pooling.json (per N and seed the moves and seconds to p = 25, 50, 100;
     per N the medians, the pooling efficiency and the wall-time ratio to one World), pooling.png."""
@@ -205,7 +196,9 @@ def aggregate(out: Path, doc: dict) -> str:
                 rec[f"wall_ratio_{m}"] = None if secs is None or base_s is None else secs / max(base_s, 1e-9)
             seeds.append(rec)
             by_n.setdefault(n, []).append(rec)
-    summary = {n: {k: spread([rec[k] for rec in recs]) for k in recs[0] if k not in ("seed", "workers", "commit")}
+    # Moves and seconds to a mark are reaches (a seed that never got there ranks last), the rest values.
+    kind = lambda k: "reach" if k.startswith(("moves_to_", "seconds_to_")) else "value"
+    summary = {n: {k: spread([rec[k] for rec in recs], kind(k)) for k in recs[0] if k not in ("seed", "workers", "commit")}
                for n, recs in sorted(by_n.items(), key=lambda kv: int(kv[0]))}
     (out / "pooling.json").write_text(json.dumps(
         {"experiment": "pooling", "command": doc["command"], "settings": doc.get("settings"), "seeds": seeds,
@@ -229,7 +222,7 @@ def aggregate(out: Path, doc: dict) -> str:
     parts = []
     for n, s in summary.items():
         e, w = s["efficiency_50"], s["wall_ratio_50"]
-        parts.append(f"{n}w: p 50 in {s['moves_to_50']['n']} of {s['moves_to_50']['of']}"
+        parts.append(f"{n}w: p 50 in {s['moves_to_50']['reached']} of {s['moves_to_50']['n']}"
                      + (f", efficiency {e['median']:.2f}" if e["median"] is not None else "")
                      + (f", wall {w['median']:.2f} of one World's" if w["median"] is not None and n != "1" else ""))
     return "to p 50 (medians): " + "; ".join(parts)

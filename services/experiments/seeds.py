@@ -83,6 +83,17 @@ def median_reach(values: list[int | float | None]) -> float | None:
     return (got[lo] + got[hi]) / 2
 
 
+def spread(values: list, kind: str = "value") -> dict[str, Any]:
+    """Median and range of one figure over the seeds (None: a seed without it), as the
+    module's docstring says for a ``"value"`` and a ``"reach"``."""
+    got = [v for v in values if v is not None]
+    if kind == "reach":
+        return {"median": median_reach(values), "min": min(got, default=None), "max": max(got, default=None),
+                "reached": len(got), "n": len(values)}
+    return {"median": statistics.median(got) if got else None, "min": min(got, default=None),
+            "max": max(got, default=None), "n": len(got)}
+
+
 def summarise(results: list[dict], declared: dict[str, str]) -> dict[str, dict]:
     """Median and range over the seeds' results of every declared figure (see above)."""
     per: dict[str, tuple[str, list]] = {}
@@ -92,12 +103,8 @@ def summarise(results: list[dict], declared: dict[str, str]) -> dict[str, dict]:
                 per.setdefault(concrete, (kind, []))[1].append(value)
     out = {}
     for key, (kind, values) in per.items():
-        got = [v for v in values if v is not None]
-        if kind == "reach":
-            out[key] = {"median": median_reach(values), "min": min(got, default=None), "max": max(got, default=None),
-                        "reached": len(got), "n": len(values)}
-        elif got:
-            out[key] = {"median": statistics.median(got), "min": min(got), "max": max(got), "n": len(got)}
+        if kind == "reach" or any(v is not None for v in values):
+            out[key] = spread(values, kind)
     return out
 
 
