@@ -48,6 +48,8 @@ class ChannelLayout:
             offset += int(size)
         self.size = offset
         self.n_bytes = (offset + 7) // 8
+        self.tail_mask = (1 << (8 * self.n_bytes - offset)) - 1
+        """The bits of a packed state's last byte past the last channel: never set."""
         self.dtype = np.uint16 if offset <= np.iinfo(np.uint16).max + 1 else np.uint32
         self._by_name = {g.name: g for g in self.groups}
 
@@ -134,8 +136,7 @@ class ChannelLayout:
             if len(data) != self.n_bytes:
                 raise ValueError(f"packed state must be {self.n_bytes} bytes, got {len(data)}")
             packed = np.frombuffer(data, dtype=np.uint8)
-            tail = self.n_bytes * 8 - self.size
-            if tail and packed[-1] & ((1 << tail) - 1):
+            if packed[-1] & self.tail_mask:
                 raise ValueError("packed state has bits set past the last channel")
             return self.unpack(packed)
         if form == SPARSE:
@@ -193,9 +194,9 @@ class WireStates(abc.Sequence):
                 layout._decode_at(i, forms[i], datas[i])  # raises, naming it
         self.rows = np.frombuffer(b"".join(datas[i] for i in self._packed), dtype=np.uint8).reshape(
             len(self._packed), layout.n_bytes)
-        tail = layout.n_bytes * 8 - layout.size
-        if tail and len(self._packed) and np.any(self.rows[:, -1] & ((1 << tail) - 1)):
-            bad = self._packed[int(np.flatnonzero(self.rows[:, -1] & ((1 << tail) - 1))[0])]
+        stray = np.flatnonzero(self.rows[:, -1] & layout.tail_mask) if len(self._packed) else ()
+        if len(stray):
+            bad = self._packed[int(stray[0])]
             layout._decode_at(bad, forms[bad], datas[bad])
         for i, f in enumerate(forms):
             if f != PACKED:

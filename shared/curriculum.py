@@ -57,22 +57,15 @@ class Curriculum:
 
     def update(self, success: bool) -> float:
         """Record one move (whether it reached the goal) and return the new p."""
-        c = self.config
-        if len(self._window) == self._window.maxlen and self._window[0]:
-            self.n_s -= 1
-        self._window.append(bool(success))
-        self.n_s += bool(success)
-        self.moves += 1
-        self.p = step(self.p, self.n_s, c.alpha, c.n_t, c.p_min, c.p_max)
-        return self.p
+        return self.update_episode(1, success)
 
     def update_episode(self, moves: int, reached: bool) -> float:
         """Record the moves of one episode in order: each but the last missed the goals, the last
         reached them when ``reached``; the new p."""
         c, window = self.config, self._window
         p, n_s = self.p, self.n_s
-        for i in range(moves):  # update()'s loop without its calls: the Engine runs it for every pooled move
-            success = reached and i == moves - 1
+        for i in range(moves):  # the Engine runs this for every pooled move
+            success = bool(reached) and i == moves - 1
             if len(window) == window.maxlen and window[0]:
                 n_s -= 1
             window.append(success)
