@@ -239,16 +239,27 @@ class SequenceLibrary:
 
         The candidates are the rows with the same kind and the same commands left after them
         (:meth:`_suffixes`); every state of the trail must then match the row's at its step.
+        A sequence's rows are consecutive, so step k of every candidate is its row + k: each
+        state of the trail is compared with all the candidates still in at once.
         """
         rows = self._suffixes().get(suffix_key(KIND_CODE[kind], commands), ())
-        for r in rows:
+        if not rows:
+            return False
+        cand = np.fromiter(rows, np.int64, len(rows))
+        cand = cand[self.row_left.view[cand] == len(commands)]  # a hash collision of another length
+        for k, state in enumerate(states):
+            if not cand.size:
+                return False
+            step = cand + k
+            shared = self.index.overlaps(state, step)
+            m = np.minimum(len(state), self.row_nnz.view[step])
+            cand = cand[overlap_matches(shared, m, self.config.duplicate_threshold)]
+        for r in cand.tolist():
             seq = self.sequences[int(self.row_seq.view[r])]
             pos = int(self.row_pos.view[r])
             if source is not None and (seq.source, seq.source_offset + pos) != source:
                 continue
-            if not np.array_equal(seq.commands[pos:], commands):  # a hash collision
-                continue
-            if all(self._state_matches(s, int(seq.rows[pos + k])) for k, s in enumerate(states)):
+            if np.array_equal(seq.commands[pos:], commands):  # not a hash collision
                 return True
         return False
 
@@ -271,11 +282,6 @@ class SequenceLibrary:
                 rows.remove(int(seq.rows[pos]))
                 if not rows:
                     del self._by_suffix[key]
-
-    def _state_matches(self, state: np.ndarray, row: int) -> bool:
-        m = min(len(state), int(self.row_nnz.view[row]))
-        shared = int(self.index.overlaps(state, np.array([row]))[0])
-        return bool(overlap_matches(shared, m, self.config.duplicate_threshold))
 
     # -- changes: made here, replayed by replicas --------------------------------------
 
