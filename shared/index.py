@@ -292,12 +292,10 @@ class SimilarityIndex(_RowStore):
         lower one raises ValueError.
         """
         req = self._req(threshold)
-        q = self._check(state)
+        q, qp, qd = self.query_bits(state)
         if q.size == 0 or self.n_rows == 0:
             return np.empty(0, np.int64)
-        qd = np.zeros(self.n_channels, np.uint8)
-        qd[q] = 1
-        qp, nq, nb = self._pack(q), len(q), self._nb
+        nq, nb = len(q), self._nb
         words, sizes = self._words(), self._sizes.view
         if nb is None:
             out = np.zeros(self.n_rows, bool)
@@ -311,6 +309,20 @@ class SimilarityIndex(_RowStore):
             if len(forest.roots):
                 nb.query_forest(*forest.tables(), qd, nq, req, out)
         return nb.bits_to_rows(out, self._live.view)
+
+    def query_bits(self, state) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A query state checked, as its packed bits (one row of index bytes) and as dense 0/1
+        bytes over the channels: the forms a walk of the trees reads."""
+        if self._nb is None:
+            q = self._check(state)
+            dense = np.zeros(self.n_channels, np.uint8)
+            dense[q] = 1
+            return q, self._pack(q), dense
+        q = self._check(state, full=False)
+        packed, dense = np.zeros(self._stride, np.uint8), np.zeros(self.n_channels, np.uint8)
+        if not self._nb.pack_query(q, self.n_channels, packed, dense):
+            raise ValueError(f"a state must be strictly increasing channel indices in [0, {self.n_channels})")
+        return q, packed, dense
 
     def _pack_chunk(self, sizes, channels, block) -> None:
         if self._nb is None:

@@ -86,6 +86,20 @@ def pack_states(sizes, channels, n_channels, out):
     return True
 
 
+@numba.njit(cache=True)
+def pack_query(state, n_channels, packed, dense):
+    """One state into its packed bits and its dense 0/1 bytes (a query's two forms); False if malformed."""
+    prev = -1
+    for k in range(state.shape[0]):
+        c = np.int64(state[k])
+        if c <= prev or c >= n_channels:  # also catches c < 0
+            return False
+        packed[c >> 3] |= np.uint8(0x80 >> (c & 7))
+        dense[c] = 1
+        prev = c
+    return True
+
+
 @numba.njit(cache=True, nogil=True)
 def unpack_states(rows, n_channels, out):
     """The inverse of pack_states: each packed row's channels, in order, into out; the sizes."""

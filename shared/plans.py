@@ -199,18 +199,18 @@ def select_plan_fast(
         return select_plan(library, view, recent, select, history, threshold, avoid_predicted)
     req = index._req(threshold)  # refuses a threshold below the build threshold, as query does
     n_back = max(0, min(history, len(recent)) - 1)
-    q, qw = _pack_states(index, recent[::-1][: n_back + 1])  # the newest first
+    q, packed, qd = index.query_bits(recent[-1])
     if q.size == 0 or index.n_rows == 0:
         return None
+    earlier = _pack_states(index, recent[-2 : -2 - n_back : -1])  # the newest first
     keys = view.selection_keys(select)
     to_goal = view.to_goal.view
     forests, tail_start, words, sizes, live = index.walk_parts()
-    qd = np.zeros(index.n_channels, np.uint8)
-    qd[q] = 1
     t = library.config.threshold if threshold is None else threshold
     req_h = _required_table(index.n_channels, float(t)) if n_back else req
-    ctx = (words, qw[0], live, library.row_pos.view, sizes, library.row_pred_head.view, library.row_pred_next.view,
-           qw[1:], np.array([len(recent[-1 - b]) for b in range(1, n_back + 1)], np.int64), req_h)
+    earlier_n = np.array([len(recent[-1 - b]) for b in range(1, n_back + 1)], np.int64)
+    ctx = (words, packed.view(np.uint64), live, library.row_pos.view, sizes, library.row_pred_head.view,
+           library.row_pred_next.view, earlier, earlier_n, req_h)
     best_i, best_f = np.zeros(3, np.int64), np.zeros(3, np.float64)
     for forest, fk in zip(forests, keys.forests):
         if len(forest.roots):
@@ -342,15 +342,15 @@ class SelectionKeys:
                 fk.loosened = 0
 
 
-def _pack_states(index, states) -> tuple[np.ndarray, np.ndarray]:
-    """The first state checked, and every state packed as index words, one row each."""
+def _pack_states(index, states) -> np.ndarray:
+    """States packed as index words, one row each (checked)."""
     arrays = [index._check(x, full=False) for x in states]
     packed = np.zeros((len(arrays), index._stride), np.uint8)
     sizes = np.array([len(x) for x in arrays], np.int64)
     channels = np.concatenate(arrays) if sizes.sum() else np.empty(0, np.int64)
     if not index._nb.pack_states(sizes, channels, index.n_channels, packed):
         raise ValueError(f"a state must be strictly increasing channel indices in [0, {index.n_channels})")
-    return arrays[0], packed.view(np.uint64)
+    return packed.view(np.uint64)
 
 
 def _kernels(index):
