@@ -115,8 +115,12 @@ class PlannerService:
         self.inbox = self.Inbox()
         self.sender = EpisodeSender(session, keys.key(ns, keys.ENGINE_INGEST, engine_id))
         put = self.inbox.put
+        # The states of the Worlds it was told to drive, or of every World (``--worlds all``):
+        # a planner of a pool with several planners does not receive the others' states.
+        state_keys = [keys.key(ns, keys.WORLD_STATE)] if self.wanted is None else [
+            keys.key(ns, keys.WORLD_STATE, w) for w in sorted(self.wanted)]
         self._decls = [
-            session.declare_subscriber(keys.key(ns, keys.WORLD_STATE), lambda s: put(("state", s.payload.to_bytes()))),
+            *(session.declare_subscriber(k, lambda s: put(("state", s.payload.to_bytes()))) for k in state_keys),
             session.declare_subscriber(keys.key(ns, keys.ENGINE_CHANGES, engine_id),
                                        lambda s: put(("changes", s.payload.to_bytes()))),
             session.declare_subscriber(keys.key(ns, keys.ENGINE_CURRICULUM, engine_id),
