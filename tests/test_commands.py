@@ -53,6 +53,15 @@ def test_bench_pipeline_json_line():
     assert parts["moves"] > 0 and parts["hop_ms"] > 0 and set(parts["parts"]) >= {"to_planner", "to_world"}
 
 
+def test_bench_ingest_json_line():
+    r = last_json(slearn("bench", "ingest", "--moves", "1500", "--repeats", "1", "--json"))
+    # Every recorded episode is valid for a fresh Engine replaying them in order: its plans
+    # name sequences the replayed library holds.
+    assert r["episodes"] > 50 and r["acknowledged"] == r["episodes"]
+    assert r["library_episodes_per_s"] > 0 and r["engine_episodes_per_s"] > 0
+    assert r["library"]["episodes"] == r["episodes"] and r["library"]["sequences"] > 0
+
+
 @pytest.fixture
 def running(tmp_path):
     s = local_cluster(tmp_path)
