@@ -208,6 +208,16 @@ def test_pooling(tmp_path):
     assert (two["wall_ratio_25"]["median"] is None) == (r["runs"]["2"]["seconds_to"]["25"] is None
                                                         or r["runs"]["1"]["seconds_to"]["25"] is None)
     assert 5_000 < (tmp_path / "pooling.png").stat().st_size < 300_000
+    assert two["p_at_50000"]["median"] is None  # a quick run ends far below 50,000 moves
+
+
+def test_pooling_p_at_equal_moves_is_the_mean_over_the_window():
+    from slearn.services.experiments.pooling import p_near
+
+    c = {"moves": [0, 40_000, 45_000, 50_000, 60_000], "p": [0.0, 10.0, 20.0, 30.0, 90.0]}
+    assert p_near(c, 50_000, 10_000) == 25.0  # (40,000, 50,000]: 45,000 and 50,000
+    assert p_near(c, 60_000, 10_000) == 90.0
+    assert p_near(c, 70_000) is None  # the run never got there
 
 
 def test_pooling_sim(tmp_path):

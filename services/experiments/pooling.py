@@ -39,6 +39,11 @@ SUMMARY = {**DEFAULT_SUMMARY, "runs.*.moves_per_s": "value", "runs.*.moves_to.*"
 TARGETS = (1, 2, 5, 10, 25, 50, 75, 100)
 MARKS = (25, 50, 100)
 """The p at which moves, seconds and efficiency are reported."""
+AT_MOVES = (50_000, 100_000, 150_000)
+P_WINDOW = 10_000
+"""p at equal total moves: the mean p of the metrics rows in the last ``P_WINDOW`` moves up
+to each of ``AT_MOVES`` (total moves of all Worlds). Where p hovers near a mark for long,
+the moves to that mark swing with one crossing; the mean p over a window does not."""
 
 
 def add_arguments(p) -> None:
@@ -124,6 +129,14 @@ def efficiency(runs: dict[str, dict], one: dict) -> dict[str, dict]:
     return out
 
 
+def p_near(curve: dict, at: int, window: int = P_WINDOW) -> float | None:
+    """The mean p of a run's curve over total moves (at - window, at]; None if it never got to ``at``."""
+    if not curve["moves"] or curve["moves"][-1] < at:
+        return None
+    ps = [p for m, p in zip(curve["moves"], curve["p"]) if at - window < m <= at]
+    return sum(ps) / len(ps) if ps else None
+
+
 def library_workers(data) -> dict[str, int]:
     """Sequences per contributing worker in the library the Engine saved."""
     from slearn.services.engine.journal import Journal
@@ -194,6 +207,10 @@ def aggregate(out: Path, doc: dict) -> str:
                 rec[f"moves_to_{m}"], rec[f"seconds_to_{m}"] = moves, secs
                 rec[f"efficiency_{m}"] = None if moves is None or base is None else base / max(moves, 1)
                 rec[f"wall_ratio_{m}"] = None if secs is None or base_s is None else secs / max(base_s, 1e-9)
+            for at in AT_MOVES:
+                p, base = p_near(run["curve"], at), p_near(one["curve"], at)
+                rec[f"p_at_{at}"] = p
+                rec[f"p_ratio_{at}"] = None if p is None or not base else p / base
             seeds.append(rec)
             by_n.setdefault(n, []).append(rec)
     # Moves and seconds to a mark are reaches (a seed that never got there ranks last), the rest values.
@@ -224,5 +241,7 @@ def aggregate(out: Path, doc: dict) -> str:
         e, w = s["efficiency_50"], s["wall_ratio_50"]
         parts.append(f"{n}w: p 50 in {s['moves_to_50']['reached']} of {s['moves_to_50']['n']}"
                      + (f", efficiency {e['median']:.2f}" if e["median"] is not None else "")
-                     + (f", wall {w['median']:.2f} of one World's" if w["median"] is not None and n != "1" else ""))
+                     + (f", wall {w['median']:.2f} of one World's" if w["median"] is not None and n != "1" else "")
+                     + "; p at " + ", ".join(f"{at:,} moves {s[f'p_at_{at}']['median']:.1f}" for at in AT_MOVES
+                                             if s[f"p_at_{at}"]["median"] is not None))
     return "to p 50 (medians): " + "; ".join(parts)
