@@ -35,6 +35,8 @@ MAX_GROUP = 256
 """Most queued requests handled together (their ingests journaled with one fsync)."""
 CURRICULUM_EVERY_S = 1.0
 """The pool's curriculum is published at least this often (for a planner that just started)."""
+LOG_EVERY_S = 30.0
+"""The library's size is logged this often."""
 
 
 class EngineService:
@@ -54,6 +56,9 @@ class EngineService:
         self.token = session.liveliness().declare_token(keys.key(ns, keys.ENGINE_ALIVE, eid))
         self.curriculum = session.declare_publisher(keys.key(ns, keys.ENGINE_CURRICULUM, eid))
         self._curriculum_at = 0.0  # when the pool's curriculum was last published
+        self._logged_at = time.monotonic()  # when the library's size was last logged
+        self.served = True
+        """False once the worker thread failed outside a batch (the process then exits 1)."""
         # The queries answered one by one (ingest is answered in batches, in _dispatch).
         self._answers = {"match": engine.match, "snapshot": engine.snapshot, "since": engine.since,
                          "stats": lambda payload: _with_service_counts(engine.stats(payload), self)}
@@ -68,10 +73,22 @@ class EngineService:
         return callback
 
     def serve(self, stop: threading.Event) -> None:
+        try:
+            self._serve(stop)
+        except Exception:  # outside a batch's handling: the process must end, so that it is restarted
+            log.exception("engine: the worker thread failed")
+            self.served = False
+
+    def _serve(self, stop: threading.Event) -> None:
         while not stop.is_set():
-            self.engine.tick()  # storage retries and due snapshots run on this thread too: one writer
-            if time.monotonic() - self._curriculum_at >= CURRICULUM_EVERY_S:
+            # Storage retries, due snapshots, publications and the log run on this thread too:
+            # the library has one writer, and nothing reads it while that writer changes it.
+            self.engine.tick()
+            now = time.monotonic()
+            if now - self._curriculum_at >= CURRICULUM_EVERY_S:
                 self._publish_curriculum()
+            if now - self._logged_at >= LOG_EVERY_S:
+                self._log_library(now)
             try:
                 first = self.inbox.get(timeout=0.2)
             except queue.Empty:
@@ -106,6 +123,12 @@ class EngineService:
         for kind, q in batch:
             if kind != "ingest":
                 _answer(q, self._answers[kind](_payload(q)))
+
+    def _log_library(self, now: float) -> None:
+        self._logged_at = now
+        st = self.engine.library.stats()
+        log.info("library: %d sequences, %d states, %d episodes, %d errors",
+                 st["sequences"], st["states"], st["episodes"], sum(self.engine.errors.values()))
 
     def _publish_curriculum(self) -> None:
         self._curriculum_at = time.monotonic()
@@ -210,16 +233,11 @@ def run(engine: Engine, conf, ns: str, stop: threading.Event) -> int:
         service = EngineService(engine, session, ns)
         print(f"engine {engine.config.id} up: {len(engine.library)} sequences, version {engine.library.version}",
               flush=True)
-        last = time.monotonic()
         worker = threading.Thread(target=service.serve, args=(stop,), name="engine-worker")
         worker.start()
         try:
-            while not stop.wait(1.0):
-                if time.monotonic() - last > 30:
-                    last = time.monotonic()
-                    st = engine.library.stats()
-                    log.info("library: %d sequences, %d states, %d episodes, %d errors",
-                             st["sequences"], st["states"], st["episodes"], sum(engine.errors.values()))
+            while not stop.wait(1.0) and worker.is_alive():
+                pass
         finally:
             stop.set()
             worker.join()
@@ -227,7 +245,7 @@ def run(engine: Engine, conf, ns: str, stop: threading.Event) -> int:
             saved = engine.close()
     state = "library saved" if saved else "journal kept (no snapshot: see the log)"
     print(f"engine {engine.config.id} stopped: {state} at version {engine.library.version}", flush=True)
-    return 0
+    return 0 if service.served else 1
 
 
 def main(args) -> int:
