@@ -14,7 +14,6 @@ from __future__ import annotations
 import logging
 import os
 import signal
-import sys
 import threading
 
 log = logging.getLogger("slearn.lifecycle")
@@ -32,22 +31,6 @@ def stop_event() -> threading.Event:
     if parent and parent.isdigit():
         threading.Thread(target=_watch_parent, args=(int(parent), stop), name="parent-watch", daemon=True).start()
     return stop
-
-
-SWITCH_INTERVAL_S = 0.0005
-"""The interpreter's thread switch interval in a service whose one thread computes while
-Zenoh's threads deliver (Python's default is 5 ms)."""
-
-
-def quick_callbacks() -> None:
-    """Bound how long a Zenoh callback waits for the interpreter lock.
-
-    A message that arrives while the service's thread computes (a Planner planning for one
-    of its Worlds when another's state comes, the Engine applying a batch) waits in Zenoh's
-    callback for the lock, and every later message of the session waits behind it: up to
-    the switch interval each time. :data:`SWITCH_INTERVAL_S` makes that wait 0.5 ms.
-    """
-    sys.setswitchinterval(SWITCH_INTERVAL_S)
 
 
 def _watch_parent(parent: int, stop: threading.Event) -> None:

@@ -17,7 +17,7 @@ import queue
 import threading
 import time
 
-from slearn.services.common.lifecycle import quick_callbacks, stop_event
+from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from slearn.services.engine.engine import Engine, EngineConfig
 from slearn.shared import config as configfile
@@ -254,5 +254,4 @@ def main(args) -> int:
     cfg = config_from_args(args)
     engine = Engine(describe_world(args.world), cfg)
     stop = stop_event()
-    quick_callbacks()
     return run(engine, zenoh_config(args), namespace(args), stop)

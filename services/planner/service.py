@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import zenoh
 
-from slearn.services.common.lifecycle import quick_callbacks, stop_event
+from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from slearn.services.planner.replica import LibraryReplica
 from slearn.services.planner.sender import EpisodeSender
@@ -427,7 +427,6 @@ def main(args, service_type=PlannerService) -> int:
     world = describe_world(args.world, **data.get("world", {}))
     worlds = None if args.worlds == "all" else [keys.check_id(w, "world id") for w in args.worlds.split(",") if w]
     stop = stop_event()
-    quick_callbacks()
     with zenoh.open(zenoh_config(args)) as session:
         service = service_type(session, namespace(args), args.id, world, worlds, pcfg, ccfg, lcfg, args.engine, args.seed)
         print(f"planner {args.id} up, driving {args.worlds}", flush=True)
