@@ -1,4 +1,5 @@
-"""The Engine without Zenoh: ingest, journal recovery, damage, a full disk, catch-up and snapshot pages.
+"""The Engine without Zenoh: ingest, journal recovery, damage, a full disk, catch-up and snapshot
+pages; and, with an isolated Zenoh session, which thread of the Engine service reads its library.
 
 Every recovery is the Engine's own (a new Engine on the folder, or on a copy of it), and
 every test that damages a file checks that nothing acknowledged is lost beyond what the
@@ -250,3 +251,39 @@ def test_the_largest_answers_fit_the_limits_their_askers_check():
     assert len(replies[0]) > S.Limit.REQUEST  # what acks were once held to
     stats = engine.stats(S.pack({"t": "stats"}))
     assert S.unpack(stats, S.Limit.STATS)["engine"] == "main"
+
+
+def test_only_the_engine_services_worker_thread_reads_the_library(monkeypatch):
+    """The library has one writer, the service's worker thread; whatever reads it (the periodic
+    log here) runs there too. The main thread's log once iterated the sequences while the
+    worker changed them ("dictionary changed size during iteration") and ended the Engine."""
+    import threading
+    import time
+
+    import zenoh
+
+    from slearn.services.engine import service as svc
+
+    monkeypatch.setattr(svc, "LOG_EVERY_S", 0.0)  # log at every turn of the worker's loop
+    engine = Engine(WORLD, EngineConfig(data_dir=None))
+    readers, stats = [], engine.library.stats
+
+    def watched():
+        readers.append(threading.current_thread().name)
+        return stats()
+
+    engine.library.stats = watched
+    conf = zenoh.Config()
+    for key, value in (("mode", '"peer"'), ("scouting/multicast/enabled", "false"), ("listen/endpoints", "[]")):
+        conf.insert_json5(key, value)
+    stop = threading.Event()
+    runner = threading.Thread(target=svc.run, args=(engine, conf, "t", stop), name="service-main")
+    runner.start()
+    try:
+        deadline = time.monotonic() + 30
+        while len(readers) < 3 and time.monotonic() < deadline:
+            stop.wait(0.05)
+    finally:
+        stop.set()
+        runner.join(30)
+    assert len(readers) >= 3 and set(readers) == {"engine-worker"}
