@@ -8,7 +8,10 @@ stands on the other side of each cell: it subscribes to and answers on every key
 or a query that the router lets through reaches it; it puts and asks on every key, so a
 subscription or a queryable that the router accepted hears it. Denied cells are judged
 after a marker that the identity may send: the router handles one link's messages in
-order, so once the marker arrived, whatever went before it would have arrived too.
+order, so once the marker arrived, whatever went before it would have arrived too. Queries
+are the exception: on a loaded machine a query to a key that several queryables answer
+(the engine and the observer) reached the observer after a later marker, so the query cells
+also wait until no query has reached the observer for ``QUIET`` seconds.
 
 A real engine runs behind the router for the puts, queries and queryables; every query
 on `engine/main/ingest` carries a valid episode, and at the end its library holds exactly
@@ -203,10 +206,20 @@ def gets(net: Net, who: str, episode: bytes) -> set[str]:
     payload = {key: episode if key == INGEST else f"get:{who}".encode() for key in KEYS}
     pending = {key: s.get(key, payload=payload[key], timeout=10, **ALL) for key in KEYS}
     net.sync(who)
+    settled(net.asked)
     reached = {key for key, p in net.asked if key in payload and p == payload[key]}
     # Only a query that reached the observer can be answered; wait for those answers only.
     return {key for key in reached
             if any(r.ok and r.ok.payload.to_bytes() == b"observer:" + key.encode() for r in pending[key])}
+
+
+def settled(log: list, quiet: float = QUIET) -> None:
+    """Return once ``log`` has not grown for ``quiet`` seconds."""
+    n, since = len(log), time.monotonic()
+    while time.monotonic() - since < quiet:
+        time.sleep(0.05)
+        if len(log) != n:
+            n, since = len(log), time.monotonic()
 
 
 def subscribes(net: Net, who: str) -> set[str]:
