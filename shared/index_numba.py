@@ -88,15 +88,12 @@ def pack_states(sizes, channels, n_channels, out):
 
 @numba.njit(cache=True)
 def pack_query(state, n_channels, packed, dense):
-    """One state into its packed bits and its dense 0/1 bytes (a query's two forms); False if malformed."""
-    prev = -1
+    """One state into its packed bits (``pack_states`` of one row) and its dense 0/1 bytes
+    (a query's two forms); False if malformed."""
+    if not pack_states(np.full(1, state.shape[0], np.int64), state, n_channels, packed.reshape(1, packed.shape[0])):
+        return False
     for k in range(state.shape[0]):
-        c = np.int64(state[k])
-        if c <= prev or c >= n_channels:  # also catches c < 0
-            return False
-        packed[c >> 3] |= np.uint8(0x80 >> (c & 7))
-        dense[c] = 1
-        prev = c
+        dense[state[k]] = 1
     return True
 
 
