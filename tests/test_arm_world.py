@@ -385,6 +385,29 @@ def test_stick_drawing_matches_reference_follows_the_links_and_shows_the_block(w
     assert (view.capture(world._client, world.sticks()) == BLOCK).sum() >= 1
 
 
+def test_block_marker_is_a_disc_about_the_block_seen_through_the_hand_and_a_turned_camera():
+    w = ArmWorld(ArmConfig(block_marker=3.0, **QUIET), seed=0)
+    try:
+        obs, _ = w.reset(seed=8, options={"progress": 0})  # the hand over the block hides it
+        plain = w.vision.capture(w._client)
+        assert (plain == BLOCK).sum() == 0
+        labels = w.plan_view()
+        x, y = w.block_pose()[0][:2]
+        pixel = 0.8 / 50
+        inside = (w.vision.pixel_x - x) ** 2 + (w.vision.pixel_y - y) ** 2 <= (3.0 * pixel) ** 2
+        assert 25 <= inside.sum() <= 32  # about pi * 3 ** 2
+        assert np.array_equal(labels == BLOCK, inside)
+        assert np.array_equal(labels[~inside], plain[~inside])  # the rest as the camera sees it
+        assert np.array_equal(obs[:2500].reshape(50, 50)[inside], np.ones(inside.sum(), dtype=np.int8))
+        w.set_faults([{"kind": "camera", "shift_x": 2 * pixel, "shift_y": 0.0, "rotation": 0.0}])
+        moved = w.plan_view() == BLOCK  # the camera 2 pixels further out: the block 2 rows lower
+        assert np.array_equal(moved, np.roll(inside, 2, axis=0))
+    finally:
+        w.close()
+    with pytest.raises(ValueError, match="block_marker"):
+        ArmWorld(ArmConfig(block_marker=-1.0))
+
+
 def test_both_motions_draw_the_same_sticks():
     worlds = [ArmWorld(ArmConfig(motion=m, arm_drawing="stick", **QUIET), seed=0) for m in MOTIONS]
     try:

@@ -7,8 +7,10 @@ task; and, from the far start pose (the same for every block), where the block i
 variant (the ablation experiment's sensor variants: ``services/experiments/ablation.py``),
 this prints the active channels of the grasp-ready state and Eq. 1's similarity sigma to it
 of the state with the hand lifted by 1, 2, 3 and 5 cm, of the grasp-ready state of a block
-moved by 1, 2, 4 and 8 cm, and of the far pose's state with its block moved by 2, 5 and 10
-cm (against the far pose's with the block in place). A pair matches when sigma >= 0.93.
+moved by 1, 2, 4 and 8 cm, of the far pose's state with its block moved by 2, 5 and 10
+cm (against the far pose's with the block in place), and of the grasp-ready pose of the
+nominal block with the block moved away from under the hand by 2, 5 and 10 cm (the hand
+beside the block, not over it). A pair matches when sigma >= 0.93.
 
     slearn bench sensors --json
 """
@@ -47,10 +49,10 @@ def measure(world_config: dict) -> dict:
         w.reset(seed=0, options={"progress": 0})
         nominal = np.asarray(w.config.block_xy, dtype=np.float64)
 
-        def state(block_xy, pose: str = "ready", lift: float = 0.0) -> np.ndarray:
+        def state(block_xy, pose: str = "ready", lift: float = 0.0, hand_xy=None) -> np.ndarray:
             w.put_block([*block_xy, w.config.block_size[2] / 2])
             w.motion.obstacles_changed()
-            ready, _, far = w.start_path(np.asarray(block_xy))
+            ready, _, far = w.start_path(np.asarray(block_xy if hand_xy is None else hand_xy))
             q = far if pose == "far" else ready
             if lift:
                 q = w.ik(np.r_[block_xy, w.config.grasp_height + lift], ready)
@@ -63,6 +65,8 @@ def measure(world_config: dict) -> dict:
             "lifted": {f"{h * 100:g} cm": round(sigma(s0, state(nominal, lift=h)), 3) for h in LIFTS},
             "block_moved": {f"{d * 100:g} cm": round(sigma(s0, state(nominal + d * DIRECTION)), 3) for d in TASKS},
             "far_block_moved": {f"{d * 100:g} cm": round(sigma(f0, state(nominal + d * DIRECTION, "far")), 3) for d in FAR},
+            "hand_beside_block": {f"{d * 100:g} cm": round(sigma(s0, state(nominal + d * DIRECTION, hand_xy=nominal)), 3)
+                                  for d in FAR},
         }
     finally:
         w.close()
@@ -80,9 +84,11 @@ def main(args) -> int:
     for name in names:
         r = out["variants"][name] = {"world_config": VARIANTS[name].get("world_config", {}),
                                      **measure(VARIANTS[name].get("world_config", {}))}
-        cells = [f"{k} {v:.2f}" for part in ("lifted", "block_moved", "far_block_moved") for k, v in r[part].items()]
+        cells = [f"{k} {v:.2f}" for part in ("lifted", "block_moved", "far_block_moved", "hand_beside_block")
+                 for k, v in r[part].items()]
         print(f"{name:16s} active {r['active']:4d} | lifted " + " ".join(cells[:4]) + " | block moved "
-              + " ".join(cells[4:8]) + " | far, block moved " + " ".join(cells[8:]), flush=True)
+              + " ".join(cells[4:8]) + " | far, block moved " + " ".join(cells[8:11])
+              + " | hand beside block " + " ".join(cells[11:]), flush=True)
     if args.json:
         print(json.dumps(out))
     return 0

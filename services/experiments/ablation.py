@@ -32,6 +32,10 @@ VARIANTS = {
                           "name": "joint bands of one range fraction each (21 of joint 1's 600 channels, 1 of 40)"},
     "band-21-avoid": {"world_config": {"joint_code_width": 21}, "planner": {"avoid_predicted_failures": True},
                       "name": "21-channel joint bands, exploring instead of replaying a predicted failure"},
+    "block-marker-3": {"world_config": {"block_marker": 3.0},
+                       "name": "the block as a 3-pixel disc that the camera always sees (about 29 pixels)"},
+    "block-marker-4": {"world_config": {"block_marker": 4.0},
+                       "name": "the block as a 4-pixel disc that the camera always sees (about 49 pixels)"},
     "avoid-failures": {"planner": {"avoid_predicted_failures": True}, "name": "explore instead of replaying a predicted failure"},
     "sparse-explore": {"planner": {"explore_moving": 2 / 7}, "name": "random commands that move two joints on average"},
 }

@@ -124,6 +124,10 @@ class ArmConfig:
     the block stays in view under the hand)."""
     stick_radius: float = 0.5
     """Stick drawing: a pixel is arm when its centre is within this many pixels of a link's line."""
+    block_marker: float = 0.0
+    """Plan view: 0 draws the block as the camera sees it (its top, hidden under the hand); r > 0
+    draws it as a disc of r pixels about its centre, on top of everything, a marker that the
+    fixed camera always sees, so that where the block lies weighs in Eq. 1 (docs/world.md)."""
     view_center: tuple[float, float] = (0.5, 0.0)
     """Centre of the overhead camera's window on the table, m."""
     view_size: float = 0.8
@@ -169,6 +173,8 @@ class ArmWorld(World):
         self._joint_widths = np.broadcast_to(widths, (N_CMD,)).astype(np.int64)
         if cfg.arm_drawing not in ("hull", "stick"):
             raise ValueError(f"arm_drawing must be 'hull' or 'stick', got {cfg.arm_drawing!r}")
+        if not cfg.block_marker >= 0:
+            raise ValueError(f"block_marker must be a radius >= 0 in pixels, got {cfg.block_marker!r}")
         self._declare_spaces()
         self.render_mode = render_mode
         half = cfg.n_magnitudes // 2
@@ -425,8 +431,13 @@ class ArmWorld(World):
         sticks = self.sticks() if self.config.arm_drawing == "stick" else None
         radius = self.config.stick_radius
         if frames is None:
-            return self.vision.capture(self._bullet, sticks, radius)
-        return self.vision.capture_at(*frames, sticks=sticks, radius=radius)
+            labels = self.vision.capture(self._bullet, sticks, radius)
+        else:
+            labels = self.vision.capture_at(*frames, sticks=sticks, radius=radius)
+        if self.config.block_marker > 0:
+            centre = self._bullet.getBasePositionAndOrientation(self.block)[0]
+            self.vision.draw_marker(labels, centre, self.config.block_marker)
+        return labels
 
     def sticks(self) -> np.ndarray:
         """The arm as line segments (S, 2, 3): base, shoulder, elbow, wrist and flange joints

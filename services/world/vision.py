@@ -334,6 +334,15 @@ class PlanView:
             out[near & (out != BLOCK)] = ARM
         return out
 
+    def draw_marker(self, labels: np.ndarray, centre, radius: float) -> np.ndarray:
+        """Mark as block, in ``labels`` (n, n), every pixel whose centre lies within ``radius``
+        pixels of the point ``centre`` (world x, y) on the table, over whatever is seen there:
+        the block as a marker the camera always sees. The pixel centres are the camera's, so a
+        misaligned camera sees the marker where it sees the block."""
+        reach = float(radius) * self.size / self.resolution
+        labels[(self.pixel_x - centre[0]) ** 2 + (self.pixel_y - centre[1]) ** 2 <= reach * reach] = BLOCK
+        return labels
+
     def capture_reference(self, client) -> tuple[np.ndarray, np.ndarray]:
         """The same image by plain NumPy, piece by piece: the readable version, for tests."""
         rots, pos = self.poses(client)
