@@ -64,13 +64,14 @@ class Curriculum:
         reached them when ``reached``; the new p."""
         c, window = self.config, self._window
         p, n_s = self.p, self.n_s
-        for i in range(moves):  # the Engine runs this for every pooled move
-            success = bool(reached) and i == moves - 1
-            if len(window) == window.maxlen and window[0]:
+        alpha, n_t, cap, lo, hi, full = c.alpha, c.n_t, 2 * c.n_t, c.p_min, c.p_max, window.maxlen
+        last = moves - 1 if reached else -1
+        for i in range(moves):  # the Engine runs this for every pooled move: step(), inlined
+            if len(window) == full and window[0]:
                 n_s -= 1
-            window.append(success)
-            n_s += success
-            p = step(p, n_s, c.alpha, c.n_t, c.p_min, c.p_max)
+            window.append(i == last)
+            n_s += i == last
+            p = min(max(p + alpha * (min(n_s, cap) - n_t), lo), hi)
         self.p, self.n_s = p, n_s
         self.moves += moves
         return p

@@ -50,6 +50,10 @@ class ChannelGoal:
         object.__setattr__(self, "inactive", tuple(sorted({int(c) for c in self.inactive})))
         if not self.active and not self.inactive:
             raise ValueError("a channel goal needs at least one channel")
+        # The byte and bit of each channel in a packed row, once (mask_packed runs for every episode).
+        object.__setattr__(self, "_columns", tuple((_bit_columns(np.asarray(chans)), want)
+                                                   for chans, want in ((self.active, True), (self.inactive, False))
+                                                   if chans))
 
     def satisfied(self, state: np.ndarray) -> bool:
         """Whether every ``active`` channel is on and every ``inactive`` one off in ``state``
@@ -59,11 +63,9 @@ class ChannelGoal:
 
     def mask_packed(self, rows: np.ndarray) -> np.ndarray:
         ok = np.ones(len(rows), dtype=bool)
-        for chans, want in ((self.active, True), (self.inactive, False)):
-            if chans:
-                byte, bit = _bit_columns(np.asarray(chans))
-                on = (rows[:, byte] & bit) != 0
-                ok &= on.all(axis=1) if want else ~on.any(axis=1)
+        for (byte, bit), want in self._columns:
+            on = (rows[:, byte] & bit) != 0
+            ok &= on.all(axis=1) if want else ~on.any(axis=1)
         return ok
 
     def to_dict(self) -> dict[str, Any]:

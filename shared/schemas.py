@@ -11,6 +11,8 @@ shows one example of every message.
 
 from __future__ import annotations
 
+import functools
+
 import math
 from typing import Any
 
@@ -231,11 +233,18 @@ def encode_episode(ep: Episode, layout: ChannelLayout, episode_id: str, goals: l
     return msg
 
 
+@functools.lru_cache(maxsize=16)
+def _flag_goal(channel: int) -> GoalSet:
+    """flag_goal(channel), made once: every episode of a World with a goal flag is judged by it
+    (only read here, never changed)."""
+    return flag_goal(channel)
+
+
 def episode_goals(msg: dict, layout: ChannelLayout) -> GoalSet | None:
     """The goals an episode was judged by: the ones it names, else the World's goal flag (None: neither)."""
     named = field(msg, "goals", list, None)
     if named is None:
-        return flag_goal(layout.offset("goal")) if "goal" in layout else None
+        return _flag_goal(layout.offset("goal")) if "goal" in layout else None
     try:
         return GoalSet.from_list(named, layout.size)
     except ValueError as e:

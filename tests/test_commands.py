@@ -33,7 +33,8 @@ def test_bench_match_json_line():
                          "--brute-queries", "4", "--json"))
     assert [x["size"] for x in r["results"]] == [1000, 3000]
     for x in r["results"]:
-        assert {"index_p50_ms", "index_p99_ms", "brute_p50_ms", "speedup", "select_p50_ms", "select_p99_ms"} <= set(x)
+        assert {"index_p50_ms", "index_p99_ms", "brute_p50_ms", "speedup", "select_p50_ms", "select_p99_ms",
+                "select_cold_p50_ms"} <= set(x)
         assert x["speedup"] > 0 and x["select_mismatches"] == 0 and x["exact"]
 
 

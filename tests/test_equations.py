@@ -70,6 +70,21 @@ def test_curriculum_counts_the_last_100_moves():
     assert c.n_s == 0
 
 
+def test_a_whole_episode_is_eq2_move_by_move():
+    rng = np.random.default_rng(3)
+    whole, by_move, p, window, total = Curriculum(CurriculumConfig(p_start=20.0)), [], 20.0, [], 0
+    for _ in range(400):
+        moves, reached = int(rng.integers(0, 11)), bool(rng.random() < 0.4)
+        whole.update_episode(moves, reached)
+        total += moves
+        for i in range(moves):
+            window = (window + [reached and i == moves - 1])[-100:]
+            p = step(p, sum(window))
+        by_move.append((whole.p, p, whole.n_s, sum(window)))
+    assert all(a == b and n == m for a, b, n, m in by_move)
+    assert whole.moves == total and 0 < whole.p < 100
+
+
 def test_one_eq1_decision_for_scalars_and_arrays():
     shared = np.array([0, 0, 1, 13, 14, 93, 92])
     m = np.array([0, 1, 1, 15, 15, 100, 100])

@@ -8,8 +8,11 @@ library's similarity index and with the brute-force numpy scan of packed bits
 Planner's) and by the exhaustive ``select_plan``, in this process, in this run. Queries are
 fresh states from the same distribution plus some copies of stored ones. Every query that
 brute force answers is checked to return the index's rows, and on every query the fast plan
-is checked to be the exhaustive one (``select_mismatches``). Prints p50/p99 per size, the
-build time and the mean number of candidates (matching rows) per query.
+is checked to be the exhaustive one (``select_mismatches``). The fast selection is timed
+twice: in a pass of its own, query after query, as the Planner calls it at every move
+(``select_p50_ms``), and interleaved right after the index and the exhaustive selection,
+whose candidate sets leave the caches cold for it (``select_cold_p50_ms``). Prints p50/p99
+per size, the build time and the mean number of candidates (matching rows) per query.
 
     slearn bench match --sizes 1000,10000,100000,1000000 --json --out runs/bench_match.json
 """
@@ -75,12 +78,18 @@ def _ms(times: list[float], q: float) -> float:
 
 def _time(library, view, rows, counts, live, queries, threshold, brute_at):
     """Latencies of the index, of brute force (on the queries in brute_at) and of both plan
-    selections (and the CPU time of the index and the fast selection), interleaved query by
-    query so that all see the same load; the numbers of
-    matches; whether the index was exact; how many fast plans were not the exhaustive one."""
+    selections (and the CPU time of the index and the fast selection); the numbers of
+    matches; whether the index was exact; how many fast plans were not the exhaustive one.
+
+    The first pass interleaves them query by query, so that all see the same load; there the
+    fast selection runs right after the index's query of the same state and the exhaustive
+    selection of the one before, whose candidate sets leave the caches cold for it
+    (``select_cold``). The second pass times the fast selection alone, query after query,
+    as the Planner calls it at every move (``select``), and checks its plans again."""
     index = library.index
-    t = {k: [] for k in ("index", "brute", "select", "exhaustive", "index_cpu", "select_cpu")}
-    cands, exact, mismatches = [], True, 0
+    t = {k: [] for k in ("index", "brute", "select_cold", "exhaustive", "index_cpu", "select_cold_cpu",
+                         "select", "select_cpu")}
+    cands, exact, mismatches, want_plans = [], True, 0, []
     for i, q in enumerate(queries):
         c0, t0 = time.thread_time(), time.perf_counter()
         found = index.query(q, threshold)
@@ -96,11 +105,18 @@ def _time(library, view, rows, counts, live, queries, threshold, brute_at):
         del found  # dropped as a caller would, so that its memory is reused
         c0, t0 = time.thread_time(), time.perf_counter()
         fast = select_plan_fast(library, view, [q], threshold=threshold)
-        t["select"].append(time.perf_counter() - t0)
-        t["select_cpu"].append(time.thread_time() - c0)
+        t["select_cold"].append(time.perf_counter() - t0)
+        t["select_cold_cpu"].append(time.thread_time() - c0)
         t0 = time.perf_counter()
         slow = select_plan(library, view, [q], threshold=threshold)
         t["exhaustive"].append(time.perf_counter() - t0)
+        mismatches += not _same_plan(fast, slow)
+        want_plans.append(slow)
+    for q, slow in zip(queries, want_plans):
+        c0, t0 = time.thread_time(), time.perf_counter()
+        fast = select_plan_fast(library, view, [q], threshold=threshold)
+        t["select"].append(time.perf_counter() - t0)
+        t["select_cpu"].append(time.thread_time() - c0)
         mismatches += not _same_plan(fast, slow)
     return t, np.array(cands), exact, mismatches
 
@@ -211,12 +227,13 @@ def run(sizes, n_queries, n_copies, n_brute, threshold, config: ArmLikeConfig, s
             "size": size,
             "index_p50_ms": _ms(t["index"], 50), "index_p99_ms": _ms(t["index"], 99),
             "select_p50_ms": _ms(t["select"], 50), "select_p99_ms": _ms(t["select"], 99),
+            "select_cold_p50_ms": _ms(t["select_cold"], 50), "select_cold_p99_ms": _ms(t["select_cold"], 99),
             "exhaustive_p50_ms": _ms(t["exhaustive"], 50), "exhaustive_p99_ms": _ms(t["exhaustive"], 99),
             "select_mismatches": mismatches,
             # The same, by the CPU time of this thread: what the machine's other jobs take from
             # the wall clock does not count (cache and memory contention still does).
             "index_cpu_p50_ms": _ms(t["index_cpu"], 50), "select_cpu_p50_ms": _ms(t["select_cpu"], 50),
-            "select_cpu_p99_ms": _ms(t["select_cpu"], 99),
+            "select_cpu_p99_ms": _ms(t["select_cpu"], 99), "select_cold_cpu_p50_ms": _ms(t["select_cold_cpu"], 50),
             "brute_p50_ms": _ms(t["brute"], 50), "brute_p99_ms": _ms(t["brute"], 99),
             "speedup": round(float(np.median(t["brute"]) / np.median(t["index"])), 2),
             "build_s": round(build_s, 3), "build_us_per_row": round(build_s / size * 1e6, 2),
@@ -231,6 +248,7 @@ def run(sizes, n_queries, n_copies, n_brute, threshold, config: ArmLikeConfig, s
         }
         results.append(r)
         log(f"size {size}: index p50 {r['index_p50_ms']} ms, select p50 {r['select_p50_ms']} ms "
+            f"(after the index and the exhaustive selection {r['select_cold_p50_ms']} ms) "
             f"(exhaustive {r['exhaustive_p50_ms']} ms, {mismatches} mismatches), brute p50 {r['brute_p50_ms']} ms, "
             f"x{r['speedup']}, {r['candidates_mean']} candidates, exact {exact}")
     return {

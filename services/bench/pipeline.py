@@ -158,10 +158,11 @@ def synthetic_episodes(n: int, seed: int) -> list[dict]:
     rng = np.random.default_rng(seed)
     eps = []
     for i in range(n):
-        trail = states[i * 11 : i * 11 + 11]
+        flag = layout.offset("goal")
+        trail = [s[s != flag] for s in states[i * 11 : i * 11 + 11]]  # the goal flag only where the goal is
         goal = bool(rng.random() < 0.3)
         if goal:
-            trail[-1] = np.append(trail[-1], layout.offset("goal")).astype(layout.dtype)
+            trail[-1] = np.append(trail[-1], flag).astype(layout.dtype)
         eps.append({"t": "episode", "id": f"bench:{seed}:{i}", "worker": "bench", "progress": 0.0, "goal": goal,
                     "states": [S.encode_state(layout, s) for s in trail],
                     "commands": rng.integers(0, 33, 70).astype(np.uint8).tobytes(), "plans": []})
