@@ -408,6 +408,20 @@ def test_block_marker_is_a_disc_about_the_block_seen_through_the_hand_and_a_turn
         ArmWorld(ArmConfig(block_marker=-1.0))
 
 
+def test_a_camera_without_the_arm_sees_the_block_alone():
+    w = ArmWorld(ArmConfig(arm_drawing="none", block_marker=3.0, **QUIET), seed=0)
+    try:
+        obs, _ = w.reset(seed=8, options={"progress": 60})
+        labels = w.plan_view()
+        assert not (labels == ARM).any() and 25 <= (labels == BLOCK).sum() <= 32
+        assert obs[:2500].sum() == (labels == BLOCK).sum()
+        assert obs[2500:].sum() > 7 * 10  # the joints' bands tell the arm's pose
+    finally:
+        w.close()
+    with pytest.raises(ValueError, match="arm_drawing"):
+        ArmWorld(ArmConfig(arm_drawing="lines"))
+
+
 def test_both_motions_draw_the_same_sticks():
     worlds = [ArmWorld(ArmConfig(motion=m, arm_drawing="stick", **QUIET), seed=0) for m in MOTIONS]
     try:

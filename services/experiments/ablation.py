@@ -36,6 +36,10 @@ VARIANTS = {
                        "name": "the block as a 3-pixel disc that the camera always sees (about 29 pixels)"},
     "block-marker-4": {"world_config": {"block_marker": 4.0},
                        "name": "the block as a 4-pixel disc that the camera always sees (about 49 pixels)"},
+    "armless-marker-2": {"world_config": {"arm_drawing": "none", "block_marker": 2.0},
+                         "name": "a camera that sees no arm, the block as a 2-pixel disc (13 pixels)"},
+    "armless-marker-3": {"world_config": {"arm_drawing": "none", "block_marker": 3.0},
+                         "name": "a camera that sees no arm, the block as a 3-pixel disc (29 pixels)"},
     "avoid-failures": {"planner": {"avoid_predicted_failures": True}, "name": "explore instead of replaying a predicted failure"},
     "sparse-explore": {"planner": {"explore_moving": 2 / 7}, "name": "random commands that move two joints on average"},
 }

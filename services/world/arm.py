@@ -119,9 +119,10 @@ class ArmConfig:
     one per joint from the base out. 21 makes the joints about a third of the active
     channels, so Eq. 1 weighs the arm's pose (docs/world.md; docs/results.md, section 1e)."""
     arm_drawing: str = "hull"
-    """How the plan view draws the arm: "hull" (the Panda's collision hulls, seen from above)
-    or "stick" (its links as lines between the joints, as the paper's display drew its arm:
-    the block stays in view under the hand)."""
+    """How the plan view draws the arm: "hull" (the Panda's collision hulls, seen from above),
+    "stick" (its links as lines between the joints, as the paper's display drew its arm:
+    the block stays in view under the hand) or "none" (a camera that sees the block and no
+    arm: the joints alone tell the arm's pose)."""
     stick_radius: float = 0.5
     """Stick drawing: a pixel is arm when its centre is within this many pixels of a link's line."""
     block_marker: float = 0.0
@@ -134,6 +135,10 @@ class ArmConfig:
     """Side of the square window that the 50 x 50 plan view covers, m."""
     faults: tuple = field(default_factory=tuple)
     """Faults in force from the start (none by default); see ``services/world/faults.py``."""
+
+
+NO_STICKS = np.zeros((0, 2, 3))
+"""The arm drawn as no lines: the plan view without the arm (``arm_drawing = "none"``)."""
 
 
 class _SyncedClient:
@@ -171,8 +176,8 @@ class ArmWorld(World):
             raise ValueError(f"joint_code_width must be one whole number >= 1 or {N_CMD} of them, "
                              f"got {cfg.joint_code_width!r}")
         self._joint_widths = np.broadcast_to(widths, (N_CMD,)).astype(np.int64)
-        if cfg.arm_drawing not in ("hull", "stick"):
-            raise ValueError(f"arm_drawing must be 'hull' or 'stick', got {cfg.arm_drawing!r}")
+        if cfg.arm_drawing not in ("hull", "stick", "none"):
+            raise ValueError(f"arm_drawing must be 'hull', 'stick' or 'none', got {cfg.arm_drawing!r}")
         if not cfg.block_marker >= 0:
             raise ValueError(f"block_marker must be a radius >= 0 in pixels, got {cfg.block_marker!r}")
         self._declare_spaces()
@@ -428,7 +433,8 @@ class ArmWorld(World):
     def plan_view(self) -> np.ndarray:
         """The overhead camera's labels (50, 50) now (``vision.py``)."""
         frames = self.motion.piece_frames()
-        sticks = self.sticks() if self.config.arm_drawing == "stick" else None
+        drawing = self.config.arm_drawing
+        sticks = self.sticks() if drawing == "stick" else NO_STICKS if drawing == "none" else None
         radius = self.config.stick_radius
         if frames is None:
             labels = self.vision.capture(self._bullet, sticks, radius)
