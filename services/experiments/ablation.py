@@ -41,6 +41,9 @@ VARIANTS = {
     "armless-marker-3": {"world_config": {"arm_drawing": "none", "block_marker": 3.0},
                          "name": "a camera that sees no arm, the block as a 3-pixel disc (29 pixels)"},
     "avoid-failures": {"planner": {"avoid_predicted_failures": True}, "name": "explore instead of replaying a predicted failure"},
+    "select-weight": {"planner": {"select": "weight"},
+                      "name": "plans chosen by weight first, then fewest moves to the goal"},
+    "history-2": {"planner": {"history": 2}, "name": "a plan's two states before now must match the last two observed"},
     "sparse-explore": {"planner": {"explore_moving": 2 / 7}, "name": "random commands that move two joints on average"},
 }
 
