@@ -43,7 +43,7 @@ VARIANTS = {
     "avoid-failures": {"planner": {"avoid_predicted_failures": True}, "name": "explore instead of replaying a predicted failure"},
     "select-weight": {"planner": {"select": "weight"},
                       "name": "plans chosen by weight first, then fewest moves to the goal"},
-    "history-2": {"planner": {"history": 2}, "name": "a plan's two states before now must match the last two observed"},
+    "history-2": {"planner": {"history": 2}, "name": "a candidate must match the two most recent states, not the newest alone"},
     "sparse-explore": {"planner": {"explore_moving": 2 / 7}, "name": "random commands that move two joints on average"},
 }
 
