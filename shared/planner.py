@@ -33,7 +33,9 @@ class PlannerConfig:
     """How the Planner chooses and follows plans."""
 
     select: str = "length"
-    """Plan selection: "length" (fewest moves to the goal, then weight) or "weight"."""
+    """Plan selection: "length" (fewest moves to the goal, then weight), "weight" (weight first)
+    or "similarity" (the candidate most like the current state first, then fewest moves; the
+    exhaustive selection, slower on a large library)."""
     rematch: bool = False
     """Re-match at every move; False executes each plan to its end, as the paper does."""
     history: int = 1

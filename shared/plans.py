@@ -14,7 +14,9 @@ the goal, and the move at which the goal is expected.
 
 Selection (``select``): ``"length"`` takes the fewest remaining moves, then the highest
 weight; ``"weight"`` the highest weight, then the fewest moves. Ties go to the higher Eq. 1
-similarity. A candidate whose failure the library predicts (the current state matches a
+similarity. ``"similarity"`` takes the candidate most like the current state first (the
+nearest stored case), then the fewest moves, then the weight; the fast selection's walk
+knows only the first two rules, so this one is the exhaustive selection. A candidate whose failure the library predicts (the current state matches a
 stored failure of that sequence from that position) comes after every other candidate.
 With ``history`` = k > 1 the k most recent states must match consecutive stored states.
 """
@@ -30,7 +32,9 @@ from slearn.shared.growable import Growable
 from slearn.shared.library import FAILURE, KIND_CODE, SequenceLibrary, position_key
 from slearn.shared.similarity import overlap_matches, required_overlap
 
-SELECT_RULES = ("length", "weight")
+SELECT_RULES = ("length", "weight", "similarity")
+FAST_RULES = ("length", "weight")
+"""The rules that :func:`select_plan_fast` finds without the candidate set."""
 
 
 @dataclass
@@ -133,8 +137,13 @@ def select_plan(
     rows, seq_of, pos, tg = rows[keep], seq_of[keep], pos[keep], tg[keep]
     weight = library.seq_weight.view[seq_of]
     demoted = np.isin(position_key(seq_of, pos), predicted) if predicted.size else np.zeros(len(rows), bool)
-    primary, secondary = (tg, -weight) if select == "length" else (-weight, tg)
-    order = np.lexsort((secondary, primary, demoted))
+    if select == "similarity":
+        near = -library.index.overlaps(state, rows) / np.maximum(np.minimum(library.row_nnz.view[rows], len(state)), 1)
+        order = np.lexsort((-weight, tg, near, demoted))
+        primary, secondary = near, tg
+    else:
+        primary, secondary = (tg, -weight) if select == "length" else (-weight, tg)
+        order = np.lexsort((secondary, primary, demoted))
     best = order[0]
     if avoid_predicted and demoted[best]:
         return None
@@ -195,7 +204,7 @@ def select_plan_fast(
         raise ValueError(f"select must be one of {SELECT_RULES}")
     index = library.index
     nb = _kernels(index)
-    if nb is None or library.longest > 1024 or library.next_id >= 2**53:
+    if nb is None or select not in FAST_RULES or library.longest > 1024 or library.next_id >= 2**53:
         return select_plan(library, view, recent, select, history, threshold, avoid_predicted)
     req = index._req(threshold)  # refuses a threshold below the build threshold, as query does
     n_back = max(0, min(history, len(recent)) - 1)

@@ -5,12 +5,12 @@ import pytest
 
 from slearn.shared.agent import Agent
 from slearn.shared.channels import pack
-from slearn.shared.episode import PlanOutcome
+from slearn.shared.episode import Episode, PlanOutcome
 from slearn.shared.goals import AnyStateGoal, ChannelGoal, GoalSet, StateGoal, flag_goal, goal_from_dict
 from slearn.shared.library import SequenceLibrary
 from slearn.shared.planner import Planner, PlannerConfig
-from slearn.shared.plans import GoalView, select_plan
-from test_library import GOAL, N, episode, st
+from slearn.shared.plans import GoalView, select_plan, select_plan_fast
+from test_library import GOAL, N, cmd, episode, st
 
 
 def test_goal_kinds_one_state_and_packed_agree():
@@ -64,6 +64,22 @@ def test_select_fewest_moves_then_weight():
     plan = select_plan(lib, view, [st(3)])
     assert plan.offset == 2 and list(plan.commands[:, 0]) == [7]
     assert select_plan(lib, view, [st(50)]) is None
+
+
+def test_select_by_similarity_takes_the_nearest_stored_case():
+    # Two trails whose first states both match the query: the longer one's matches it exactly,
+    # the shorter one's misses 1 of its 30 channels (sigma 29/30 = 0.967).
+    near, far = np.arange(100, 130, dtype=np.uint16), np.arange(101, 131, dtype=np.uint16)
+    goal = np.r_[st(5), GOAL].astype(np.uint16)
+    lib = SequenceLibrary(N)
+    lib.ingest(Episode([near, st(2), st(3), goal], cmd(1, 2, 3), goal_reached=True, plans=[], worker="w0"))
+    lib.ingest(Episode([far, st(4), goal], cmd(4, 5), goal_reached=True, plans=[], worker="w0"))
+    view = GoalView(lib, flag_goal(GOAL))
+    assert select_plan(lib, view, [near], select="length").expected == 2
+    plan = select_plan(lib, view, [near], select="similarity")
+    assert plan.expected == 3 and plan.similarity == 1.0 and list(plan.commands[:, 0]) == [1, 2, 3]
+    fast = select_plan_fast(lib, view, [near], select="similarity")
+    assert (fast.seq_id, fast.offset, fast.expected) == (plan.seq_id, plan.offset, plan.expected)
 
 
 def test_predicted_failure_is_demoted():

@@ -16,6 +16,7 @@ from slearn.services.common.connect import open_session
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from slearn.shared import keys
 from slearn.shared import schemas as S
+from slearn.shared.plans import SELECT_RULES
 
 
 def add_arguments(p) -> None:
@@ -28,7 +29,8 @@ def add_arguments(p) -> None:
     m.add_argument("--state", help="active channels, comma-separated (or @FILE holding them)")
     m.add_argument("--from-world", metavar="ID", help="use the next state World ID publishes")
     m.add_argument("--goals", help="goals as JSON (default: the goal flag)")
-    m.add_argument("--select", choices=("length", "weight"), default="length")
+    m.add_argument("--select", choices=SELECT_RULES, default="length",
+                   help="length: fewest moves first; weight: weight first; similarity: the nearest stored case first")
     sub.add_parser("stats", help="the engine's stats as JSON")
     d = sub.add_parser("dump", help="the whole library")
     d.add_argument("--out", required=True, help="file to write: .jsonl (readable) or .msgpack (the snapshot)")

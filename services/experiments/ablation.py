@@ -43,6 +43,8 @@ VARIANTS = {
     "avoid-failures": {"planner": {"avoid_predicted_failures": True}, "name": "explore instead of replaying a predicted failure"},
     "select-weight": {"planner": {"select": "weight"},
                       "name": "plans chosen by weight first, then fewest moves to the goal"},
+    "select-similarity": {"planner": {"select": "similarity"},
+                          "name": "plans chosen by Eq. 1 similarity first (the nearest stored case), then fewest moves"},
     "history-2": {"planner": {"history": 2}, "name": "a candidate must match the two most recent states, not the newest alone"},
     "sparse-explore": {"planner": {"explore_moving": 2 / 7}, "name": "random commands that move two joints on average"},
 }
