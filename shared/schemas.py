@@ -12,7 +12,6 @@ shows one example of every message.
 from __future__ import annotations
 
 import functools
-
 import math
 from typing import Any
 

@@ -156,9 +156,8 @@ def synthetic_episodes(n: int, seed: int) -> list[dict]:
     layout = arm_layout()
     states = ArmLikeStates(seed).states(n * 11)
     rng = np.random.default_rng(seed)
-    eps = []
+    eps, flag = [], layout.offset("goal")
     for i in range(n):
-        flag = layout.offset("goal")
         trail = [s[s != flag] for s in states[i * 11 : i * 11 + 11]]  # the goal flag only where the goal is
         goal = bool(rng.random() < 0.3)
         if goal:
