@@ -137,10 +137,11 @@ def select_plan(
     rows, seq_of, pos, tg = rows[keep], seq_of[keep], pos[keep], tg[keep]
     weight = library.seq_weight.view[seq_of]
     demoted = np.isin(position_key(seq_of, pos), predicted) if predicted.size else np.zeros(len(rows), bool)
+    sigma = None
     if select == "similarity":
-        near = -library.index.overlaps(state, rows) / np.maximum(np.minimum(library.row_nnz.view[rows], len(state)), 1)
-        order = np.lexsort((-weight, tg, near, demoted))
-        primary, secondary = near, tg
+        sigma = _sigmas(library, state, rows)
+        order = np.lexsort((-weight, tg, -sigma, demoted))
+        primary, secondary = -sigma, tg
     else:
         primary, secondary = (tg, -weight) if select == "length" else (-weight, tg)
         order = np.lexsort((secondary, primary, demoted))
@@ -148,8 +149,7 @@ def select_plan(
     if avoid_predicted and demoted[best]:
         return None
     ties = order[(demoted[order] == demoted[best]) & (primary[order] == primary[best]) & (secondary[order] == secondary[best])]
-    shared = library.index.overlaps(state, rows[ties])
-    sims = shared / np.maximum(np.minimum(library.row_nnz.view[rows[ties]], len(state)), 1)
+    sims = _sigmas(library, state, rows[ties]) if sigma is None else sigma[ties]
     pick = ties[int(np.argmax(sims))]
     seq = library.sequences[int(seq_of[pick])]
     p0 = int(pos[pick])
@@ -161,6 +161,11 @@ def select_plan(
         weight=float(weight[pick]),
         candidates=int(len(rows)),
     )
+
+
+def _sigmas(library, state, rows) -> np.ndarray:
+    """Eq. 1's sigma of ``state`` with each of the stored ``rows``."""
+    return library.index.overlaps(state, rows) / np.maximum(np.minimum(library.row_nnz.view[rows], len(state)), 1)
 
 
 def _history_matches(library, rows, pos, recent, history, threshold) -> np.ndarray:
