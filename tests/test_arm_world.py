@@ -408,6 +408,25 @@ def test_block_marker_is_a_disc_about_the_block_seen_through_the_hand_and_a_turn
         ArmWorld(ArmConfig(block_marker=-1.0))
 
 
+def test_an_inverted_marker_turns_off_where_the_hand_is_over_it():
+    w = ArmWorld(ArmConfig(block_marker=5.0, block_marker_mode="invert", **QUIET), seed=0)
+    try:
+        w.reset(seed=8, options={"progress": 0})  # the hand over the block
+        plain = w.vision.capture(w._client)
+        labels = w.plan_view()
+        x, y = w.block_pose()[0][:2]
+        inside = (w.vision.pixel_x - x) ** 2 + (w.vision.pixel_y - y) ** 2 <= (5.0 * 0.8 / 50) ** 2
+        seen = np.isin(plain, (ARM, BLOCK))
+        assert (inside & seen).sum() > 10 and (inside & ~seen).sum() > 10  # the hand covers part of the disc
+        assert np.array_equal(labels == BLOCK, inside & ~seen)  # the table in the disc is on
+        assert not (labels[inside] == ARM).any()  # the arm in it is off
+        assert np.array_equal(labels[~inside], plain[~inside])
+    finally:
+        w.close()
+    with pytest.raises(ValueError, match="block_marker_mode"):
+        ArmWorld(ArmConfig(block_marker=5.0, block_marker_mode="xor"))
+
+
 def test_a_camera_without_the_arm_sees_the_block_alone():
     w = ArmWorld(ArmConfig(arm_drawing="none", block_marker=3.0, **QUIET), seed=0)
     try:

@@ -129,6 +129,10 @@ class ArmConfig:
     """Plan view: 0 draws the block as the camera sees it (its top, hidden under the hand); r > 0
     draws it as a disc of r pixels about its centre, on top of everything, a marker that the
     fixed camera always sees, so that where the block lies weighs in Eq. 1 (docs/world.md)."""
+    block_marker_mode: str = "over"
+    """How the marker is drawn: "over" everything, or "invert": a negative of what is seen in
+    the disc (the table in it on, the arm over it off), so that a hand over the block and a
+    hand beside it differ in both directions, which Eq. 1 needs (docs/world.md)."""
     view_center: tuple[float, float] = (0.5, 0.0)
     """Centre of the overhead camera's window on the table, m."""
     view_size: float = 0.8
@@ -180,6 +184,8 @@ class ArmWorld(World):
             raise ValueError(f"arm_drawing must be 'hull', 'stick' or 'none', got {cfg.arm_drawing!r}")
         if not cfg.block_marker >= 0:
             raise ValueError(f"block_marker must be a radius >= 0 in pixels, got {cfg.block_marker!r}")
+        if cfg.block_marker_mode not in ("over", "invert"):
+            raise ValueError(f"block_marker_mode must be 'over' or 'invert', got {cfg.block_marker_mode!r}")
         self._declare_spaces()
         self.render_mode = render_mode
         half = cfg.n_magnitudes // 2
@@ -442,7 +448,8 @@ class ArmWorld(World):
             labels = self.vision.capture_at(*frames, sticks=sticks, radius=radius)
         if self.config.block_marker > 0:
             centre = self._bullet.getBasePositionAndOrientation(self.block)[0]
-            self.vision.draw_marker(labels, centre, self.config.block_marker)
+            invert = tuple(self._visible) if self.config.block_marker_mode == "invert" else ()
+            self.vision.draw_marker(labels, centre, self.config.block_marker, invert)
         return labels
 
     def sticks(self) -> np.ndarray:

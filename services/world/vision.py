@@ -334,13 +334,21 @@ class PlanView:
             out[near & (out != BLOCK)] = ARM
         return out
 
-    def draw_marker(self, labels: np.ndarray, centre, radius: float) -> np.ndarray:
+    def draw_marker(self, labels: np.ndarray, centre, radius: float, invert: tuple[int, ...] = ()) -> np.ndarray:
         """Mark as block, in ``labels`` (n, n), every pixel whose centre lies within ``radius``
         pixels of the point ``centre`` (world x, y) on the table, over whatever is seen there:
         the block as a marker the camera always sees. The pixel centres are the camera's, so a
-        misaligned camera sees the marker where it sees the block."""
+        misaligned camera sees the marker where it sees the block.
+
+        With ``invert`` (the labels that count as seen), the disc is drawn as a negative
+        instead: a pixel inside it is block where nothing of ``invert`` is seen and table where
+        something is, so that a hand over the marker turns its pixels off."""
         reach = float(radius) * self.size / self.resolution
-        labels[(self.pixel_x - centre[0]) ** 2 + (self.pixel_y - centre[1]) ** 2 <= reach * reach] = BLOCK
+        inside = (self.pixel_x - centre[0]) ** 2 + (self.pixel_y - centre[1]) ** 2 <= reach * reach
+        if invert:
+            labels[inside] = np.where(np.isin(labels[inside], invert), TABLE, BLOCK)
+        else:
+            labels[inside] = BLOCK
         return labels
 
     def capture_reference(self, client) -> tuple[np.ndarray, np.ndarray]:
