@@ -186,6 +186,7 @@ class WireStates(abc.Sequence):
 
     def __init__(self, layout: ChannelLayout, forms: Sequence[str], datas: Sequence[bytes]):
         self.layout = layout
+        self._forms, self._datas = list(forms), list(datas)
         self._items: list = [None] * len(forms)
         self._packed = [i for i, f in enumerate(forms) if f == PACKED]
         self._row_of = {i: k for k, i in enumerate(self._packed)}
@@ -208,15 +209,37 @@ class WireStates(abc.Sequence):
         k = self._row_of.get(range(len(self))[i])
         return None if k is None else self.rows[k]
 
+    def wire(self) -> list[tuple[str, bytes]]:
+        """Each state as it came: (form, bytes), the same that :meth:`ChannelLayout.encode` gives
+        or the other form of the same state (the library's changes re-use them)."""
+        return list(zip(self._forms, self._datas))
+
+    def packed_rows(self) -> np.ndarray | None:
+        """Every state as its packed bits, ``(len, ceil(size / 8))`` uint8; None unless all came packed."""
+        return self.rows if len(self._packed) == len(self) else None
+
     def __len__(self) -> int:
         return len(self._items)
 
     def __getitem__(self, i):
+        if isinstance(i, slice):  # a trail of the episode: still the wire's states
+            return self._part(range(len(self))[i])
         if not self._unpacked:
             for k, state in zip(self._packed, unpack_rows(self.rows, self.layout.size, self.layout.dtype)):
                 self._items[k] = state
             self._unpacked = True
         return self._items[i]
+
+    def _part(self, picked: range) -> WireStates:
+        part = object.__new__(WireStates)
+        part.layout = self.layout
+        part._forms, part._datas = [self._forms[i] for i in picked], [self._datas[i] for i in picked]
+        part._items = [self._items[i] for i in picked]
+        part._packed = [k for k, i in enumerate(picked) if i in self._row_of]
+        part._row_of = {k: j for j, k in enumerate(part._packed)}
+        part.rows = self.rows[[self._row_of[i] for i in picked if i in self._row_of]]
+        part._unpacked = self._unpacked or not part._packed
+        return part
 
 
 def unpack_rows(rows: np.ndarray, n_channels: int, dtype) -> list[np.ndarray]:

@@ -54,6 +54,8 @@ class ChannelGoal:
         object.__setattr__(self, "_columns", tuple((_bit_columns(np.asarray(chans)), want)
                                                    for chans, want in ((self.active, True), (self.inactive, False))
                                                    if chans))
+        object.__setattr__(self, "_bits", tuple((c >> 3, 0x80 >> (c & 7), want) for chans, want in
+                                                ((self.active, True), (self.inactive, False)) for c in chans))
 
     def satisfied(self, state: np.ndarray) -> bool:
         """Whether every ``active`` channel is on and every ``inactive`` one off in ``state``
@@ -67,6 +69,10 @@ class ChannelGoal:
             on = (rows[:, byte] & bit) != 0
             ok &= on.all(axis=1) if want else ~on.any(axis=1)
         return ok
+
+    def satisfied_packed(self, row: np.ndarray) -> bool:
+        """``mask_packed`` of one packed row, bit by bit (one episode's last state)."""
+        return all(bool(row[byte] & bit) == want for byte, bit, want in self._bits)
 
     def to_dict(self) -> dict[str, Any]:
         return {"kind": "channels", "active": list(self.active), "inactive": list(self.inactive), "name": self.name}
@@ -92,6 +98,9 @@ class StateGoal:
         goal = pack(self.state, 8 * rows.shape[1])
         return match_mask_packed(rows, popcount_rows(rows), goal, self.threshold)
 
+    def satisfied_packed(self, row: np.ndarray) -> bool:
+        return bool(self.mask_packed(row[None, :])[0])
+
     def to_dict(self) -> dict[str, Any]:
         return {"kind": "state", "state": list(self.state), "threshold": self.threshold, "name": self.name}
 
@@ -101,6 +110,9 @@ class _AnyOf:
 
     def satisfied(self, state: np.ndarray) -> bool:
         return any(g.satisfied(state) for g in self.members())
+
+    def satisfied_packed(self, row: np.ndarray) -> bool:
+        return any(g.satisfied_packed(row) for g in self.members())
 
     def mask_packed(self, rows: np.ndarray) -> np.ndarray:
         out = np.zeros(len(rows), dtype=bool)

@@ -123,6 +123,10 @@ class _RowStore:
         """
         return self._packed.view[:, : self.n_bytes]
 
+    def sizes(self, rows) -> np.ndarray:
+        """The active channels of each given row (removed rows included)."""
+        return self._sizes.view[np.asarray(rows, dtype=np.int64)]
+
     def add(self, state: np.ndarray) -> int:
         """Append one state (sorted unique channel indices); its row id. O(|state|) amortized."""
         q = self._check(state)
@@ -145,6 +149,19 @@ class _RowStore:
             self._packed.truncate(first)
             raise
         return self._added(np.concatenate(lengths) if lengths else np.empty(0, np.int64))
+
+    def add_packed(self, rows: np.ndarray) -> np.ndarray:
+        """Append states given as packed bits, ``(k, n_bytes)`` uint8 (as :meth:`packed_rows`
+        holds them); their new row ids. ValueError, and nothing added, unless every row has
+        the index's width and no bit set past the last channel."""
+        rows = np.asarray(rows)
+        if rows.dtype != np.uint8 or rows.ndim != 2 or rows.shape[1] != self.n_bytes:
+            raise ValueError(f"packed states must be (k, {self.n_bytes}) uint8, got {rows.dtype} {rows.shape}")
+        tail = (0xFF >> (self.n_channels % 8)) if self.n_channels % 8 else 0
+        if len(rows) and np.any(rows[:, -1] & tail):
+            raise ValueError("a packed state has bits set past the last channel")
+        self._packed.grow_zeroed(len(rows))[:, : self.n_bytes] = rows
+        return self._added(np.bitwise_count(rows).sum(axis=1, dtype=np.int64))
 
     def _pack_chunk(self, sizes: np.ndarray, channels: np.ndarray, block: np.ndarray) -> None:
         """Check states given as sizes and concatenated channels, and pack them into block."""

@@ -39,6 +39,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from slearn.shared.channels import WireStates
 from slearn.shared.episode import Episode
 from slearn.shared.growable import Growable
 from slearn.shared.similarity import DEFAULT_THRESHOLD, overlap_matches
@@ -290,7 +291,7 @@ class SequenceLibrary:
             "op": "add",
             "id": self.next_id,
             "kind": kind,
-            "states": [np.asarray(s) for s in states],
+            "states": states if isinstance(states, WireStates) else [np.asarray(s) for s in states],
             "commands": np.asarray(commands, dtype=np.int64),
             "weight": self.config.initial_weight,
             "source": int(source),
@@ -376,13 +377,14 @@ class SequenceLibrary:
             raise ValueError(f"sequence id {seq_id} already used (next is {self.next_id})")
         states = change["states"]
         commands = np.asarray(change["commands"], dtype=np.int64)
-        rows = self.index.add_many(states)
+        packed = states.packed_rows() if isinstance(states, WireStates) else None  # then none is unpacked
+        rows = self.index.add_many(states) if packed is None else self.index.add_packed(packed)
         n = len(commands)
         self.row_seq.extend(np.full(n + 1, seq_id))
         self.row_pos.extend(np.arange(n + 1))
         self.row_left.extend(np.arange(n, -1, -1))
         self.row_kind.extend(np.full(n + 1, KIND_CODE[change["kind"]]))
-        self.row_nnz.extend([len(s) for s in states])
+        self.row_nnz.extend(self.index.sizes(rows))
         self.seq_weight.extend(np.full(seq_id - self.next_id, np.nan))
         self.seq_weight.append(float(change["weight"]))
         self.seq_failure_key.extend(np.full(seq_id - self.next_id, -1))

@@ -253,7 +253,7 @@ def episode_goals(msg: dict, layout: ChannelLayout) -> GoalSet | None:
 def reaches(goals: GoalSet, states: WireStates) -> bool:
     """Whether the last state satisfies ``goals``, read from its packed bits when it came packed."""
     row = states.packed_row(-1)
-    return bool(goals.mask_packed(row[None, :])[0]) if row is not None else goals.satisfied(states[-1])
+    return goals.satisfied_packed(row) if row is not None else goals.satisfied(states[-1])
 
 
 def decode_episode(msg: dict, layout: ChannelLayout, n_actuators: int, n_magnitudes: int, max_moves: int = 1000):
@@ -320,6 +320,8 @@ def encode_change(change: dict[str, Any], layout: ChannelLayout) -> dict[str, An
     out = {k: v for k, v in change.items() if k not in ("states", "packed_states", "commands")}
     if "packed_states" in change:  # already packed rows (a snapshot of the library)
         out["states"] = [{"f": PACKED, "d": b} for b in change["packed_states"]]
+    elif isinstance(change["states"], WireStates):  # an episode's trail: its states as they came
+        out["states"] = [{"f": f, "d": d} for f, d in change["states"].wire()]
     else:
         out["states"] = [encode_state(layout, s) for s in change["states"]]
     cmds = np.asarray(change["commands"])

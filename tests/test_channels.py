@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from slearn.shared.channels import PACKED, SPARSE, ChannelLayout, arm_layout
+from slearn.shared.channels import PACKED, SPARSE, ChannelLayout, arm_layout, pack
 
 
 def test_arm_layout_is_table_one():
@@ -93,6 +93,13 @@ def test_an_episodes_states_decode_together_as_each_alone(numba, monkeypatch):
     assert len(got) == len(wire) and got.packed_row(1) is None and got.packed_row(0) is not None
     for (f, d), s in zip(wire, got):
         assert np.array_equal(s, layout.decode(f, d)) and s.dtype == layout.dtype
+    assert got.wire() == wire and got.packed_rows() is None  # some came sparse
+    for part in (got[3:9], WireStates(layout, [f for f, _ in wire], [d for _, d in wire])[3:9]):  # read, or not yet
+        assert isinstance(part, WireStates) and part.wire() == wire[3:9]
+        assert all(np.array_equal(a, b) for a, b in zip(part, got[3:9]))
+        assert part.packed_row(0) is None and np.array_equal(part.packed_row(1), got.packed_row(4))
+    packed = WireStates(layout, [f for f, _ in wire[::2]], [d for _, d in wire[::2]])
+    np.testing.assert_array_equal(packed[1:4].packed_rows(), [pack(s, layout.size) for s in states[1:4]])
     bad = [d for _, d in wire]
     bad[4] = bad[4][:-1]
     with pytest.raises(ValueError, match=r"^\[4\]: packed state must be"):

@@ -200,6 +200,26 @@ def test_packed_rows(cls):
     np.testing.assert_array_equal(index.overlaps(states[0], range(50)), [shared_count(states[0], s) for s in states])
 
 
+@pytest.mark.parametrize("cls", [SimilarityIndex, NUMPY_INDEX, BruteForceIndex])
+def test_packed_states_add_as_the_states_do(cls):
+    layout = arm_layout()
+    states = ArmLikeStates(seed=2).states(300)
+    one, two = cls(layout.size), cls(layout.size)
+    one.add_many(states)
+    np.testing.assert_array_equal(two.add_packed(np.array([pack(s, layout.size) for s in states[:150]])), range(150))
+    two.add_packed(np.array([pack(s, layout.size) for s in states[150:]]))
+    np.testing.assert_array_equal(one.packed_rows(), two.packed_rows())
+    np.testing.assert_array_equal(one.sizes(range(300)), [len(s) for s in states])
+    np.testing.assert_array_equal(two.sizes(range(300)), one.sizes(range(300)))
+    for q in ArmLikeStates(seed=3).states(20) + states[:5]:
+        np.testing.assert_array_equal(one.query(q), two.query(q))
+    for bad in (np.zeros((1, layout.n_bytes - 1), np.uint8), np.zeros((1, layout.n_bytes), np.int16),
+                np.full((1, layout.n_bytes), 0xFF, np.uint8)):  # too narrow, not bytes, bits past the last channel
+        with pytest.raises(ValueError):
+            two.add_packed(bad)
+    assert two.n_rows == 300
+
+
 def test_parameters_checked():
     with pytest.raises(ValueError):
         SimilarityIndex(0)

@@ -160,6 +160,34 @@ def test_packed_snapshot_encodes_the_same_library():
             {k: v for k, v in b.items() if k not in ("states", "commands")}
 
 
+def test_an_episode_from_the_wire_makes_the_same_changes_and_library():
+    """An Engine's episodes arrive as wire states (``WireStates``): their trails are added
+    from the packed rows as they came and their changes re-use the wire's bytes; that must
+    be the library and the changes that the same episodes give as plain arrays."""
+    from slearn.shared import schemas as S
+    from slearn.shared.channels import PACKED, ChannelLayout
+
+    layout = ChannelLayout([("all", N - 1), ("goal", 1)])
+    eps = [episode([1, 2, 3, 4], [5, 6, 7]), episode([5, 6, 4], [1, 2]),
+           episode([1, 2, 3, 9], [5, 6, 7], goal=False, plans=[PlanOutcome(0, 0, 0, 3, 3, False)])]
+    plain, wire = SequenceLibrary(N), SequenceLibrary(N)
+    for i, ep in enumerate(eps):
+        msg = S.encode_episode(ep, layout, f"e{i}")
+        if i != 1:  # packed, as an arm World's states come; episode 1 sparse
+            msg["states"] = [S.encode_state(layout, s, PACKED) for s in ep.states]
+        _, back = S.decode_episode(msg, layout, 2, 10)
+        got = [S.decode_change(S.encode_change(c, layout), layout, 2, 10) for c in wire.ingest(back)]
+        want = [S.decode_change(S.encode_change(c, layout), layout, 2, 10) for c in plain.ingest(ep)]
+        assert [c["op"] for c in got] == [c["op"] for c in want] and got
+        for a, b in zip(got, want):
+            assert [list(x) for x in a.get("states", [])] == [list(x) for x in b.get("states", [])]
+            assert {k: v for k, v in a.items() if k not in ("states", "commands")} == \
+                {k: v for k, v in b.items() if k not in ("states", "commands")}
+    np.testing.assert_array_equal(wire.index.packed_rows(), plain.index.packed_rows())
+    np.testing.assert_array_equal(wire.row_nnz.view, plain.row_nnz.view)
+    assert wire.stats() == plain.stats()
+
+
 def redundant_by_definition(lib, states, commands, kind, source=None):
     """The redundancy rule read straight off the module doc: some stored ``kind`` sequence has a
     suffix of as many events, the same commands and every state matching (and, for a failure,

@@ -24,9 +24,11 @@ def test_goal_kinds_one_state_and_packed_agree():
         StateGoal(tuple(st(3)), 0.93),
         AnyStateGoal((StateGoal(tuple(st(4))), StateGoal(tuple(st(3))))),
     ]
-    for g in goals:
+    for g in [*goals, GoalSet(goals[1:])]:
         assert list(g.mask_packed(rows)) == [g.satisfied(s) for s in states]
-        assert goal_from_dict(g.to_dict(), N) == g
+        assert [g.satisfied_packed(r) for r in rows] == [g.satisfied(s) for s in states]  # one row at a time
+        if not isinstance(g, GoalSet):
+            assert goal_from_dict(g.to_dict(), N) == g
     assert goals[1].satisfied(st(3)) and not goals[1].satisfied(st(3, True))
 
 
