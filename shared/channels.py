@@ -187,21 +187,27 @@ class WireStates(abc.Sequence):
     def __init__(self, layout: ChannelLayout, forms: Sequence[str], datas: Sequence[bytes]):
         self.layout = layout
         self._forms, self._datas = list(forms), list(datas)
-        self._items: list = [None] * len(forms)
-        self._packed = [i for i, f in enumerate(forms) if f == PACKED]
-        self._row_of = {i: k for k, i in enumerate(self._packed)}
-        for i in self._packed:
-            if not isinstance(datas[i], bytes) or len(datas[i]) != layout.n_bytes:
-                layout._decode_at(i, forms[i], datas[i])  # raises, naming it
-        self.rows = np.frombuffer(b"".join(datas[i] for i in self._packed), dtype=np.uint8).reshape(
-            len(self._packed), layout.n_bytes)
+        n, width = len(forms), layout.n_bytes
+        self._items: list = [None] * n
+        if self._forms.count(PACKED) == n:  # an arm World's states: all packed, checked together
+            self._packed, packed_datas = list(range(n)), self._datas
+        else:
+            self._packed = [i for i, f in enumerate(forms) if f == PACKED]
+            packed_datas = [datas[i] for i in self._packed]
+        self._row_of = dict(zip(self._packed, range(len(self._packed))))
+        if not all(type(d) is bytes and len(d) == width for d in packed_datas):
+            for i in self._packed:
+                if not isinstance(datas[i], bytes) or len(datas[i]) != width:
+                    layout._decode_at(i, forms[i], datas[i])  # raises, naming it
+        self.rows = np.frombuffer(b"".join(packed_datas), dtype=np.uint8).reshape(len(self._packed), width)
         stray = np.flatnonzero(self.rows[:, -1] & layout.tail_mask) if len(self._packed) else ()
         if len(stray):
             bad = self._packed[int(stray[0])]
             layout._decode_at(bad, forms[bad], datas[bad])
-        for i, f in enumerate(forms):
-            if f != PACKED:
-                self._items[i] = layout._decode_at(i, f, datas[i])
+        if len(self._packed) < n:
+            for i, f in enumerate(forms):
+                if f != PACKED:
+                    self._items[i] = layout._decode_at(i, f, datas[i])
         self._unpacked = not self._packed
 
     def packed_row(self, i: int) -> np.ndarray | None:

@@ -115,6 +115,8 @@ def unpack(data: bytes, limit: int, *types: str) -> dict[str, Any]:
 def message_type(msg: dict, types: tuple[str, ...]) -> str:
     """The map's ``t`` when it is one of ``types``; otherwise a ``schema`` error that lists them."""
     t = msg.get("t", ...)
+    if t in types:
+        return t
     known = ", ".join(repr(x) for x in types)
     if t is ...:
         raise ProtocolError("schema", f"missing field 't' (the message type; this key takes {known})")
@@ -176,11 +178,18 @@ def decode_state(layout: ChannelLayout, obj: Any, what: str = "state") -> np.nda
 def decode_states(layout: ChannelLayout, objs: list, what: str = "states") -> WireStates:
     """``[decode_state(layout, o, f"{what}[i]") ...]`` as :class:`WireStates`: all checked now,
     the packed ones unpacked together when first read."""
-    for i, obj in enumerate(objs):
-        if not isinstance(obj, dict) or not isinstance(obj.get("f"), str) or not isinstance(obj.get("d"), bytes):
-            raise ProtocolError("schema", f"{what}[{i}] must be a map {{f: form, d: bytes}}")
+    try:  # the common case in two comprehensions; a bad item is then found and named one by one
+        forms, datas = [o["f"] for o in objs], [o["d"] for o in objs]
+        well_formed = all(type(f) is str for f in forms) and all(type(d) is bytes for d in datas)
+    except (TypeError, KeyError):
+        well_formed = False
+    if not well_formed:
+        for i, obj in enumerate(objs):
+            if not isinstance(obj, dict) or not isinstance(obj.get("f"), str) or not isinstance(obj.get("d"), bytes):
+                raise ProtocolError("schema", f"{what}[{i}] must be a map {{f: form, d: bytes}}")
+        forms, datas = [o["f"] for o in objs], [o["d"] for o in objs]  # str and bytes subclasses
     try:
-        return WireStates(layout, [o["f"] for o in objs], [o["d"] for o in objs])
+        return WireStates(layout, forms, datas)
     except ValueError as e:
         raise ProtocolError("schema", f"{what}{e}") from None
 

@@ -51,6 +51,35 @@ def test_restart_recovers_every_acknowledged_episode_and_keeps_the_epoch_chain(t
     assert Engine(WORLD, EngineConfig(data_dir=str(tmp_path))).library.version == state[0]
 
 
+def test_a_snapshot_waits_for_as_much_journal_as_the_last_snapshot(tmp_path):
+    """Snapshots write the whole library: by default one is due only when the journal written
+    since the last is as large as it, so their cost stays in proportion to the journal."""
+    engines = {ratio: Engine(WORLD, EngineConfig(data_dir=str(tmp_path / str(ratio)), snapshot_every=3,
+                                                 snapshot_journal_ratio=ratio)) for ratio in (0.0, 1.0)}
+    taken = {ratio: [] for ratio in engines}
+    for ratio, engine in engines.items():
+        def spy(engine=engine, taken=taken[ratio], write=engine.write_snapshot):
+            j = engine.storage.journal
+            taken.append((j.bytes_since_snapshot, j.snapshot_bytes))
+            return write()
+        engine.write_snapshot = spy
+    for i in range(60):
+        for engine in engines.values():
+            ingest(engine, episode(i))
+    assert len(taken[0.0]) >= 15  # every 3 records
+    assert 2 <= len(taken[1.0]) < len(taken[0.0]) / 2
+    assert all(since >= size for since, size in taken[1.0])  # the journal had caught up each time
+    assert any(since < size for since, size in taken[0.0])
+    engine = engines[1.0]
+    on_disk = engine.storage.journal.bytes_since_snapshot
+    assert on_disk > 0
+    for e in engines.values():
+        e.close(save=False)
+    again = Engine(WORLD, EngineConfig(data_dir=str(tmp_path / "1.0"), snapshot_every=3))
+    assert again.storage.journal.bytes_since_snapshot >= on_disk  # a restart counts the journal it read
+    again.close(save=False)
+
+
 def test_a_second_engine_on_the_same_folder_refuses(tmp_path):
     engine = Engine(WORLD, EngineConfig(data_dir=str(tmp_path)))
     with pytest.raises(SystemExit, match="in use by another engine"):

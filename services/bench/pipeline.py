@@ -50,6 +50,8 @@ def add_arguments(p) -> None:
     p.add_argument("--topology", choices=("one-router", "two-routers"), default="one-router",
                    help="two-routers: also the same run through two routers linked as sites (docs/deploy.md)")
     p.add_argument("--engine-seconds", type=float, default=8.0, help="seconds per engine load test (default: 8)")
+    p.add_argument("--engine-senders", type=int, default=8,
+                   help="ingest queries in flight in the engine load test, as from that many Planners (default: 8)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="end with one JSON line")
     p.add_argument("--out", help="also write the JSON here")
@@ -168,7 +170,7 @@ def synthetic_episodes(n: int, seed: int) -> list[dict]:
     return eps
 
 
-def engine_capacity(seconds: float, seed: int) -> dict:
+def engine_capacity(seconds: float, seed: int, senders: int = 8) -> dict:
     from slearn.services.common.cluster import Cluster
     from slearn.shared import keys
     from slearn.shared import schemas as S
@@ -186,7 +188,7 @@ def engine_capacity(seconds: float, seed: int) -> dict:
         sent = [0]
         lock = threading.Lock()
 
-        def ingest_worker(k: int, stop_at: float):
+        def ingest_worker(k: int, stop_at: float):  # one Planner's sender: one query in flight
             i = k * 64
             while time.monotonic() < stop_at and i + 64 <= len(episodes):
                 batch = episodes[i : i + 64]
@@ -194,10 +196,10 @@ def engine_capacity(seconds: float, seed: int) -> dict:
                     if r.ok is not None:
                         with lock:
                             sent[0] += len(S.unpack(r.ok.payload.to_bytes(), S.Limit.ACK)["ids"])
-                i += 2 * 64
+                i += senders * 64
 
         t0 = time.monotonic()
-        threads = [threading.Thread(target=ingest_worker, args=(k, t0 + seconds)) for k in range(2)]
+        threads = [threading.Thread(target=ingest_worker, args=(k, t0 + seconds)) for k in range(senders)]
         [t.start() for t in threads]
         [t.join() for t in threads]
         ep_rate = sent[0] / (time.monotonic() - t0)
@@ -279,7 +281,8 @@ def main(args) -> int:
         got = cluster_run(args.world, n, args.moves * n, args.seed)
         result["workers"][str(n)], result["workers_cpu_cores"][str(n)] = got["moves_per_s"], got["cores"]
         print(f"{n} worker(s): {got['moves_per_s']:7.1f} moves/s in all, {got['cores']:.2f} cores busy", flush=True)
-    result.update(engine_capacity(args.engine_seconds, args.seed))
+    result.update(engine_capacity(args.engine_seconds, args.seed, args.engine_senders))
+    result["engine_senders"] = args.engine_senders
     print(f"engine: {result['engine_episodes_per_s']:.0f} episodes/s ingested (journaled), "
           f"{result['engine_matches_per_s']:.0f} matches/s at {result['engine_library_states']} states", flush=True)
     per_worker = result["inproc_moves_per_s"] / 10  # episodes/s of one worker, 10-move tasks at worst

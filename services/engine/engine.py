@@ -51,7 +51,12 @@ class EngineConfig:
     data_dir: str | None = "runs/engine"
     """Journal and snapshots live here; None keeps the library in memory only."""
     snapshot_every: int = 2000
-    """Journal records between two snapshots."""
+    """Journal records between two snapshots, at least."""
+    snapshot_journal_ratio: float = 1.0
+    """A snapshot is also not due before the journal written since the last one is this many
+    times that snapshot's size: writing snapshots then costs at most as many bytes as the
+    journal, however large the library grows, and a restart reads at most as much journal as
+    snapshot (0: every ``snapshot_every`` records)."""
     fsync: bool = True
     """fsync the journal before acknowledging (off only for benchmarks)."""
     history: int = 100_000

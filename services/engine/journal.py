@@ -71,6 +71,10 @@ class Stored:
     damaged: list[Path] = field(default_factory=list)
     unfinished: list[str] = field(default_factory=list)
     """Segments whose last record was cut short by a crash (never acknowledged: not a loss)."""
+    snapshot_bytes: int = 0
+    """Size of the base snapshot's file."""
+    journal_bytes: int = 0
+    """Size of the journal segments read after it."""
 
     @property
     def first_lost(self) -> int | None:
@@ -91,6 +95,10 @@ class Journal:
         self.next_lsn = 0
         self.committed_lsn = 0
         self.snapshot_lsn = 0
+        self.snapshot_bytes = 0
+        """Size of the newest snapshot."""
+        self.bytes_since_snapshot = 0
+        """Journal bytes committed after it."""
         self.broken: str | None = None
 
     def lock(self) -> None:
@@ -136,7 +144,7 @@ class Journal:
         for lsn, path in reversed(self._numbered(_SNAPSHOT)):
             doc = read_snapshot_file(path)
             if doc is not None and doc.get("lsn") == lsn:
-                out.snapshot, out.snapshot_lsn = doc, lsn
+                out.snapshot, out.snapshot_lsn, out.snapshot_bytes = doc, lsn, path.stat().st_size
                 break
             log.error("snapshot %s fails its checksum: falling back to the one before it and the journal", path.name)
             out.damaged.append(path)
@@ -146,6 +154,7 @@ class Journal:
             if i + 1 < len(segments) and segments[i + 1][0] <= out.snapshot_lsn:
                 continue  # every record in it is in the snapshot
             data = path.read_bytes()
+            out.journal_bytes += len(data)
             records, damage, unfinished = scan(data)
             if unfinished:
                 out.unfinished.append(path.name)
@@ -194,12 +203,13 @@ class Journal:
 
     # -- writing ----------------------------------------------------------------------
 
-    def start(self, next_lsn: int, snapshot_lsn: int) -> None:
-        """Number new records from ``next_lsn``; they go to a new segment; drop stale temp files."""
+    def start(self, stored: Stored) -> None:
+        """Number new records after what :meth:`read` found; they go to a new segment; drop stale temp files."""
         for p in self.dir.glob("*.tmp"):
             p.unlink(missing_ok=True)
-        self.next_lsn = self.committed_lsn = next_lsn
-        self.snapshot_lsn = snapshot_lsn
+        self.next_lsn = self.committed_lsn = stored.next_lsn
+        self.snapshot_lsn, self.snapshot_bytes = stored.snapshot_lsn, stored.snapshot_bytes
+        self.bytes_since_snapshot = stored.journal_bytes
 
     def append(self, record: dict) -> int:
         """Buffer one record (numbered here); nothing is durable before :meth:`commit`."""
@@ -238,6 +248,7 @@ class Journal:
             self._cut_back()
             raise
         self._size += len(self._pending)
+        self.bytes_since_snapshot += len(self._pending)
         self._pending.clear()
         self.committed_lsn = self.next_lsn
 
@@ -282,7 +293,7 @@ class Journal:
         if not snapshot_verifies(path):
             raise OSError(f"snapshot {path.name} does not verify after writing it")
         self._close_segment()  # the next record starts a segment of its own
-        self.snapshot_lsn = lsn
+        self.snapshot_lsn, self.snapshot_bytes, self.bytes_since_snapshot = lsn, path.stat().st_size, 0
         snaps = self._numbered(_SNAPSHOT)
         keep_from = snaps[-KEEP_SNAPSHOTS][0] if len(snaps) >= KEEP_SNAPSHOTS else 0
         segments = self._numbered(_SEGMENT)

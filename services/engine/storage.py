@@ -175,7 +175,7 @@ class Storage:
                           names, self.journal.dir / "quarantine")
         start = state.good_version if state.good_version is not None else state.library.version
         epoch = self.epochs.begin(start)
-        self.journal.start(stored.next_lsn, stored.snapshot_lsn)
+        self.journal.start(stored)
         self._epoch_record = {"t": "epoch", "epoch": epoch, "start": start, "version": state.library.version}
         self._epoch_lsn = self.journal.append(self._epoch_record)
         try:
@@ -250,7 +250,9 @@ class Storage:
         log.warning("storage is writable again: accepting episodes")
 
     def snapshot_due(self) -> bool:
-        return (self.ok and self.journal.records_since_snapshot >= self.config.snapshot_every
+        j = self.journal
+        return (self.ok and j.records_since_snapshot >= self.config.snapshot_every
+                and j.bytes_since_snapshot >= self.config.snapshot_journal_ratio * j.snapshot_bytes
                 and time.monotonic() >= self._snapshot_retry_at)
 
     def snapshot(self, doc: dict) -> Path | None:
