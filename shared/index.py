@@ -200,10 +200,22 @@ class _RowStore:
 
     def overlaps(self, state: np.ndarray, rows) -> np.ndarray:
         """N_s of the state with each given row (removed rows included), for ranking."""
-        q = self._pack(self._check(state))
+        return self._overlaps(self._pack(self._check(state)), self._rows(rows))
+
+    def overlaps_packed(self, row: np.ndarray, rows) -> np.ndarray:
+        """:meth:`overlaps` of a state given as its packed bits (``n_bytes`` uint8, as
+        :meth:`packed_rows` holds them): no unpacking, no packing again."""
+        q = np.zeros(self._stride, np.uint8)
+        q[: self.n_bytes] = row
+        return self._overlaps(q, self._rows(rows))
+
+    def _rows(self, rows) -> np.ndarray:
         rows = np.asarray(rows, dtype=np.int64).ravel()
         if rows.size and (rows.min() < 0 or rows.max() >= self.n_rows):
             raise IndexError("row id outside 0 .. n_rows - 1")
+        return rows
+
+    def _overlaps(self, q: np.ndarray, rows: np.ndarray) -> np.ndarray:
         return np.bitwise_count(self._packed.view[rows] & q).sum(axis=1, dtype=np.int64)
 
     # -- helpers ----------------------------------------------------------------------
@@ -347,13 +359,9 @@ class SimilarityIndex(_RowStore):
         if not self._nb.pack_states(sizes, channels, self.n_channels, block):
             raise ValueError(f"a state must be strictly increasing channel indices in [0, {self.n_channels})")
 
-    def overlaps(self, state: np.ndarray, rows) -> np.ndarray:
+    def _overlaps(self, q: np.ndarray, rows: np.ndarray) -> np.ndarray:
         if self._nb is None:
-            return super().overlaps(state, rows)
-        rows = np.asarray(rows, dtype=np.int64).ravel()
-        if rows.size and (rows.min() < 0 or rows.max() >= self.n_rows):
-            raise IndexError("row id outside 0 .. n_rows - 1")
-        q = self._pack(self._check(state))
+            return super()._overlaps(q, rows)
         return self._nb.overlaps(self._words(), rows, q.view(np.uint64))
 
     def walk_parts(self):

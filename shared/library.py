@@ -248,12 +248,17 @@ class SequenceLibrary:
             return False
         cand = np.fromiter(rows, np.int64, len(rows))
         cand = cand[self.row_left.view[cand] == len(commands)]  # a hash collision of another length
-        for k, state in enumerate(states):
+        packed = states.packed_rows() if isinstance(states, WireStates) else None  # compared as they came
+        sizes = None if packed is None else np.bitwise_count(packed).sum(axis=1, dtype=np.int64)
+        for k in range(len(states)):
             if not cand.size:
                 return False
             step = cand + k
-            shared = self.index.overlaps(state, step)
-            m = np.minimum(len(state), self.row_nnz.view[step])
+            if packed is None:
+                shared, size = self.index.overlaps(states[k], step), len(states[k])
+            else:
+                shared, size = self.index.overlaps_packed(packed[k], step), sizes[k]
+            m = np.minimum(size, self.row_nnz.view[step])
             cand = cand[overlap_matches(shared, m, self.config.duplicate_threshold)]
         for r in cand.tolist():
             seq = self.sequences[int(self.row_seq.view[r])]

@@ -213,6 +213,8 @@ def test_packed_states_add_as_the_states_do(cls):
     np.testing.assert_array_equal(two.sizes(range(300)), one.sizes(range(300)))
     for q in ArmLikeStates(seed=3).states(20) + states[:5]:
         np.testing.assert_array_equal(one.query(q), two.query(q))
+        rows = np.arange(0, 300, 7)
+        np.testing.assert_array_equal(two.overlaps_packed(pack(q, layout.size), rows), one.overlaps(q, rows))
     for bad in (np.zeros((1, layout.n_bytes - 1), np.uint8), np.zeros((1, layout.n_bytes), np.int16),
                 np.full((1, layout.n_bytes), 0xFF, np.uint8)):  # too narrow, not bytes, bits past the last channel
         with pytest.raises(ValueError):

@@ -169,7 +169,9 @@ def test_an_episode_from_the_wire_makes_the_same_changes_and_library():
 
     layout = ChannelLayout([("all", N - 1), ("goal", 1)])
     eps = [episode([1, 2, 3, 4], [5, 6, 7]), episode([5, 6, 4], [1, 2]),
-           episode([1, 2, 3, 9], [5, 6, 7], goal=False, plans=[PlanOutcome(0, 0, 0, 3, 3, False)])]
+           episode([1, 2, 3, 9], [5, 6, 7], goal=False, plans=[PlanOutcome(0, 0, 0, 3, 3, False)]),
+           episode([1, 2, 3, 4], [5, 6, 7]), episode([2, 3, 4], [6, 7]),  # redundant: a stored trail, a suffix of it
+           episode([1, 2, 8, 4], [5, 6, 7])]  # the same commands, a state that does not match: appended
     plain, wire = SequenceLibrary(N), SequenceLibrary(N)
     for i, ep in enumerate(eps):
         msg = S.encode_episode(ep, layout, f"e{i}")
@@ -178,11 +180,12 @@ def test_an_episode_from_the_wire_makes_the_same_changes_and_library():
         _, back = S.decode_episode(msg, layout, 2, 10)
         got = [S.decode_change(S.encode_change(c, layout), layout, 2, 10) for c in wire.ingest(back)]
         want = [S.decode_change(S.encode_change(c, layout), layout, 2, 10) for c in plain.ingest(ep)]
-        assert [c["op"] for c in got] == [c["op"] for c in want] and got
+        assert [c["op"] for c in got] == [c["op"] for c in want] and bool(got) == (i not in (3, 4))
         for a, b in zip(got, want):
             assert [list(x) for x in a.get("states", [])] == [list(x) for x in b.get("states", [])]
             assert {k: v for k, v in a.items() if k not in ("states", "commands")} == \
                 {k: v for k, v in b.items() if k not in ("states", "commands")}
+    assert wire.counters.redundant_success == 2
     np.testing.assert_array_equal(wire.index.packed_rows(), plain.index.packed_rows())
     np.testing.assert_array_equal(wire.row_nnz.view, plain.row_nnz.view)
     assert wire.stats() == plain.stats()
