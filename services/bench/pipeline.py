@@ -39,6 +39,10 @@ import numpy as np
 TICK = os.sysconf("SC_CLK_TCK")
 
 
+ENGINE_SENDERS = 8
+"""Ingest queries in flight in the Engine's load test: one per Planner's sender."""
+
+
 def add_arguments(p) -> None:
     p.add_argument("--world", choices=("arm", "planar"), default="arm",
                    help="arm (in the kinematic motion, so that the hop shows) or planar (default: arm)")
@@ -50,8 +54,9 @@ def add_arguments(p) -> None:
     p.add_argument("--topology", choices=("one-router", "two-routers"), default="one-router",
                    help="two-routers: also the same run through two routers linked as sites (docs/deploy.md)")
     p.add_argument("--engine-seconds", type=float, default=8.0, help="seconds per engine load test (default: 8)")
-    p.add_argument("--engine-senders", type=int, default=8,
-                   help="ingest queries in flight in the engine load test, as from that many Planners (default: 8)")
+    p.add_argument("--engine-senders", type=int, default=ENGINE_SENDERS,
+                   help=f"ingest queries in flight in the engine load test, as from that many Planners "
+                        f"(default: {ENGINE_SENDERS})")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="end with one JSON line")
     p.add_argument("--out", help="also write the JSON here")
@@ -170,7 +175,7 @@ def synthetic_episodes(n: int, seed: int) -> list[dict]:
     return eps
 
 
-def engine_capacity(seconds: float, seed: int, senders: int = 8) -> dict:
+def engine_capacity(seconds: float, seed: int, senders: int = ENGINE_SENDERS) -> dict:
     from slearn.services.common.cluster import Cluster
     from slearn.shared import keys
     from slearn.shared import schemas as S
