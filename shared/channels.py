@@ -190,12 +190,13 @@ class WireStates(abc.Sequence):
         n, width = len(forms), layout.n_bytes
         self._items: list = [None] * n
         if self._forms.count(PACKED) == n:  # an arm World's states: all packed, checked together
-            self._packed, packed_datas = list(range(n)), self._datas
+            self._packed, self._row_of, packed_datas = range(n), None, self._datas
         else:
             self._packed = [i for i, f in enumerate(forms) if f == PACKED]
+            self._row_of = dict(zip(self._packed, range(len(self._packed))))
             packed_datas = [datas[i] for i in self._packed]
-        self._row_of = dict(zip(self._packed, range(len(self._packed))))
-        if not all(type(d) is bytes and len(d) == width for d in packed_datas):
+        if packed_datas and not (min(map(len, packed_datas)) == max(map(len, packed_datas)) == width
+                                 and all(type(d) is bytes for d in packed_datas)):
             for i in self._packed:
                 if not isinstance(datas[i], bytes) or len(datas[i]) != width:
                     layout._decode_at(i, forms[i], datas[i])  # raises, naming it
@@ -210,9 +211,20 @@ class WireStates(abc.Sequence):
                     self._items[i] = layout._decode_at(i, f, datas[i])
         self._unpacked = not self._packed
 
+    @classmethod
+    def packed(cls, layout: ChannelLayout, datas: list[bytes], rows: np.ndarray) -> WireStates:
+        """States that all came packed and are already checked: ``datas`` as they came, ``rows``
+        the same bytes as a ``(len, n_bytes)`` array (a batch's episodes checked together,
+        :func:`slearn.shared.schemas.decode_episodes`)."""
+        ws = object.__new__(cls)
+        ws.layout, ws._forms, ws._datas, ws.rows = layout, [PACKED] * len(datas), datas, rows
+        ws._items, ws._packed, ws._row_of, ws._unpacked = [None] * len(datas), range(len(datas)), None, not datas
+        return ws
+
     def packed_row(self, i: int) -> np.ndarray | None:
         """State ``i`` as its packed bits (one row of ``ceil(size / 8)`` bytes), None if it came sparse."""
-        k = self._row_of.get(range(len(self))[i])
+        i = range(len(self))[i]
+        k = i if self._row_of is None else self._row_of.get(i)
         return None if k is None else self.rows[k]
 
     def wire(self) -> list[tuple[str, bytes]]:
@@ -229,21 +241,24 @@ class WireStates(abc.Sequence):
 
     def __getitem__(self, i):
         if isinstance(i, slice):  # a trail of the episode: still the wire's states
-            return self._part(range(len(self))[i])
+            return self._part(i)
         if not self._unpacked:
             for k, state in zip(self._packed, unpack_rows(self.rows, self.layout.size, self.layout.dtype)):
                 self._items[k] = state
             self._unpacked = True
         return self._items[i]
 
-    def _part(self, picked: range) -> WireStates:
+    def _part(self, sl: slice) -> WireStates:
         part = object.__new__(WireStates)
         part.layout = self.layout
-        part._forms, part._datas = [self._forms[i] for i in picked], [self._datas[i] for i in picked]
-        part._items = [self._items[i] for i in picked]
-        part._packed = [k for k, i in enumerate(picked) if i in self._row_of]
-        part._row_of = {k: j for j, k in enumerate(part._packed)}
-        part.rows = self.rows[[self._row_of[i] for i in picked if i in self._row_of]]
+        part._forms, part._datas, part._items = self._forms[sl], self._datas[sl], self._items[sl]
+        if self._row_of is None:  # all packed: the rows are the states
+            part._packed, part._row_of, part.rows = range(len(part._items)), None, self.rows[sl]
+        else:
+            picked = range(len(self))[sl]
+            part._packed = [k for k, i in enumerate(picked) if i in self._row_of]
+            part._row_of = {k: j for j, k in enumerate(part._packed)}
+            part.rows = self.rows[[self._row_of[i] for i in picked if i in self._row_of]]
         part._unpacked = self._unpacked or not part._packed
         return part
 

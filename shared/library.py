@@ -423,27 +423,30 @@ class SequenceLibrary:
         With ``packed`` each add carries ``packed_states`` (the index's packed rows as bytes)
         instead of sparse ``states``: no unpacking, for the Engine's snapshots of a large library.
         """
-        rows = self.index.packed_rows()
-        adds = []
-        for seq in sorted(self.sequences.values(), key=lambda s: s.id):
-            add = {
-                "op": "add",
-                "id": seq.id,
-                "kind": seq.kind,
-                "commands": seq.commands,
-                "weight": seq.weight,
-                "successes": seq.successes,
-                "failures": seq.failures,
-                "source": seq.source,
-                "source_offset": seq.source_offset,
-                "worker": seq.worker,
-            }
-            if packed:
-                add["packed_states"] = [rows[int(r)].tobytes() for r in seq.rows]
-            else:
-                add["states"] = self.states_of(seq)
-            adds.append(add)
+        rows = self.index.packed_rows() if packed else None
+        adds = [self.add_of(seq, rows) for seq in sorted(self.sequences.values(), key=lambda s: s.id)]
         return {"version": self.version, "next_id": self.next_id, "sequences": adds, "counters": vars(self.counters)}
+
+    def add_of(self, seq: Sequence, packed_rows: np.ndarray | None = None) -> dict[str, Any]:
+        """The add change that rebuilds ``seq`` as it is now; with ``packed_rows`` (the index's
+        :meth:`packed_rows`) its states as ``packed_states`` bytes, else as sparse ``states``."""
+        add = {
+            "op": "add",
+            "id": seq.id,
+            "kind": seq.kind,
+            "commands": seq.commands,
+            "weight": seq.weight,
+            "successes": seq.successes,
+            "failures": seq.failures,
+            "source": seq.source,
+            "source_offset": seq.source_offset,
+            "worker": seq.worker,
+        }
+        if packed_rows is not None:
+            add["packed_states"] = [packed_rows[int(r)].tobytes() for r in seq.rows]
+        else:
+            add["states"] = self.states_of(seq)
+        return add
 
     @classmethod
     def from_snapshot(cls, snap: dict[str, Any], n_channels: int, config: LibraryConfig | None = None, **kw):

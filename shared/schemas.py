@@ -265,8 +265,12 @@ def reaches(goals: GoalSet, states: WireStates) -> bool:
     return goals.satisfied_packed(row) if row is not None else goals.satisfied(states[-1])
 
 
-def decode_episode(msg: dict, layout: ChannelLayout, n_actuators: int, n_magnitudes: int, max_moves: int = 1000):
+def decode_episode(msg: dict, layout: ChannelLayout, n_actuators: int, n_magnitudes: int, max_moves: int = 1000,
+                   states: WireStates | None = None, commands: np.ndarray | None = None):
     """An (episode id, Episode) from a validated map.
+
+    ``states`` and ``commands``, when given, are the map's own, already checked
+    (:func:`decode_episodes` checks a batch's together).
 
     ``goal`` is checked against the episode's last state: true exactly when the episode made
     a move and its last state satisfies the goals in force (:func:`episode_goals`), as a
@@ -285,9 +289,11 @@ def decode_episode(msg: dict, layout: ChannelLayout, n_actuators: int, n_magnitu
     states_raw = field(msg, "states", list)
     if not 1 <= len(states_raw) <= max_moves + 1:
         raise ProtocolError("schema", f"an episode holds 1 to {max_moves + 1} states")
-    states = decode_states(layout, states_raw)
+    if states is None:
+        states = decode_states(layout, states_raw)
     n = len(states) - 1
-    commands = decode_commands(field(msg, "commands", bytes), n, n_actuators, n_magnitudes)
+    if commands is None:
+        commands = decode_commands(field(msg, "commands", bytes), n, n_actuators, n_magnitudes)
     plans = []
     for i, p in enumerate(field(msg, "plans", list, [])):
         if (not isinstance(p, list) or len(p) != 6 or not all(isinstance(x, int) and not isinstance(x, bool) for x in p[:5])
@@ -310,6 +316,61 @@ def decode_episode(msg: dict, layout: ChannelLayout, n_actuators: int, n_magnitu
                             + ("" if "goals" in msg else " (the goal flag: the episode names no goals)"))
     ep = Episode(states, commands, goal, plans, worker, number(msg, "progress", 0, 100, 0.0))
     return ep_id, ep
+
+
+def decode_episodes(items: list, layout: ChannelLayout, n_actuators: int, n_magnitudes: int,
+                    max_moves: int = 1000) -> list:
+    """``decode_episode`` of each item of a batch: an (episode id, Episode), or the ProtocolError
+    that rejects it. The states and commands of every item that sends them all packed and well
+    formed are checked together, in one pass over the batch; the others (and any that pass
+    cannot accept) are decoded alone, which names what is wrong."""
+    checked = _wire_checked_together(items, layout, n_actuators, n_magnitudes, max_moves)
+    out: list = []
+    for k, item in enumerate(items):
+        try:
+            if not isinstance(item, dict):
+                raise ProtocolError("schema", "an episode must be a map")
+            out.append(decode_episode(item, layout, n_actuators, n_magnitudes, max_moves, *checked.get(k, (None, None))))
+        except ProtocolError as e:
+            out.append(e)
+    return out
+
+
+def _wire_checked_together(items: list, layout: ChannelLayout, n_actuators: int, n_magnitudes: int,
+                           max_moves: int) -> dict[int, tuple[WireStates, np.ndarray]]:
+    """For the items whose states all came packed with the layout's width and whose commands
+    have the right length: item index -> (states, commands), checked as decode_states and
+    decode_commands check them (no bit past the last channel, magnitudes in range)."""
+    width, picked, datas, cmds, sizes = layout.n_bytes, [], [], [], []
+    for k, item in enumerate(items):
+        try:
+            objs, c = item["states"], item["commands"]
+            if (type(objs) is not list or type(c) is not bytes or not 1 <= len(objs) <= max_moves + 1
+                    or len(c) != (len(objs) - 1) * n_actuators or not all(o["f"] == PACKED for o in objs)):
+                continue
+            d = [o["d"] for o in objs]
+        except (TypeError, KeyError, AttributeError):
+            continue
+        if all(type(x) is bytes and len(x) == width for x in d):
+            picked.append(k)
+            datas.append(d)
+            cmds.append(c)
+            sizes.append(len(d))
+    if not picked:
+        return {}
+    rows = np.frombuffer(b"".join([x for d in datas for x in d]), dtype=np.uint8).reshape(-1, width)
+    commands = np.frombuffer(b"".join(cmds), dtype=np.uint8)
+    ends = np.cumsum(sizes)
+    cmd_ends = (ends - np.arange(1, len(sizes) + 1)) * n_actuators  # an episode of s states has s - 1 commands
+    bad = set(np.searchsorted(ends, np.flatnonzero(rows[:, -1] & layout.tail_mask), side="right").tolist())
+    bad.update(np.searchsorted(cmd_ends, np.flatnonzero(commands >= n_magnitudes), side="right").tolist())
+    commands = commands.astype(np.int64)
+    out, a, c0 = {}, 0, 0
+    for j, (k, b, c1) in enumerate(zip(picked, ends.tolist(), cmd_ends.tolist())):
+        if j not in bad:
+            out[k] = (WireStates.packed(layout, datas[j], rows[a:b]), commands[c0:c1].reshape(-1, n_actuators))
+        a, c0 = b, c1
+    return out
 
 
 # -- the pool's curriculum (Engine -> Planners) ----------------------------------------

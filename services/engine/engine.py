@@ -30,7 +30,7 @@ import numpy as np
 from slearn.services.engine.epochs import Epochs
 from slearn.services.engine.storage import Storage
 from slearn.shared import schemas as S
-from slearn.shared.channels import ChannelLayout
+from slearn.shared.channels import ChannelLayout, WireStates
 from slearn.shared.curriculum import Curriculum, CurriculumConfig
 from slearn.shared.goals import GoalSet, flag_goal
 from slearn.shared.library import LibraryConfig, SequenceLibrary
@@ -94,6 +94,9 @@ class Engine:
         self.started = time.time()
         self._views: OrderedDict[str, GoalView] = OrderedDict()
         self._frozen: tuple[int, int, list[dict]] | None = None  # version, next_id, encoded adds
+        self._adds: dict[int, dict] = {}
+        """Each sequence of the last frozen copy as an encoded add: the next copy encodes only the
+        sequences added since, and sets every sequence's weight of the moment."""
         self.default_goals = flag_goal(self.layout.offset("goal")) if "goal" in self.layout else None
         self.epochs = Epochs()
         """The library's history: replicas whose (epoch, version) it does not hold reload."""
@@ -119,7 +122,7 @@ class Engine:
         self.library, self.seen, self.history = state.library, state.seen, state.history
         self.curriculum = state.curriculum
         self._views.clear()
-        self._frozen = None
+        self._frozen, self._adds = None, {}
 
     def tick(self) -> None:
         """Called by the service every few hundred ms: retry failed storage, take a due snapshot."""
@@ -213,12 +216,12 @@ class Engine:
                 replies.append(self._error("ingest", e))
                 continue
             acked, duplicates, rejected = [], [], []
-            for item in items:
+            decoded = S.decode_episodes(items, self.layout, self.n_actuators, self.n_magnitudes, self.max_commands)
+            for item, result in zip(items, decoded):
                 try:
-                    if not isinstance(item, dict):
-                        raise S.ProtocolError("schema", "an episode must be a map")
-                    ep_id, episode = S.decode_episode(item, self.layout, self.n_actuators, self.n_magnitudes,
-                                                      self.max_commands)
+                    if isinstance(result, S.ProtocolError):
+                        raise result
+                    ep_id, episode = result
                     self._check_plans(episode)
                 except S.ProtocolError as e:
                     if not batch:
@@ -252,9 +255,12 @@ class Engine:
                                       f"the {len(seq.commands)} commands of sequence {po.seq_id}")
 
     def _ingest(self, ep_id: str, episode) -> list[dict]:
-        changes = [S.encode_change(c, self.layout) for c in self.library.ingest(episode)]
-        for i, enc in enumerate(changes):
+        made = self.library.ingest(episode)
+        changes = [S.encode_change(c, self.layout) for c in made]
+        for i, (change, enc) in enumerate(zip(made, changes)):
             self.history.append((self.library.version - len(changes) + 1 + i, enc))
+            if change["op"] == "add" and isinstance(change["states"], WireStates) and change["states"].packed_rows() is not None:
+                self._adds[change["id"]] = enc  # came packed: already what the next frozen copy encodes
         self._remember(ep_id)
         self.counts["episodes"] += 1
         moves = len(episode.states) - 1
@@ -284,9 +290,15 @@ class Engine:
 
     def _frozen_copy(self) -> list[dict]:
         if self._frozen is None or self._frozen[0] != self.library.version:
-            snap = self.library.snapshot(packed=True)
-            adds = [S.encode_change(a, self.layout) for a in snap["sequences"]]
-            self._frozen = (self.library.version, self.library.next_id, adds)
+            lib, rows, encoded, adds = self.library, None, {}, []
+            for seq_id in sorted(lib.sequences):
+                seq, enc = lib.sequences[seq_id], self._adds.get(seq_id)
+                if enc is None:  # new since the last copy: its states packed, as the index holds them
+                    rows = lib.index.packed_rows() if rows is None else rows
+                    enc = S.encode_change(lib.add_of(seq, rows), self.layout)
+                encoded[seq_id] = enc
+                adds.append({**enc, "weight": seq.weight, "successes": seq.successes, "failures": seq.failures})
+            self._frozen, self._adds = (lib.version, lib.next_id, adds), encoded
         return self._frozen[2]
 
     def snapshot(self, payload: bytes) -> bytes:
