@@ -15,6 +15,7 @@ single arm does. One World alone is the same under both.
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
 from dataclasses import dataclass
 
@@ -64,14 +65,26 @@ class Curriculum:
         reached them when ``reached``; the new p."""
         c, window = self.config, self._window
         p, n_s = self.p, self.n_s
-        alpha, n_t, cap, lo, hi, full = c.alpha, c.n_t, 2 * c.n_t, c.p_min, c.p_max, window.maxlen
+        alpha, n_t, cap, lo, hi = c.alpha, c.n_t, 2 * c.n_t, c.p_min, c.p_max
         last = moves - 1 if reached else -1
+        # Move i pushes the window's oldest flag out once the window is full: the old flags in
+        # order, then this episode's own, which are misses (its one success comes last).
+        free = window.maxlen - len(window)
+        leaving = [False] * min(free, moves) + list(itertools.islice(window, 0, max(0, moves - free)))
+        leaving += [False] * (moves - len(leaving))
+        delta = alpha * (min(n_s, cap) - n_t)
         for i in range(moves):  # the Engine runs this for every pooled move: step(), inlined
-            if len(window) == full and window[0]:
-                n_s -= 1
-            window.append(i == last)
-            n_s += i == last
-            p = min(max(p + alpha * (min(n_s, cap) - n_t), lo), hi)
+            if leaving[i] or i == last:
+                n_s += (i == last) - leaving[i]
+                delta = alpha * (min(n_s, cap) - n_t)
+            p += delta
+            if p < lo:
+                p = lo
+            elif p > hi:
+                p = hi
+        if moves:
+            window.extend(itertools.repeat(False, moves - 1))
+            window.append(reached)
         self.p, self.n_s = p, n_s
         self.moves += moves
         return p

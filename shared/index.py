@@ -296,6 +296,7 @@ class SimilarityIndex(_RowStore):
         segment_rows: int = 131072,
         split_iterations: int = 1,
         backend: str = "auto",
+        background: bool = False,
     ):
         super().__init__(n_channels, threshold, pad=8)  # rows as whole uint64 words
         if not (leaf_size >= 1 and 1 <= flush_rows <= segment_rows):
@@ -308,6 +309,10 @@ class SimilarityIndex(_RowStore):
         # Rows [0, small_start) are in big trees, [small_start, tail_start) in small ones,
         # [tail_start, n_rows) in the tail.
         self._small_start = self._tail_start = 0
+        self.background = bool(background)
+        """Build trees on a thread of their own (numba's builds release the GIL), one at a time:
+        the tail stays scanned until the tree is in, so no result changes (the Engine's)."""
+        self._pending: tuple | None = None  # (future, forest, row ids, merge, end of the rows built)
 
     @property
     def backend(self) -> str:
@@ -320,6 +325,7 @@ class SimilarityIndex(_RowStore):
         empty states match nothing; the default threshold is the build threshold and a
         lower one raises ValueError.
         """
+        self._install_built()
         req = self._req(threshold)
         q, qp, qd = self.query_bits(state)
         if q.size == 0 or self.n_rows == 0:
@@ -368,6 +374,7 @@ class SimilarityIndex(_RowStore):
         """What a walk over every row needs: the forests (big, small), the first tail row,
         and the packed rows as words, their sizes and the live mask. Views, valid until
         the next add; for plan selection's own walk (:mod:`slearn.shared.plans_numba`)."""
+        self._install_built()
         return (self._big, self._small), self._tail_start, self._words(), self._sizes.view, self._live.view
 
     def info(self) -> dict:
@@ -387,31 +394,70 @@ class SimilarityIndex(_RowStore):
 
     def _after_add(self) -> None:
         """Turn a long enough tail into trees; each row is built at most twice."""
-        while self.n_rows - self._tail_start >= self.flush_rows:
+        self._install_built()
+        while self._pending is None and self.n_rows - self._tail_start >= self.flush_rows:
             end = min(self.n_rows, self._small_start + self.segment_rows)
             if end - self._small_start >= self.segment_rows:
                 # The small trees and the tail make one big tree (straight away in a bulk load).
-                self._small.clear()
-                self._build(self._big, self._small_start, end)
-                self._small_start = self._tail_start = end
+                self._build(self._big, self._small_start, end, merge=True)
             else:
-                self._build(self._small, self._tail_start, end)
-                self._tail_start = end
+                self._build(self._small, self._tail_start, end, merge=False)
 
-    def _build(self, forest: _Forest, lo: int, hi: int) -> None:
+    def _build(self, forest: _Forest, lo: int, hi: int, merge: bool) -> None:
+        """Build rows [lo, hi) into ``forest`` (with ``merge`` the big one, in place of the small
+        trees); in the background the tree goes in at a later add or query, once it is done."""
         ids = np.arange(lo, hi)
         keep = (self._sizes.view[lo:hi] > 0) & self._live_mask(lo, hi)  # the others never match
         ids = ids[keep]
+        words, sizes = self._packed.view[ids], self._sizes.view[ids]  # copies: the builder's own
         if ids.size == 0:
-            return
-        sizes = self._sizes.view[ids]
-        if self._nb is None:
-            tree = build_tree(self._packed.view[ids], sizes, self.n_channels, self.leaf_size,
-                              self.split_iterations, self._ent_dtype)
+            tree = None
+        elif self._nb is None:
+            tree = build_tree(words, sizes, self.n_channels, self.leaf_size, self.split_iterations, self._ent_dtype)
         else:
-            tree = self._nb.build_tree(self._words()[ids], sizes, self.n_channels, self.leaf_size,
-                                       self.split_iterations, np.empty(0, self._ent_dtype))
-        forest.add(tree, ids)
+            args = (words.view(np.uint64), sizes, self.n_channels, self.leaf_size, self.split_iterations,
+                    np.empty(0, self._ent_dtype))
+            if self.background:
+                self._pending = (_builder().submit(self._nb.build_tree, *args), forest, ids, merge, hi)
+                return
+            tree = self._nb.build_tree(*args)
+        self._put(tree, forest, ids, merge, hi)
+
+    def _put(self, tree, forest: _Forest, ids: np.ndarray, merge: bool, hi: int) -> None:
+        if merge:
+            self._small.clear()
+            self._small_start = hi
+        if tree is not None:
+            forest.add(tree, ids)
+        self._tail_start = hi
+
+    def _install_built(self) -> None:
+        """Put a finished background tree in, and start the next build that the tail calls for."""
+        if self._pending is None or not self._pending[0].done():
+            return
+        future, forest, ids, merge, hi = self._pending
+        self._pending = None
+        self._put(future.result(), forest, ids, merge, hi)
+        self._after_add()
+
+    def wait_built(self) -> None:
+        """Wait for every background build that the rows so far call for (tests, benchmarks)."""
+        while self._pending is not None:
+            self._pending[0].result()
+            self._install_built()
+
+
+_BUILDER = None
+
+
+def _builder():
+    """The one thread that builds trees in the background, for every index of the process."""
+    global _BUILDER
+    if _BUILDER is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _BUILDER = ThreadPoolExecutor(max_workers=1, thread_name_prefix="index-build")
+    return _BUILDER
 
 
 def _numba_kernels(backend: str):

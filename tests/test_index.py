@@ -104,6 +104,29 @@ def test_matches_brute_force_numba(seed):
     run_scenario(seed, "numba", int(rng.integers(50, 900)), n_channels, build_t, params)
 
 
+@pytest.mark.parametrize("seed", range(8))
+def test_background_builds_change_no_result(seed):
+    """The Engine's index builds its trees on another thread; queried at any moment (a build
+    running, just done, or waited for) it answers as the brute force does, and the trees
+    do go in."""
+    rng = np.random.default_rng(3000 + seed)
+    n_channels = int(rng.choice([64, 700, 4141]))
+    index = SimilarityIndex(n_channels, 0.93, background=True, **SMALL)
+    oracle = BruteForceIndex(n_channels, 0.93)
+    states = random_states(rng, 600, n_channels)
+    for k, s in enumerate(states):
+        assert index.add(s) == oracle.add(s)
+        if k % 7 == 0:
+            index.remove(k // 2)
+            oracle.remove(k // 2)
+        if k % 50 == 0:
+            check_same(index, oracle, queries_for(rng, states[: k + 1], n_channels, k=3), [0.93, 1.0])
+    index.wait_built()
+    info = index.info()
+    assert info["tail_rows"] < SMALL["flush_rows"] and info["big_trees"] + info["small_trees"] > 0
+    check_same(index, oracle, queries_for(rng, states, n_channels), [0.93, 0.97])
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_matches_brute_force_numpy(seed):
     rng = np.random.default_rng(2000 + seed)
