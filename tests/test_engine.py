@@ -316,3 +316,26 @@ def test_only_the_engine_services_worker_thread_reads_the_library(monkeypatch):
         stop.set()
         runner.join(30)
     assert len(readers) >= 3 and set(readers) == {"engine-worker"}
+
+
+def test_a_frozen_copy_is_the_same_bytes_live_and_recovered(tmp_path):
+    """A live Engine's snapshot re-uses what it encoded before (trails that came packed, the
+    sequences of its last copy) and sets the weights of the moment; the Engine recovered from
+    its folder encodes every sequence afresh. Both give the same bytes."""
+    from slearn.services.bench.ingest import describe_world
+    from slearn.services.bench.pipeline import synthetic_episodes
+
+    world = describe_world("arm", motion="kinematic")
+    eps = synthetic_episodes(240, 0)
+    engine = Engine(world, EngineConfig(data_dir=str(tmp_path), snapshot_every=10**9))
+    engine.ingest_batch([S.pack({"t": "batch", "episodes": eps[:120]})])
+    first = [S.pack(a) for a in engine._frozen_copy()]
+    assert len(first) > 20
+    for k, ep in enumerate(eps[120:140]):  # outcomes of stored plans: weights change, some fall
+        ep["plans"] = [[k, 0, 0, 1, 1, k % 3 == 0]]
+    engine.ingest_batch([S.pack({"t": "batch", "episodes": eps[120:]})])
+    live = [S.pack(a) for a in engine._frozen_copy()]
+    assert engine.library.counters.reinforced and engine.library.counters.weakened and live != first
+    engine.close(save=False)
+    again = Engine(world, EngineConfig(data_dir=str(tmp_path), snapshot_every=10**9))
+    assert [S.pack(a) for a in again._frozen_copy()] == live

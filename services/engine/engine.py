@@ -94,9 +94,9 @@ class Engine:
         self.started = time.time()
         self._views: OrderedDict[str, GoalView] = OrderedDict()
         self._frozen: tuple[int, int, list[dict]] | None = None  # version, next_id, encoded adds
-        self._adds: dict[int, dict] = {}
-        """Each sequence of the last frozen copy as an encoded add: the next copy encodes only the
-        sequences added since, and sets every sequence's weight of the moment."""
+        self._adds: dict[int, tuple[list, bytes]] = {}
+        """The encoded states and commands of each sequence of the last frozen copy (and of those
+        ingested packed since): the next copy encodes only the others."""
         self.default_goals = flag_goal(self.layout.offset("goal")) if "goal" in self.layout else None
         self.epochs = Epochs()
         """The library's history: replicas whose (epoch, version) it does not hold reload."""
@@ -260,7 +260,7 @@ class Engine:
         for i, (change, enc) in enumerate(zip(made, changes)):
             self.history.append((self.library.version - len(changes) + 1 + i, enc))
             if change["op"] == "add" and isinstance(change["states"], WireStates) and change["states"].packed_rows() is not None:
-                self._adds[change["id"]] = enc  # came packed: already what the next frozen copy encodes
+                self._adds[change["id"]] = enc["states"], enc["commands"]  # came packed, as a frozen copy has them
         self._remember(ep_id)
         self.counts["episodes"] += 1
         moves = len(episode.states) - 1
@@ -292,12 +292,16 @@ class Engine:
         if self._frozen is None or self._frozen[0] != self.library.version:
             lib, rows, encoded, adds = self.library, None, {}, []
             for seq_id in sorted(lib.sequences):
-                seq, enc = lib.sequences[seq_id], self._adds.get(seq_id)
-                if enc is None:  # new since the last copy: its states packed, as the index holds them
+                seq, wire = lib.sequences[seq_id], self._adds.get(seq_id)
+                if wire is None:  # new since the last copy: its states packed, as the index holds them
                     rows = lib.index.packed_rows() if rows is None else rows
                     enc = S.encode_change(lib.add_of(seq, rows), self.layout)
-                encoded[seq_id] = enc
-                adds.append({**enc, "weight": seq.weight, "successes": seq.successes, "failures": seq.failures})
+                    wire = enc["states"], enc["commands"]
+                encoded[seq_id] = wire
+                adds.append({"op": "add", "id": seq.id, "kind": seq.kind, "weight": seq.weight,
+                             "successes": seq.successes, "failures": seq.failures, "source": seq.source,
+                             "source_offset": seq.source_offset, "worker": seq.worker,
+                             "states": wire[0], "commands": wire[1]})  # encode_change's order: the same bytes
             self._frozen, self._adds = (lib.version, lib.next_id, adds), encoded
         return self._frozen[2]
 
