@@ -50,6 +50,12 @@ class Growable:
         self._buf[self._n : self._n + k] = values
         self._n += k
 
+    def extend_fill(self, k: int, value) -> None:
+        """k more items, each ``value`` (``extend(np.full(k, value))`` without the array)."""
+        self._reserve(self._n + k)
+        self._buf[self._n : self._n + k] = value
+        self._n += k
+
     def grow_zeroed(self, k: int) -> np.ndarray:
         """k more zeroed items, returned as a writable view."""
         self._reserve(self._n + k)

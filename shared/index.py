@@ -178,11 +178,11 @@ class _RowStore:
         first, k = self.n_rows, len(lengths)
         self._sizes.extend(lengths)
         self._live.grow_zeroed(-(-self.n_rows // 64) - len(self._live))
-        ids = np.arange(first, first + k)
-        if k == 1:
-            self._live.view[first >> 6] |= np.uint64(1) << np.uint64(first & 63)
-        else:
-            np.bitwise_or.at(self._live.view, ids >> 6, np.uint64(1) << (ids & 63).astype(np.uint64))
+        live, end = self._live.view, first + k
+        for word in range(first >> 6, ((end - 1) >> 6) + 1) if k else ():  # the rows are consecutive
+            a, b = max(first, word << 6), min(end, (word + 1) << 6)
+            live[word] |= np.uint64(((1 << (b - a)) - 1) << (a & 63))
+        ids = np.arange(first, end)
         self._n_live += k
         if k:
             self._after_add()

@@ -118,6 +118,17 @@ def suffix_key(kind_code: int, commands) -> int:
     return hash((kind_code, np.ascontiguousarray(commands, dtype=np.int64).tobytes()))
 
 
+def suffix_keys(kind_code: int, commands) -> list[int]:
+    """``suffix_key(kind_code, commands[pos:])`` for each position, from one copy of the bytes."""
+    c = np.ascontiguousarray(commands, dtype=np.int64)
+    b, width = c.tobytes(), c.itemsize * (c.size // max(len(c), 1))
+    return [hash((kind_code, b[pos * width :])) for pos in range(len(c))]
+
+
+_STEPS = np.arange(1024)
+"""0, 1, 2, ...: the positions of a sequence's rows (below 2**10 in a valid sequence)."""
+
+
 class SequenceLibrary:
     """The one shared, weighted sequence library (section II.A.4)."""
 
@@ -278,9 +289,7 @@ class SequenceLibrary:
 
     def _book_suffixes(self, seq: Sequence, add: bool) -> None:
         """Enter (or take out) every row of ``seq`` that has commands left after it."""
-        code = KIND_CODE[seq.kind]
-        for pos in range(len(seq.commands)):
-            key = suffix_key(code, seq.commands[pos:])
+        for pos, key in enumerate(suffix_keys(KIND_CODE[seq.kind], seq.commands)):
             if add:
                 self._by_suffix.setdefault(key, []).append(int(seq.rows[pos]))
             else:
@@ -355,8 +364,8 @@ class SequenceLibrary:
 
     def _link_predictors(self, seq_id: int, rows: np.ndarray, kind: str) -> None:
         """Book which row each row of a failure record predicts to fail, as select_plan reads it."""
-        self.row_pred_head.extend(np.full(len(rows), -1))
-        self.row_pred_next.extend(np.full(len(rows), -1))
+        self.row_pred_head.extend_fill(len(rows), -1)
+        self.row_pred_next.extend_fill(len(rows), -1)
         self.longest = max(self.longest, len(rows))
         if self._pred_pending:
             for p, r in enumerate(rows):
@@ -385,14 +394,15 @@ class SequenceLibrary:
         packed = states.packed_rows() if isinstance(states, WireStates) else None  # then none is unpacked
         rows = self.index.add_many(states) if packed is None else self.index.add_packed(packed)
         n = len(commands)
-        self.row_seq.extend(np.full(n + 1, seq_id))
-        self.row_pos.extend(np.arange(n + 1))
-        self.row_left.extend(np.arange(n, -1, -1))
-        self.row_kind.extend(np.full(n + 1, KIND_CODE[change["kind"]]))
+        self.row_seq.extend_fill(n + 1, seq_id)
+        steps = _STEPS[: n + 1] if n < len(_STEPS) else np.arange(n + 1)
+        self.row_pos.extend(steps)
+        self.row_left.extend(steps[::-1])
+        self.row_kind.extend_fill(n + 1, KIND_CODE[change["kind"]])
         self.row_nnz.extend(self.index.sizes(rows))
-        self.seq_weight.extend(np.full(seq_id - self.next_id, np.nan))
+        self.seq_weight.extend_fill(seq_id - self.next_id, np.nan)
         self.seq_weight.append(float(change["weight"]))
-        self.seq_failure_key.extend(np.full(seq_id - self.next_id, -1))
+        self.seq_failure_key.extend_fill(seq_id - self.next_id, -1)
         source = int(change.get("source", -1))
         self.seq_failure_key.append(position_key(source, int(change.get("source_offset", 0))) if source >= 0 else -1)
         self.next_id = seq_id + 1

@@ -40,6 +40,8 @@ TICK = os.sysconf("SC_CLK_TCK")
 
 
 ENGINE_SENDERS = 8
+ENGINE_TARGET_PER_S = 10_000
+"""Episodes a second the Engine test offers at most (the target of one Engine's ingest)."""
 """Ingest queries in flight in the Engine's load test: one per Planner's sender."""
 
 
@@ -183,7 +185,9 @@ def engine_capacity(seconds: float, seed: int, senders: int = ENGINE_SENDERS) ->
     from slearn.shared.channels import arm_layout
 
     layout = arm_layout()
-    episodes = synthetic_episodes(16000, seed)  # enough that the first batches (warm-up) weigh little
+    # Enough for the whole test at the target rate (10,000 a second), and that the first
+    # batches (warm-up) weigh little; fewer would end the test early once the Engine is fast.
+    episodes = synthetic_episodes(max(16000, int(ENGINE_TARGET_PER_S * seconds)), seed)
     queries = ArmLikeStates(seed + 1).states(500)
     with tempfile.TemporaryDirectory() as tmp, Cluster(tmp, world="arm") as cluster:
         cluster.router()
@@ -207,7 +211,8 @@ def engine_capacity(seconds: float, seed: int, senders: int = ENGINE_SENDERS) ->
         threads = [threading.Thread(target=ingest_worker, args=(k, t0 + seconds)) for k in range(senders)]
         [t.start() for t in threads]
         [t.join() for t in threads]
-        ep_rate = sent[0] / (time.monotonic() - t0)
+        ingest_s = time.monotonic() - t0
+        ep_rate = sent[0] / ingest_s
         library = client.engine_stats()["library"]
         done = [0]
 
@@ -224,7 +229,7 @@ def engine_capacity(seconds: float, seed: int, senders: int = ENGINE_SENDERS) ->
         [t.start() for t in threads]
         [t.join() for t in threads]
         match_rate = done[0] / (time.monotonic() - t0)
-    return {"engine_episodes_per_s": ep_rate, "engine_matches_per_s": match_rate,
+    return {"engine_episodes_per_s": ep_rate, "engine_matches_per_s": match_rate, "engine_ingest_s": ingest_s,
             "engine_library_sequences": library["sequences"], "engine_library_states": library["states"],
             "engine_episodes": library["episodes"]}
 
