@@ -70,19 +70,21 @@ def test_curriculum_counts_the_last_100_moves():
     assert c.n_s == 0
 
 
-def test_a_whole_episode_is_eq2_move_by_move():
+@pytest.mark.parametrize("size", [100, 7, 1])
+def test_a_whole_episode_is_eq2_move_by_move(size):
+    """Bit for bit, also for episodes longer than the window and windows of one move."""
     rng = np.random.default_rng(3)
-    whole, by_move, p, window, total = Curriculum(CurriculumConfig(p_start=20.0)), [], 20.0, [], 0
+    whole, by_move, p, window, total = Curriculum(CurriculumConfig(p_start=20.0, window=size)), [], 20.0, [], 0
     for _ in range(400):
-        moves, reached = int(rng.integers(0, 11)), bool(rng.random() < 0.4)
+        moves, reached = int(rng.choice([rng.integers(0, 11), rng.integers(90, 130)], p=[0.9, 0.1])), bool(rng.random() < 0.4)
         whole.update_episode(moves, reached)
         total += moves
         for i in range(moves):
-            window = (window + [reached and i == moves - 1])[-100:]
+            window = (window + [reached and i == moves - 1])[-size:]
             p = step(p, sum(window))
-        by_move.append((whole.p, p, whole.n_s, sum(window)))
-    assert all(a == b and n == m for a, b, n, m in by_move)
-    assert whole.moves == total and 0 < whole.p < 100
+        by_move.append((whole.p, p, whole.n_s, sum(window), list(whole._window) == window))
+    assert all(a == b and n == m and same for a, b, n, m, same in by_move)
+    assert whole.moves == total and len({a for a, *_ in by_move}) > 50  # p moved, clamps included
 
 
 def test_one_eq1_decision_for_scalars_and_arrays():
