@@ -311,7 +311,8 @@ class SimilarityIndex(_RowStore):
         self._small_start = self._tail_start = 0
         self.background = bool(background)
         """Build trees on a thread of their own (numba's builds release the GIL), one at a time:
-        the tail stays scanned until the tree is in, so no result changes (the Engine's)."""
+        the tail stays scanned until the tree is in, so no result changes. A finished tree goes
+        in at the next add (views stay valid until the next add, as without it)."""
         self._pending: tuple | None = None  # (future, forest, row ids, merge, end of the rows built)
 
     @property
@@ -325,7 +326,6 @@ class SimilarityIndex(_RowStore):
         empty states match nothing; the default threshold is the build threshold and a
         lower one raises ValueError.
         """
-        self._install_built()
         req = self._req(threshold)
         q, qp, qd = self.query_bits(state)
         if q.size == 0 or self.n_rows == 0:
@@ -374,7 +374,6 @@ class SimilarityIndex(_RowStore):
         """What a walk over every row needs: the forests (big, small), the first tail row,
         and the packed rows as words, their sizes and the live mask. Views, valid until
         the next add; for plan selection's own walk (:mod:`slearn.shared.plans_numba`)."""
-        self._install_built()
         return (self._big, self._small), self._tail_start, self._words(), self._sizes.view, self._live.view
 
     def info(self) -> dict:
@@ -432,7 +431,8 @@ class SimilarityIndex(_RowStore):
         self._tail_start = hi
 
     def _install_built(self) -> None:
-        """Put a finished background tree in, and start the next build that the tail calls for."""
+        """Put a finished background tree in, and start the next build that the tail calls for
+        (at an add only, so that a caller's views of the trees hold until its next add)."""
         if self._pending is None or not self._pending[0].done():
             return
         future, forest, ids, merge, hi = self._pending
@@ -445,6 +445,13 @@ class SimilarityIndex(_RowStore):
         while self._pending is not None:
             self._pending[0].result()
             self._install_built()
+
+
+def background_index(n_channels: int, threshold: float = DEFAULT_THRESHOLD) -> SimilarityIndex:
+    """The services' index (the Engine's and each Planner's replica): its trees built on a
+    thread beside the one that serves, which a build of the big tree would stall for
+    seconds. Its answers are the inline index's."""
+    return SimilarityIndex(n_channels, threshold, background=True)
 
 
 _BUILDER = None

@@ -30,8 +30,9 @@ def test_every_command_has_help():
 
 def test_bench_match_json_line():
     r = last_json(slearn("bench", "match", "--sizes", "1000,3000", "--queries", "10", "--copies", "2",
-                         "--brute-queries", "4", "--json"))
+                         "--brute-queries", "4", "--stall-rows", "2500", "--json"))
     assert [x["size"] for x in r["results"]] == [1000, 3000]
+    assert r["config"]["add_longest_ms_inline"] > 0 and r["config"]["add_longest_ms_background"] > 0
     for x in r["results"]:
         assert {"index_p50_ms", "index_p99_ms", "brute_p50_ms", "speedup", "select_p50_ms", "select_p99_ms",
                 "select_cold_p50_ms"} <= set(x)

@@ -15,6 +15,11 @@ whose candidate sets leave the caches cold for it (``select_cold_p50_ms``). Prin
 per size, the build time and the mean number of candidates (matching rows) per query.
 
     slearn bench match --sizes 1000,10000,100000,1000000 --json --out runs/bench_match.json
+
+It also adds ``--stall-rows`` rows trail by trail to an index with its trees built inline and
+to one that builds them in the background (the services'), and reports the longest single add
+of each (``add_longest_ms_inline``, ``add_longest_ms_background``): how long a build holds up
+the thread that adds.
 """
 
 from __future__ import annotations
@@ -60,6 +65,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="half-width (px) of the moving links (default: %(default)s)")
     parser.add_argument("--failure-share", type=float, default=0.5,
                         help="share of stored sequences that are failure records (default: %(default)s)")
+    parser.add_argument("--stall-rows", type=int, default=STALL_ROWS,
+                        help="rows added trail by trail to time the longest add, with the trees built inline "
+                             "and in the background (default: %(default)s, past the first big tree; 0: skip)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the stored and the query streams")
     parser.add_argument("--out", metavar="FILE", help="also write the results as JSON to FILE")
     parser.add_argument("--json", action="store_true", help="end the output with one line of JSON")
@@ -193,8 +201,29 @@ def _add_cost_us(config: ArmLikeConfig, seed: int, n_channels: int, threshold: f
     return (time.perf_counter() - t0) / 10_000 * 1e6
 
 
+STALL_ROWS = 140_000
+"""Rows the stall test adds: past the index's first big tree (``segment_rows``, 131,072)."""
+
+
+def _longest_add_ms(config: ArmLikeConfig, seed: int, n_channels: int, threshold: float, rows: int) -> dict:
+    """The longest single add of an 11-state trail over ``rows`` rows added so, with the
+    trees built inline and in the background (the services' index): how long a tree build
+    holds up the thread that adds, which for a Planner's replica is the thread that plans."""
+    states = ArmLikeStates(seed + 11, config).states(rows)
+    out = {}
+    for name, background in (("inline", False), ("background", True)):
+        index, worst = SimilarityIndex(n_channels, threshold, background=background), 0.0
+        for k in range(0, rows, 11):
+            t0 = time.perf_counter()
+            index.add_many(states[k : k + 11])
+            worst = max(worst, time.perf_counter() - t0)
+        index.wait_built()
+        out[f"add_longest_ms_{name}"] = round(worst * 1e3, 2)
+    return out
+
+
 def run(sizes, n_queries, n_copies, n_brute, threshold, config: ArmLikeConfig, seed, failure_share=0.5,
-        log=print) -> dict:
+        log=print, stall_rows: int = STALL_ROWS) -> dict:
     stored = ArmLikeStates(seed, config)
     fresh = ArmLikeStates(seed + 1_000_003, config).states(n_queries)  # same distribution, other draws
     rng = np.random.default_rng(seed + 17)
@@ -257,6 +286,8 @@ def run(sizes, n_queries, n_copies, n_brute, threshold, config: ArmLikeConfig, s
             "threshold": threshold, "world": dataclasses.asdict(config), "seed": seed, "n_channels": n_channels,
             "failure_share": failure_share, "backend": index.backend,
             "add_us_amortized": round(_add_cost_us(config, seed, n_channels, threshold), 1),
+            "stall_rows": stall_rows,
+            **(_longest_add_ms(config, seed, n_channels, threshold, stall_rows) if stall_rows else {}),
             "cpus": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__,
         },
     }
@@ -274,6 +305,9 @@ def _table(report: dict) -> str:
     c = report["config"]
     lines.append(f"(ms; one process, {c['cpus']} cpus; threshold {c['threshold']}; backend {c['backend']}; "
                  f"add() {c['add_us_amortized']} us amortized)")
+    if "add_longest_ms_inline" in c:
+        lines.append(f"longest add of a trail over {c['stall_rows']:,} rows: {c['add_longest_ms_inline']} ms with the "
+                     f"trees built inline, {c['add_longest_ms_background']} ms in the background")
     return "\n".join(lines)
 
 
@@ -281,7 +315,7 @@ def main(args) -> int:
     log = (lambda m: print(m, file=sys.stderr, flush=True)) if args.json else print
     config = ArmLikeConfig(step=args.step, base_radius=args.base_radius, link_radius=args.link_radius)
     report = run(_sizes(args.sizes), args.queries, args.copies, args.brute_queries,
-                 args.threshold, config, args.seed, args.failure_share, log=log)
+                 args.threshold, config, args.seed, args.failure_share, log=log, stall_rows=args.stall_rows)
     print(_table(report))
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)

@@ -28,11 +28,12 @@ from typing import Any
 import numpy as np
 
 from slearn.services.engine.epochs import Epochs
-from slearn.services.engine.storage import Storage, engine_index
+from slearn.services.engine.storage import Storage
 from slearn.shared import schemas as S
 from slearn.shared.channels import ChannelLayout, WireStates
 from slearn.shared.curriculum import Curriculum, CurriculumConfig
 from slearn.shared.goals import GoalSet, flag_goal
+from slearn.shared.index import background_index
 from slearn.shared.library import LibraryConfig, SequenceLibrary
 from slearn.shared.plans import SELECT_RULES, GoalView, select_plan
 
@@ -84,7 +85,7 @@ class Engine:
         # A World counts executed moves; commands can be up to twice as many, because a careless
         # World holds a command and executes it with the next one (services/world/arm.py).
         self.max_commands = 2 * int(world.get("max_moves", 10))
-        self.library = SequenceLibrary(self.layout.size, cfg.library, index_factory=engine_index)
+        self.library = SequenceLibrary(self.layout.size, cfg.library, index_factory=background_index)
         self.curriculum = Curriculum(cfg.curriculum)
         """The pool's Eq. 2: one update per move of every ingested episode, in ingest order."""
         self.history: deque[tuple[int, dict]] = deque(maxlen=cfg.history)

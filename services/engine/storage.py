@@ -36,7 +36,7 @@ from slearn.services.engine.epochs import Epochs
 from slearn.services.engine.journal import Journal, Stored
 from slearn.shared import schemas as S
 from slearn.shared.curriculum import Curriculum
-from slearn.shared.index import SimilarityIndex
+from slearn.shared.index import background_index
 from slearn.shared.library import SequenceLibrary
 
 log = logging.getLogger("slearn.engine")
@@ -59,21 +59,16 @@ class Rebuilt:
     """The pool's Eq. 2 after the snapshot's state and every replayed episode's moves."""
 
 
-def engine_index(n_channels: int, threshold: float) -> SimilarityIndex:
-    """The Engine's index: its trees built on a thread beside the ingest (results unchanged)."""
-    return SimilarityIndex(n_channels, threshold, background=True)
-
-
 def rebuild(stored: Stored, layout, n_actuators: int, n_magnitudes: int, config) -> Rebuilt:
     """Replay the snapshot and the intact records of ``stored`` (config: the EngineConfig)."""
     snap = stored.snapshot
     if snap is None:
-        lib = SequenceLibrary(layout.size, config.library, index_factory=engine_index)
+        lib = SequenceLibrary(layout.size, config.library, index_factory=background_index)
     else:
         if snap.get("layout") != layout.to_list():
             raise SystemExit(f"{config.data_dir}: the stored library is for another world layout")
         lib = SequenceLibrary.from_snapshot(S.decode_snapshot(snap, layout, n_actuators, n_magnitudes), layout.size,
-                                            config.library, index_factory=engine_index)
+                                            config.library, index_factory=background_index)
     out = Rebuilt(lib, OrderedDict(), deque(maxlen=config.history), Epochs())
     if snap is not None:
         for i in snap.get("episode_ids", []):

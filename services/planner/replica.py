@@ -25,6 +25,7 @@ from slearn.services.client.client import ProtocolClient
 from slearn.shared import keys
 from slearn.shared import schemas as S
 from slearn.shared.channels import ChannelLayout
+from slearn.shared.index import background_index
 from slearn.shared.library import LibraryConfig, SequenceLibrary
 
 log = logging.getLogger("slearn.planner.replica")
@@ -42,7 +43,7 @@ class LibraryReplica:
         self.config = config or LibraryConfig()
         self.engine = ProtocolClient(session, ns, engine_id, timeout)
         self.since_key = keys.key(ns, keys.ENGINE_SINCE, engine_id)
-        self.library = SequenceLibrary(self.layout.size, self.config)
+        self.library = SequenceLibrary(self.layout.size, self.config, index_factory=background_index)
         self.synced = False
         self.library_id: str | None = None
         """The Engine's library identity: a new one (data lost, another engine) forces a resync."""
@@ -65,7 +66,8 @@ class LibraryReplica:
             if snap.get("world", {}).get("layout") != self.world["layout"]:
                 raise SystemExit("the engine stores another world layout than this planner's worlds")
             lib = SequenceLibrary.from_snapshot(
-                S.decode_snapshot(snap, self.layout, self.n_actuators, self.n_magnitudes), self.layout.size, self.config)
+                S.decode_snapshot(snap, self.layout, self.n_actuators, self.n_magnitudes), self.layout.size, self.config,
+                index_factory=background_index)
         except (RuntimeError, S.ProtocolError) as e:
             log.info("no snapshot this time: %s", e)
             return False
