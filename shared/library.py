@@ -390,7 +390,7 @@ class SequenceLibrary:
         if seq_id < self.next_id:
             raise ValueError(f"sequence id {seq_id} already used (next is {self.next_id})")
         states = change["states"]
-        commands = np.asarray(change["commands"], dtype=np.int64)
+        commands = np.array(change["commands"], dtype=np.int64)  # its own: not a view of a whole batch's
         packed = states.packed_rows() if isinstance(states, WireStates) else None  # then none is unpacked
         rows = self.index.add_many(states) if packed is None else self.index.add_packed(packed)
         n = len(commands)

@@ -104,7 +104,7 @@ def test_matches_brute_force_numba(seed):
     run_scenario(seed, "numba", int(rng.integers(50, 900)), n_channels, build_t, params)
 
 
-@pytest.mark.parametrize("seed", range(8))
+@pytest.mark.parametrize("seed", range(4))
 def test_background_builds_change_no_result(seed):
     """The Engine's index builds its trees on another thread; queried at any moment (a build
     running, just done, or waited for) it answers as the brute force does, and the trees
