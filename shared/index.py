@@ -404,7 +404,7 @@ class SimilarityIndex(_RowStore):
 
     def _build(self, forest: _Forest, lo: int, hi: int, merge: bool) -> None:
         """Build rows [lo, hi) into ``forest`` (with ``merge`` the big one, in place of the small
-        trees); in the background the tree goes in at a later add or query, once it is done."""
+        trees); in the background the tree goes in at a later add, once it is done."""
         ids = np.arange(lo, hi)
         keep = (self._sizes.view[lo:hi] > 0) & self._live_mask(lo, hi)  # the others never match
         ids = ids[keep]

@@ -40,9 +40,9 @@ TICK = os.sysconf("SC_CLK_TCK")
 
 
 ENGINE_SENDERS = 8
+"""Ingest queries in flight in the Engine's load test: one per Planner's sender."""
 ENGINE_TARGET_PER_S = 10_000
 """Episodes a second the Engine test offers at most (the target of one Engine's ingest)."""
-"""Ingest queries in flight in the Engine's load test: one per Planner's sender."""
 
 
 def add_arguments(p) -> None:
