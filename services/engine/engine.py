@@ -95,9 +95,10 @@ class Engine:
         self.started = time.time()
         self._views: OrderedDict[str, GoalView] = OrderedDict()
         self._frozen: tuple[int, int, list[dict]] | None = None  # version, next_id, encoded adds
-        self._adds: dict[int, tuple[list, bytes]] = {}
-        """The encoded states and commands of each sequence of the last frozen copy (and of those
-        ingested packed since): the next copy encodes only the others."""
+        self._encoded: dict[int, dict] = {}
+        """Each sequence of the last frozen copy (and each trail ingested packed since) as the
+        add that rebuilds it, encoded: the next copy encodes only the others, and sets the
+        weights of the moment."""
         self.default_goals = flag_goal(self.layout.offset("goal")) if "goal" in self.layout else None
         self.epochs = Epochs()
         """The library's history: replicas whose (epoch, version) it does not hold reload."""
@@ -123,7 +124,7 @@ class Engine:
         self.library, self.seen, self.history = state.library, state.seen, state.history
         self.curriculum = state.curriculum
         self._views.clear()
-        self._frozen, self._adds = None, {}
+        self._frozen, self._encoded = None, {}
 
     def tick(self) -> None:
         """Called by the service every few hundred ms: retry failed storage, take a due snapshot."""
@@ -260,8 +261,10 @@ class Engine:
         changes = [S.encode_change(c, self.layout) for c in made]
         for i, (change, enc) in enumerate(zip(made, changes)):
             self.history.append((self.library.version - len(changes) + 1 + i, enc))
-            if change["op"] == "add" and isinstance(change["states"], WireStates) and change["states"].packed_rows() is not None:
-                self._adds[change["id"]] = enc["states"], enc["commands"]  # came packed, as a frozen copy has them
+            seq = self.library.sequences.get(change["id"]) if change["op"] == "add" else None
+            if seq is not None and isinstance(change["states"], WireStates) and change["states"].packed_rows() is not None:
+                packed = [d for _, d in change["states"].wire()]  # the bytes the index holds
+                self._encoded[seq.id] = S.encode_change(self.library.add_of(seq, packed_states=packed), self.layout)
         self._remember(ep_id)
         self.counts["episodes"] += 1
         moves = len(episode.states) - 1
@@ -293,17 +296,13 @@ class Engine:
         if self._frozen is None or self._frozen[0] != self.library.version:
             lib, rows, encoded, adds = self.library, None, {}, []
             for seq_id in sorted(lib.sequences):
-                seq, wire = lib.sequences[seq_id], self._adds.get(seq_id)
-                if wire is None:  # new since the last copy: its states packed, as the index holds them
+                seq, enc = lib.sequences[seq_id], self._encoded.get(seq_id)
+                if enc is None:  # new since the last copy: its states packed, as the index holds them
                     rows = lib.index.packed_rows() if rows is None else rows
                     enc = S.encode_change(lib.add_of(seq, rows), self.layout)
-                    wire = enc["states"], enc["commands"]
-                encoded[seq_id] = wire
-                adds.append({"op": "add", "id": seq.id, "kind": seq.kind, "weight": seq.weight,
-                             "successes": seq.successes, "failures": seq.failures, "source": seq.source,
-                             "source_offset": seq.source_offset, "worker": seq.worker,
-                             "states": wire[0], "commands": wire[1]})  # encode_change's order: the same bytes
-            self._frozen, self._adds = (lib.version, lib.next_id, adds), encoded
+                encoded[seq_id] = enc
+                adds.append({**enc, "weight": seq.weight, "successes": seq.successes, "failures": seq.failures})
+            self._frozen, self._encoded = (lib.version, lib.next_id, adds), encoded
         return self._frozen[2]
 
     def snapshot(self, payload: bytes) -> bytes:
