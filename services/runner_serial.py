@@ -27,6 +27,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
+from slearn.services.common import heap
 from slearn.services.world import WORLDS, world_name
 from slearn.shared import config as configfile
 from slearn.shared.agent import Agent
@@ -172,14 +173,16 @@ class SerialRunner:
         self.started = time.perf_counter()
         next_log = self.cfg.log_every
         self.record()
-        while self.moves < budget and not (stop and stop()):
-            step = run_episode(self.world, self.control)
-            self.mark_progress()
-            if step.episode is not None and self.library is not None:
-                self.library.ingest(step.episode)
-            if self.moves >= next_log:
-                next_log += self.cfg.log_every
-                self.printer(self.record())
+        with heap.kept():
+            while self.moves < budget and not (stop and stop()):
+                heap.tick()
+                step = run_episode(self.world, self.control)
+                self.mark_progress()
+                if step.episode is not None and self.library is not None:
+                    self.library.ingest(step.episode)
+                if self.moves >= next_log:
+                    next_log += self.cfg.log_every
+                    self.printer(self.record())
         final = self.record()
         self.printer(final, force=True)
         return self.summary(final)

@@ -166,7 +166,7 @@ class SequenceLibrary:
         self._pred_pending: dict[int, list[int]] = {}
         self.longest = 0
         """Most rows of any sequence ever added."""
-        self._by_suffix: dict[int, list[int]] | None = None
+        self._by_suffix: dict[int, tuple[int, ...]] | None = None
         """The writer's (``ingest``'s) map from a (kind, commands after a row) key to the rows
         that have those commands left: the redundancy test's candidates without an index query.
         Built on the first ingest, so replicas, which never ingest, do not hold it."""
@@ -280,7 +280,7 @@ class SequenceLibrary:
                 return True
         return False
 
-    def _suffixes(self) -> dict[int, list[int]]:
+    def _suffixes(self) -> dict[int, tuple[int, ...]]:
         if self._by_suffix is None:
             self._by_suffix = {}
             for seq in self.sequences.values():
@@ -289,14 +289,20 @@ class SequenceLibrary:
 
     def _book_suffixes(self, seq: Sequence, add: bool) -> None:
         """Enter (or take out) every row of ``seq`` that has commands left after it."""
+        # Tuples, not lists: nearly every key has one row, and a tuple of ints is left out of
+        # the garbage collector's scans (a list never is; a list each row made every full
+        # collection of a long-running Engine walk them all).
+        by_suffix = self._by_suffix
         for pos, key in enumerate(suffix_keys(KIND_CODE[seq.kind], seq.commands)):
+            row = int(seq.rows[pos])
             if add:
-                self._by_suffix.setdefault(key, []).append(int(seq.rows[pos]))
+                by_suffix[key] = by_suffix.get(key, ()) + (row,)
             else:
-                rows = self._by_suffix[key]
-                rows.remove(int(seq.rows[pos]))
-                if not rows:
-                    del self._by_suffix[key]
+                rows = tuple(r for r in by_suffix[key] if r != row)
+                if rows:
+                    by_suffix[key] = rows
+                else:
+                    del by_suffix[key]
 
     # -- changes: made here, replayed by replicas --------------------------------------
 

@@ -17,6 +17,7 @@ import queue
 import threading
 import time
 
+from slearn.services.common import heap
 from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from slearn.services.engine.engine import Engine, EngineConfig
@@ -80,11 +81,13 @@ class EngineService:
             self.served = False
 
     def _serve(self, stop: threading.Event) -> None:
+        heap.keep()  # the recovered library is frozen: no full pass walks it again
         while not stop.is_set():
             # Storage retries, due snapshots, publications and the log run on this thread too:
             # the library has one writer, and nothing reads it while that writer changes it.
             self.engine.tick()
             now = time.monotonic()
+            heap.tick(now)
             if now - self._curriculum_at >= CURRICULUM_EVERY_S:
                 self._publish_curriculum()
             if now - self._logged_at >= LOG_EVERY_S:

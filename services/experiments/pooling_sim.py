@@ -36,6 +36,7 @@ from collections import deque
 
 import numpy as np
 
+from slearn.services.common import heap
 from slearn.services.experiments.common import MARKS, curve, first_reach, plot_panels
 from slearn.services.runner_serial import LearnConfig, SerialRunner, episode_moves
 from slearn.shared.curriculum import CurriculumConfig
@@ -129,13 +130,15 @@ class Pool:
         """Ticks until ``moves`` pooled moves (or p reaches ``until``, or ``stop()``); the metrics rows."""
         started = time.perf_counter()
         rows, next_log = [self.row(started)], LOG_EVERY
-        while self.moves < moves and not (until is not None and self.curriculum.p >= until):
-            if stop is not None and stop():
-                break
-            self.tick()
-            if self.moves >= next_log:
-                next_log += LOG_EVERY
-                rows.append(self.row(started))
+        with heap.kept():
+            while self.moves < moves and not (until is not None and self.curriculum.p >= until):
+                if stop is not None and stop():
+                    break
+                self.tick()
+                heap.tick()
+                if self.moves >= next_log:
+                    next_log += LOG_EVERY
+                    rows.append(self.row(started))
         if rows[-1]["moves"] != self.moves:
             rows.append(self.row(started))
         return rows

@@ -30,6 +30,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import zenoh
 
+from slearn.services.common import heap
 from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from slearn.services.planner.replica import LibraryReplica
@@ -145,6 +146,7 @@ class PlannerService:
 
     def serve(self, stop: threading.Event) -> None:
         self.sender.start()
+        heap.keep()
         while not stop.is_set():
             self._handle("tick", self._tick, time.monotonic())
             try:
@@ -166,10 +168,12 @@ class PlannerService:
     def _tick(self, now: float) -> None:
         """The periodic work: replica sync or catch-up, the progress report, stalled Worlds."""
         due = self._next
+        heap.tick(now)
         if now >= due["sync"]:
             if not self.replica.synced:
                 due["sync"] = now + 2.0
                 if self.replica.sync():
+                    heap.settle()  # the library just loaded is frozen: no full pass walks it again
                     print(f"planner {self.pid}: library replica at version {self.replica.library.version} "
                           f"({len(self.replica.library)} sequences)", flush=True)
             else:

@@ -16,6 +16,7 @@ import threading
 
 import zenoh
 
+from slearn.services.common import heap
 from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from slearn.shared import config as configfile
@@ -61,7 +62,9 @@ class WorldActor:
         log.warning("world %s rejected %s: %s", self.wid, kind, err)
 
     def serve(self, stop: threading.Event) -> None:
+        heap.keep()
         while not stop.is_set():
+            heap.tick()
             try:
                 kind, item = self.inbox.get(timeout=0.2)
             except queue.Empty:
