@@ -46,6 +46,22 @@ class CurriculumConfig:
 SCOPES = ("pool", "world")
 
 
+def _steps(p: float, delta: float, k: int, lo: float, hi: float) -> float:
+    """k moves of Eq. 2 with one step ``delta``: p + delta, held in [lo, hi], k times over
+    (added one by one, as move by move; once held at a bound, a step of one sign keeps it there)."""
+    if delta > 0:
+        for _ in range(k):
+            p += delta
+            if p > hi:
+                return hi
+    elif delta < 0:
+        for _ in range(k):
+            p += delta
+            if p < lo:
+                return lo
+    return p
+
+
 class Curriculum:
     """Eq. 2 over a sliding window of moves."""
 
@@ -66,22 +82,20 @@ class Curriculum:
         c, window = self.config, self._window
         p, n_s = self.p, self.n_s
         alpha, n_t, cap, lo, hi = c.alpha, c.n_t, 2 * c.n_t, c.p_min, c.p_max
-        last = moves - 1 if reached else -1
         # Move i pushes the window's oldest flag out once the window is full: the old flags in
-        # order, then this episode's own, which are misses (its one success comes last).
+        # order, then this episode's own, which are misses (its one success comes last). So
+        # n_s (and with it Eq. 2's step) changes only at the moves where an old success
+        # leaves and at a last move that succeeds; between two such moves the step is one.
         free = window.maxlen - len(window)
-        leaving = [False] * min(free, moves) + list(itertools.islice(window, 0, max(0, moves - free)))
-        leaving += [False] * (moves - len(leaving))
-        delta = alpha * (min(n_s, cap) - n_t)
-        for i in range(moves):  # the Engine runs this for every pooled move: step(), inlined
-            if leaving[i] or i == last:
-                n_s += (i == last) - leaving[i]
-                delta = alpha * (min(n_s, cap) - n_t)
-            p += delta
-            if p < lo:
-                p = lo
-            elif p > hi:
-                p = hi
+        changes = {free + j: -1 for j, old in enumerate(itertools.islice(window, 0, max(0, moves - free))) if old}
+        if reached and moves:
+            changes[moves - 1] = changes.get(moves - 1, 0) + 1
+        at = 0
+        for i, change in changes.items():  # in the order of the moves: the keys were made so
+            p = _steps(p, alpha * (min(n_s, cap) - n_t), i - at, lo, hi)
+            n_s += change
+            at = i
+        p = _steps(p, alpha * (min(n_s, cap) - n_t), moves - at, lo, hi)
         if moves:
             window.extend(itertools.repeat(False, moves - 1))
             window.append(reached)

@@ -307,6 +307,8 @@ class SequenceLibrary:
     # -- changes: made here, replayed by replicas --------------------------------------
 
     def _add_change(self, kind, states, commands, worker, source=-1, source_offset=0) -> dict[str, Any]:
+        # The fields of :meth:`add_of`, in its order (encode_change puts states and commands
+        # last): so the Engine keeps this add's encoding as the sequence's in its frozen copy.
         change = {
             "op": "add",
             "id": self.next_id,
@@ -314,6 +316,8 @@ class SequenceLibrary:
             "states": states if isinstance(states, WireStates) else [np.asarray(s) for s in states],
             "commands": np.asarray(commands, dtype=np.int64),
             "weight": self.config.initial_weight,
+            "successes": 0,
+            "failures": 0,
             "source": int(source),
             "source_offset": int(source_offset),
             "worker": worker,

@@ -261,10 +261,11 @@ class Engine:
         changes = [S.encode_change(c, self.layout) for c in made]
         for i, (change, enc) in enumerate(zip(made, changes)):
             self.history.append((self.library.version - len(changes) + 1 + i, enc))
-            seq = self.library.sequences.get(change["id"]) if change["op"] == "add" else None
-            if seq is not None and isinstance(change["states"], WireStates) and change["states"].packed_rows() is not None:
-                packed = [d for _, d in change["states"].wire()]  # the bytes the index holds
-                self._encoded[seq.id] = S.encode_change(self.library.add_of(seq, packed_states=packed), self.layout)
+            if (change["op"] == "add" and change["id"] in self.library.sequences
+                    and isinstance(change["states"], WireStates) and change["states"].packed_rows() is not None):
+                # add_of's fields in its order, the states as the index holds them: this
+                # encoding is the sequence's in the frozen copy, as a recovered Engine makes it.
+                self._encoded[change["id"]] = enc
         self._remember(ep_id)
         self.counts["episodes"] += 1
         moves = len(episode.states) - 1
