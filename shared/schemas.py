@@ -346,12 +346,13 @@ def _wire_checked_together(items: list, layout: ChannelLayout, n_actuators: int,
         try:
             objs, c = item["states"], item["commands"]
             if (type(objs) is not list or type(c) is not bytes or not 1 <= len(objs) <= max_moves + 1
-                    or len(c) != (len(objs) - 1) * n_actuators or not all(o["f"] == PACKED for o in objs)):
+                    or len(c) != (len(objs) - 1) * n_actuators):
                 continue
-            d = [o["d"] for o in objs]
+            forms, d = [o["f"] for o in objs], [o["d"] for o in objs]
         except (TypeError, KeyError, AttributeError):
             continue
-        if all(type(x) is bytes and len(x) == width for x in d):
+        # Each a set of one: every form packed, every state bytes of the layout's width.
+        if forms.count(PACKED) == len(forms) and set(map(type, d)) == {bytes} and set(map(len, d)) == {width}:
             picked.append(k)
             datas.append(d)
             cmds.append(c)

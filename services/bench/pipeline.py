@@ -196,16 +196,19 @@ def engine_capacity(seconds: float, seed: int, senders: int = ENGINE_SENDERS) ->
         key = keys.key(cluster.ns, keys.ENGINE_INGEST, keys.DEFAULT_ENGINE)
         sent = [0]
         lock = threading.Lock()
+        # Packed before the clock starts: the test measures the Engine, and on this machine the
+        # senders' packing would take CPU from it (each Planner packs its own on its own core).
+        batches = [S.pack({"t": "batch", "episodes": episodes[i : i + 64]}) for i in range(0, len(episodes) - 63, 64)]
+        del episodes
 
         def ingest_worker(k: int, stop_at: float):  # one Planner's sender: one query in flight
-            i = k * 64
-            while time.monotonic() < stop_at and i + 64 <= len(episodes):
-                batch = episodes[i : i + 64]
-                for r in session.get(key, payload=S.pack({"t": "batch", "episodes": batch}), timeout=10):
+            j = k
+            while time.monotonic() < stop_at and j < len(batches):
+                for r in session.get(key, payload=batches[j], timeout=10):
                     if r.ok is not None:
                         with lock:
                             sent[0] += len(S.unpack(r.ok.payload.to_bytes(), S.Limit.ACK)["ids"])
-                i += senders * 64
+                j += senders
 
         t0 = time.monotonic()
         threads = [threading.Thread(target=ingest_worker, args=(k, t0 + seconds)) for k in range(senders)]
