@@ -10,6 +10,7 @@ form, never a list of Python ints.
 
 from __future__ import annotations
 
+import functools
 from collections import abc
 from dataclasses import dataclass
 from typing import Iterable, Sequence
@@ -174,9 +175,23 @@ def pack(state: np.ndarray, n_channels: int) -> np.ndarray:
 
 
 def unpack(packed: np.ndarray, n_channels: int) -> np.ndarray:
-    """Sorted active channel indices of a packed state."""
-    bits = np.unpackbits(np.asarray(packed, dtype=np.uint8), count=n_channels)
+    """Sorted active channel indices of a packed state (a Planner's every state: numba's
+    kernel when it is there, 3 us against numpy's 12-20 for the arm's 4,141 channels)."""
+    packed = np.asarray(packed, dtype=np.uint8)
+    nb = _kernels()
+    if nb is not None:
+        out = np.empty(n_channels, dtype=np.int64)
+        return out[: int(nb.unpack_states(packed.reshape(1, -1), n_channels, out)[0])]
+    bits = np.unpackbits(packed, count=n_channels)
     return np.flatnonzero(bits.view(bool))  # 0/1 bytes as bools: numpy finds those fastest
+
+
+@functools.cache
+def _kernels():
+    """shared.index_numba, or None without numba (looked up once)."""
+    from slearn.shared.index import _numba_kernels
+
+    return _numba_kernels("auto")
 
 
 class WireStates(abc.Sequence):
@@ -265,9 +280,7 @@ class WireStates(abc.Sequence):
 
 def unpack_rows(rows: np.ndarray, n_channels: int, dtype) -> list[np.ndarray]:
     """``[unpack(r, n_channels) for r in rows]`` as ``dtype``, in one pass (numba's when it is there)."""
-    from slearn.shared.index import _numba_kernels
-
-    nb = _numba_kernels("auto")
+    nb = _kernels()
     if nb is not None:
         out = np.empty(rows.shape[0] * n_channels, dtype=np.int64)
         ends = nb.unpack_states(rows, n_channels, out).tolist()
