@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from slearn.shared import channels
 from slearn.shared.channels import PACKED, SPARSE, ChannelLayout, arm_layout, pack
 
 
@@ -28,6 +29,17 @@ def test_codec_round_trip(form):
         dense = np.zeros(L.size, np.int8)
         dense[state] = 1
         assert np.array_equal(L.from_dense(dense), state)
+
+
+@pytest.mark.parametrize("n_channels", [1, 7, 8, 9, 4141])
+def test_one_state_unpacks_the_same_with_numba_and_without(n_channels, monkeypatch):
+    rng = np.random.default_rng(n_channels)
+    states = [np.sort(rng.choice(n_channels, k, replace=False)) for k in {0, 1, n_channels // 2, n_channels}]
+    with_numba = [channels.unpack(pack(s, n_channels), n_channels) for s in states]
+    monkeypatch.setattr(channels, "_kernels", lambda: None)
+    without = [channels.unpack(pack(s, n_channels), n_channels) for s in states]
+    for s, a, b in zip(states, with_numba, without):
+        assert np.array_equal(a, s) and np.array_equal(b, s)
 
 
 def test_encode_picks_the_smaller_form():
