@@ -18,6 +18,7 @@ import threading
 import time
 
 from slearn.services.common import heap
+from slearn.services.common.kernels import compiled
 from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from slearn.services.engine.engine import Engine, EngineConfig
@@ -255,6 +256,8 @@ def main(args) -> int:
     from slearn.services.world import describe_world
 
     cfg = config_from_args(args)
-    engine = Engine(describe_world(args.world), cfg)
+    world = describe_world(args.world)
+    compiled(world)
+    engine = Engine(world, cfg)
     stop = stop_event()
     return run(engine, zenoh_config(args), namespace(args), stop)

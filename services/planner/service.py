@@ -31,6 +31,7 @@ import numpy as np
 import zenoh
 
 from slearn.services.common import heap
+from slearn.services.common.kernels import compiled
 from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from slearn.services.planner.replica import LibraryReplica
@@ -431,6 +432,7 @@ def main(args, service_type=PlannerService) -> int:
     world = describe_world(args.world, **data.get("world", {}))
     worlds = None if args.worlds == "all" else [keys.check_id(w, "world id") for w in args.worlds.split(",") if w]
     stop = stop_event()
+    compiled(world)
     with zenoh.open(zenoh_config(args)) as session:
         service = service_type(session, namespace(args), args.id, world, worlds, pcfg, ccfg, lcfg, args.engine, args.seed)
         print(f"planner {args.id} up, driving {args.worlds}", flush=True)
