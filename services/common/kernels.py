@@ -7,7 +7,9 @@ first moves: its Worlds were silent so long that it reset them, again and again,
 first task went through. :func:`compile_kernels` runs each of them once, through the code
 that calls them in service (the library's rules on wire states, its trees, a match, a plan
 selection, a state's decode), on a small library of random states with the service's
-layout, before the service takes requests. With the cache filled it takes a few tens of ms.
+layout, before the service takes requests; a World does the same with a throwaway World
+(:func:`world_compiled`: the arm's kinematics, contact and camera kernels took 20 s in its
+first moves). With the cache filled it takes a few tens of ms.
 """
 
 from __future__ import annotations
@@ -62,7 +64,25 @@ def compile_kernels(layout: ChannelLayout, n_actuators: int, n_magnitudes: int, 
 
 def compiled(world: dict) -> None:
     """:func:`compile_kernels` for a World's description, saying so when it took long (an empty cache)."""
-    seconds = compile_kernels(ChannelLayout.from_list(world["layout"]), world["n_actuators"], world["n_magnitudes"])
+    _said(compile_kernels(ChannelLayout.from_list(world["layout"]), world["n_actuators"], world["n_magnitudes"]))
+
+
+def world_compiled(world, moves: int = 3) -> None:
+    """A World's own kernels (the arm's kinematics, contact and camera), compiled the same way:
+    a throwaway World of the same settings, reset and moved ``moves`` times with random
+    commands, then closed; the World that serves is a fresh one, its random draws untouched."""
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(0)
+    try:
+        world.reset(seed=0)
+        for _ in range(moves):
+            world.step(rng.integers(0, world.n_magnitudes, world.n_actuators))
+    finally:
+        world.close()
+    _said(time.perf_counter() - t0)
+
+
+def _said(seconds: float) -> None:
     if seconds > 1.0:
         print(f"numba kernels compiled in {seconds:.1f} s (their cache was empty: the next start takes "
               "milliseconds)", flush=True)

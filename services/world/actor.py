@@ -17,6 +17,7 @@ import threading
 import zenoh
 
 from slearn.services.common import heap
+from slearn.services.common.kernels import world_compiled
 from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
 from slearn.shared import config as configfile
@@ -175,6 +176,7 @@ def main(args, actor_type=WorldActor) -> int:
     from slearn.services.world import make_world
 
     data = configfile.load(args.settings)
+    world_compiled(make_world(args.world, seed=args.seed, **data.get("world", {})))
     world = make_world(args.world, seed=args.seed, **data.get("world", {}))
     stop = stop_event()
     run(world, zenoh_config(args), namespace(args), args.id, stop, actor_type)
