@@ -2,7 +2,7 @@
 
 CPython's cycle collector runs a full pass over every container it tracks whenever enough
 new ones have survived; in an Engine or a Planner that holds a large library those passes
-walk the whole library again and again (a fifth of the Engine's ingest time in a profile of
+walk the whole library again and again (about a sixth of the Engine's ingest time in a profile of
 48,000 episodes, and a pause of 80 ms at 150,000 objects in which no World gets an answer).
 A service therefore keeps the young generations' automatic passes (they find the short-lived
 cycles of a request) but no automatic full one: every :data:`SETTLE_EVERY_S` seconds, and

@@ -2,7 +2,7 @@
 
 numba compiles a kernel at its first call, for the types of that call, and keeps the result
 in its cache beside the code. On a machine where that cache is empty (a fresh clone) the
-index's, plan selection's and the state codec's kernels took 15 s to compile in a Planner's
+index's, plan selection's and the state codec's kernels took 15-20 s to compile in a Planner's
 first moves: its Worlds were silent so long that it reset them, again and again, before the
 first task went through. :func:`compile_kernels` runs each of them once, through the code
 that calls them in service (the library's rules on wire states, its trees, a match, a plan
