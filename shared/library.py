@@ -447,11 +447,9 @@ class SequenceLibrary:
         adds = [self.add_of(seq, rows) for seq in sorted(self.sequences.values(), key=lambda s: s.id)]
         return {"version": self.version, "next_id": self.next_id, "sequences": adds, "counters": vars(self.counters)}
 
-    def add_of(self, seq: Sequence, packed_rows: np.ndarray | None = None,
-               packed_states: list[bytes] | None = None) -> dict[str, Any]:
+    def add_of(self, seq: Sequence, packed_rows: np.ndarray | None = None) -> dict[str, Any]:
         """The add change that rebuilds ``seq`` as it is now; with ``packed_rows`` (the index's
-        :meth:`packed_rows`) its states as ``packed_states`` bytes (``packed_states`` when given:
-        the same bytes, kept from before), else as sparse ``states``."""
+        :meth:`packed_rows`) its states as ``packed_states`` bytes, else as sparse ``states``."""
         add = {
             "op": "add",
             "id": seq.id,
@@ -464,9 +462,7 @@ class SequenceLibrary:
             "source_offset": seq.source_offset,
             "worker": seq.worker,
         }
-        if packed_states is not None:
-            add["packed_states"] = packed_states
-        elif packed_rows is not None:
+        if packed_rows is not None:
             add["packed_states"] = [packed_rows[int(r)].tobytes() for r in seq.rows]
         else:
             add["states"] = self.states_of(seq)

@@ -176,8 +176,9 @@ def main(args, actor_type=WorldActor) -> int:
     from slearn.services.world import make_world
 
     data = configfile.load(args.settings)
-    world_compiled(make_world(args.world, seed=args.seed, **data.get("world", {})))
-    world = make_world(args.world, seed=args.seed, **data.get("world", {}))
+    make = lambda: make_world(args.world, seed=args.seed, **data.get("world", {}))  # noqa: E731
+    world_compiled(make())  # a throwaway World of the same settings
+    world = make()
     stop = stop_event()
     run(world, zenoh_config(args), namespace(args), args.id, stop, actor_type)
     return 0
