@@ -7,11 +7,13 @@ damage destroyed, and that nothing damaged is loaded.
 """
 
 import os
+import threading
 
 import numpy as np
 import pytest
 
 from slearn.services.engine.engine import Engine, EngineConfig
+from slearn.services.engine.frames import snapshot_verifies
 from slearn.shared import schemas as S
 from storage_helpers import LAYOUT, WORLD, episode, fill, flip, ingest, offline, record_spans, small_disk
 
@@ -217,6 +219,62 @@ def test_a_snapshot_that_does_not_fit_leaves_no_temp_file_and_ingest_goes_on(tmp
         assert acked == ["t:1:2", "t:2:2", "t:3:2"] and not list(data.glob("*.tmp"))
         engine.close(save=False)
         assert set(offline(data, tmp_path).seen) == {f"t:{i}:2" for i in range(4)}
+
+
+def held_snapshots(engine):
+    """Hold the background snapshot writer until the returned event is set."""
+    gate, write = threading.Event(), engine.storage.journal.snapshot_write
+    engine.storage.journal.snapshot_write = lambda job: (gate.wait(30), write(job))
+    return gate
+
+
+def test_a_snapshot_written_in_the_background_lets_ingest_go_on_and_loses_nothing(tmp_path):
+    """The service's mode: its tick starts a snapshot, a thread of its own writes the file
+    while episodes are committed, and the next tick accounts it; what was committed meanwhile
+    stays in the journal and is counted towards the next snapshot."""
+    cfg = EngineConfig(data_dir=str(tmp_path), snapshot_every=3, snapshot_journal_ratio=0.0)
+    engine = Engine(WORLD, cfg, background_snapshots=True)
+    gate = held_snapshots(engine)
+    for i in range(3):
+        ingest(engine, episode(i))
+    assert not list(tmp_path.glob("snapshot-*")), "ingest itself never snapshots in this mode"
+    engine.tick()  # due: packed here, written by the writer thread
+    acked = []
+    for i in range(3, 8):  # committed while the snapshot is being written
+        acked += ingest(engine, episode(i))[0]["ids"]
+    engine.tick()
+    assert acked == [f"t:{i}:2" for i in range(3, 8)] and engine.storage.snapshot_due() is False
+    assert not list(tmp_path.glob("snapshot-*.snap"))
+    gate.set()
+    engine.storage.snapshot_poll(wait=True)
+    j = engine.storage.journal
+    (snap,) = tmp_path.glob("snapshot-*.snap")
+    assert snapshot_verifies(snap) and j.snapshot_lsn < j.committed_lsn
+    assert j.records_since_snapshot == 5 and j.bytes_since_snapshot > 0
+    engine.tick()  # due again: the five records written meanwhile
+    engine.close(save=False)  # waits for the one in flight
+    assert len(list(tmp_path.glob("snapshot-*.snap"))) == 2 and not list(tmp_path.glob("*.tmp"))
+    back = offline(tmp_path, tmp_path.parent, "background-offline")
+    assert set(back.seen) == {f"t:{i}:2" for i in range(8)} and back.storage.status["lost_records"] == 0
+
+
+def test_a_background_snapshot_that_does_not_fit_is_counted_and_ingest_goes_on(tmp_path):
+    data = tmp_path / "data"
+    with small_disk(data, "256k"):
+        cfg = EngineConfig(data_dir=str(data), snapshot_every=3, storage_retry_s=3600)
+        engine = Engine(WORLD, cfg, background_snapshots=True)
+        ingest(engine, episode(0))
+        fill(data)
+        os.truncate(data / "filler", os.path.getsize(data / "filler") - 3000)  # room for records, not a snapshot
+        for i in range(1, 4):
+            ingest(engine, episode(i))
+        engine.tick()
+        engine.storage.snapshot_poll(wait=True)
+        assert engine.storage.status["snapshot_failures"] == 1 and engine.storage.status["ok"]
+        assert not engine.storage.snapshot_due()  # retried in an hour, not per tick
+        assert ingest(engine, episode(4))[0]["ids"] == ["t:4:2"] and not list(data.glob("*.tmp"))
+        engine.close(save=False)
+        assert set(offline(data, tmp_path).seen) == {f"t:{i}:2" for i in range(5)}
 
 
 def test_since_and_snapshot_pages_rebuild_the_library():

@@ -76,7 +76,10 @@ class EngineConfig:
 class Engine:
     """The library, its journal, the catch-up history and the request handlers."""
 
-    def __init__(self, world: dict[str, Any], config: EngineConfig | None = None):
+    def __init__(self, world: dict[str, Any], config: EngineConfig | None = None, background_snapshots: bool = False):
+        """``background_snapshots``: a thread of their own writes the snapshots' files, and the
+        caller's :meth:`tick` takes them (the service's mode); off, a due snapshot is written
+        within the ingest batch that made it due."""
         self.config = cfg = config or EngineConfig()
         self.world = world
         self.layout = ChannelLayout.from_list(world["layout"])
@@ -102,7 +105,8 @@ class Engine:
         self.default_goals = flag_goal(self.layout.offset("goal")) if "goal" in self.layout else None
         self.epochs = Epochs()
         """The library's history: replicas whose (epoch, version) it does not hold reload."""
-        self.storage = Storage(cfg, self.layout, self.n_actuators, self.n_magnitudes) if cfg.data_dir else None
+        self.storage = (Storage(cfg, self.layout, self.n_actuators, self.n_magnitudes, background_snapshots)
+                        if cfg.data_dir else None)
         self.library_id = self.storage.library_id if self.storage else uuid.uuid4().hex
         """The library's identity, kept with its files: replicas resync when it changes."""
         if self.storage:
@@ -127,9 +131,11 @@ class Engine:
         self._frozen, self._encoded = None, {}
 
     def tick(self) -> None:
-        """Called by the service every few hundred ms: retry failed storage, take a due snapshot."""
+        """Called by the service every few hundred ms: retry failed storage, finish a snapshot
+        written in the background, take a due one."""
         if self.storage:
             self.storage.retry()
+            self.storage.snapshot_poll()
             if self.storage.snapshot_due():
                 self.write_snapshot()
 
@@ -146,13 +152,9 @@ class Engine:
         }
 
     def write_snapshot(self) -> Path | None:
-        """Snapshot the committed library (None when there is no folder or the write failed)."""
-        if not self.storage:
-            return None
-        path = self.storage.snapshot(self._snapshot_doc())
-        if path is not None:
-            log.info("snapshot %s: %d sequences", path.name, len(self.library))
-        return path
+        """Snapshot the committed library (None when there is no folder, the write failed, or it
+        is being written in the background)."""
+        return self.storage.snapshot(self._snapshot_doc()) if self.storage else None
 
     def close(self, save: bool = True) -> bool:
         """Commit, snapshot (when ``save`` and the disk allows), release the folder; whether all is saved."""
@@ -196,7 +198,8 @@ class Engine:
                 self._install(self.storage.rolled_back())
             raise
         self.counts["batches"] += 1
-        if self.storage and self.storage.snapshot_due():
+        if self.storage and not self.storage.background and self.storage.snapshot_due():
+            # (in the background mode the service's tick takes it, once the replies are sent)
             self.write_snapshot()
         pub = None
         if published:

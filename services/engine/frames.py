@@ -116,8 +116,13 @@ def ids_in(data: bytes, start: int, end: int) -> list[str]:
     return ids
 
 
-def write_snapshot_file(path: Path, doc: dict) -> None:
-    body = _pack(doc)
+def pack_snapshot(doc: dict) -> bytes:
+    """A snapshot's body: ``doc`` as one msgpack map."""
+    return _pack(doc)
+
+
+def write_snapshot_file(path: Path, body: bytes) -> None:
+    """Write a packed snapshot (:func:`pack_snapshot`) with its head and fsync it."""
     with open(path, "wb") as f:
         f.write(_SNAP_HEAD.pack(SNAP_MAGIC, len(body), zlib.crc32(body)))
         f.write(body)

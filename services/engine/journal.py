@@ -44,7 +44,8 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from slearn.services.engine.frames import frame, ids_in, read_snapshot_file, scan, snapshot_verifies, write_snapshot_file
+from slearn.services.engine.frames import (frame, ids_in, pack_snapshot, read_snapshot_file, scan, snapshot_verifies,
+                                           write_snapshot_file)
 
 log = logging.getLogger("slearn.engine.journal")
 _SEGMENT = re.compile(r"^journal-(\d{12})\.wal$")
@@ -53,6 +54,22 @@ _OLD_FORMAT = re.compile(r"^(journal-\d{12}\.log|snapshot-\d{12}\.msgpack)$")
 KEEP_SNAPSHOTS = 2
 PROBE_BYTES = 256 * 1024
 """What a storage probe writes: a write this large must succeed before ingest resumes."""
+
+
+@dataclass
+class SnapshotWrite:
+    """A snapshot on its way to disk: packed, then written, then accounted (:meth:`Journal.snapshot_begin`)."""
+
+    lsn: int
+    """The records it holds: every one below this LSN."""
+    path: Path
+    body: bytes
+    journal_bytes: int
+    """The journal bytes committed since the snapshot before it, when it was packed."""
+    error: OSError | None = None
+    """Why writing it failed (None: written and verified, or not written yet)."""
+    sequences: int = 0
+    """How many sequences it holds (for the log)."""
 
 
 @dataclass
@@ -281,19 +298,49 @@ class Journal:
 
     def write_snapshot(self, doc: dict) -> Path:
         """Write the committed library as a snapshot, verify it, then delete what it makes redundant."""
+        job = self.snapshot_begin(doc)
+        self.snapshot_write(job)
+        return self.snapshot_done(job)
+
+    def snapshot_begin(self, doc: dict) -> SnapshotWrite:
+        """Pack a snapshot of the committed library.
+
+        The packing reads the library, so it runs on the writer's thread; the files are then
+        written by :meth:`snapshot_write` (on any thread) and accounted by :meth:`snapshot_done`
+        (on the writer's thread again)."""
         lsn = self.committed_lsn
         path = self.dir / f"snapshot-{lsn:012d}.snap"
-        tmp = path.with_name(path.name + ".tmp")
+        return SnapshotWrite(lsn, path, pack_snapshot({**doc, "lsn": lsn}), self.bytes_since_snapshot)
+
+    def snapshot_write(self, job: SnapshotWrite) -> None:
+        """Write, fsync, rename and verify ``job``'s file; an OSError is kept in ``job.error``.
+
+        It touches only that file and the folder's entry for it, so it may run on a thread of
+        its own while the writer commits records to the journal."""
+        tmp = job.path.with_name(job.path.name + ".tmp")
         try:
-            write_snapshot_file(tmp, {**doc, "lsn": lsn})
-            os.replace(tmp, path)
-            self._sync_dir()
-        finally:
-            tmp.unlink(missing_ok=True)
-        if not snapshot_verifies(path):
-            raise OSError(f"snapshot {path.name} does not verify after writing it")
-        self._close_segment()  # the next record starts a segment of its own
-        self.snapshot_lsn, self.snapshot_bytes, self.bytes_since_snapshot = lsn, path.stat().st_size, 0
+            try:
+                write_snapshot_file(tmp, job.body)
+                os.replace(tmp, job.path)
+                self._sync_dir()
+            finally:
+                tmp.unlink(missing_ok=True)
+            if not snapshot_verifies(job.path):
+                raise OSError(f"snapshot {job.path.name} does not verify after writing it")
+        except OSError as e:
+            job.error = e
+        job.body = b""
+
+    def snapshot_done(self, job: SnapshotWrite) -> Path:
+        """Account a written snapshot and delete the files it makes redundant; its OSError if it failed."""
+        if job.error is not None:
+            raise job.error
+        # The next record starts a segment of its own (not before: a full disk may take records
+        # in the open segment, and no new file). A segment may hold records on both sides of
+        # the snapshot's LSN; reading skips those it holds.
+        self._close_segment()
+        self.snapshot_lsn, self.snapshot_bytes = job.lsn, job.path.stat().st_size
+        self.bytes_since_snapshot -= job.journal_bytes  # what was committed while it was written stays counted
         snaps = self._numbered(_SNAPSHOT)
         keep_from = snaps[-KEEP_SNAPSHOTS][0] if len(snaps) >= KEEP_SNAPSHOTS else 0
         segments = self._numbered(_SEGMENT)
@@ -303,7 +350,7 @@ class Journal:
             if segments[i + 1][0] <= keep_from:  # every record in it is in both kept snapshots
                 p.unlink(missing_ok=True)
         self._sync_dir()
-        return path
+        return job.path
 
     def _close_segment(self) -> None:
         if self._fd is not None:

@@ -258,6 +258,6 @@ def main(args) -> int:
     cfg = config_from_args(args)
     world = describe_world(args.world)
     compiled(world)
-    engine = Engine(world, cfg)
+    engine = Engine(world, cfg, background_snapshots=True)
     stop = stop_event()
     return run(engine, zenoh_config(args), namespace(args), stop)

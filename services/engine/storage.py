@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
@@ -127,8 +128,12 @@ def restore_curriculum(snap: dict | None, config) -> Curriculum:
 class Storage:
     """The Engine's journal and snapshots, its epochs, and what to do when the disk fails."""
 
-    def __init__(self, config, layout, n_actuators: int, n_magnitudes: int):
+    def __init__(self, config, layout, n_actuators: int, n_magnitudes: int, background: bool = False):
         self.config = config
+        self.background = background
+        """Snapshots are written by a thread of their own (the service's mode): the writer
+        thread only packs them. Off, :meth:`snapshot` writes the file before it returns."""
+        self._writing = None  # (SnapshotWrite, its thread) while one is being written
         self._decode = (layout, n_actuators, n_magnitudes)
         self.journal = Journal(config.data_dir, config.fsync)
         self.journal.lock()
@@ -252,29 +257,62 @@ class Storage:
 
     def snapshot_due(self) -> bool:
         j = self.journal
-        return (self.ok and j.records_since_snapshot >= self.config.snapshot_every
+        return (self.ok and self._writing is None and j.records_since_snapshot >= self.config.snapshot_every
                 and j.bytes_since_snapshot >= self.config.snapshot_journal_ratio * j.snapshot_bytes
                 and time.monotonic() >= self._snapshot_retry_at)
 
-    def snapshot(self, doc: dict) -> Path | None:
-        """Snapshot the committed library; a failure is logged and retried later (the journal holds it all)."""
+    def snapshot(self, doc: dict, wait: bool = False) -> Path | None:
+        """Snapshot the committed library; a failure is logged and retried later (the journal holds it all).
+
+        ``doc`` is packed here; in the background mode (unless ``wait``) the file is then written
+        by a thread of its own and this returns None at once (:meth:`snapshot_poll` finishes it)."""
         try:
-            path = self.journal.write_snapshot({**doc, "epochs": self.epochs.to_list()})
+            job = self.journal.snapshot_begin({**doc, "epochs": self.epochs.to_list()})
         except OSError as e:
-            self.status["snapshot_failures"] += 1
-            self._snapshot_retry_at = time.monotonic() + self.config.storage_retry_s
-            log.error("snapshot failed (%s: %s); the journal still holds every episode; retrying in %.0f s",
-                      type(e).__name__, e, self.config.storage_retry_s)
+            return self._snapshot_failed(e)
+        job.sequences = len(doc.get("sequences", ()))
+        if wait or not self.background:
+            self.journal.snapshot_write(job)
+            return self._snapshot_finished(job)
+        writer = threading.Thread(target=self.journal.snapshot_write, args=(job,), name="snapshot-writer", daemon=True)
+        self._writing = (job, writer)
+        writer.start()
+        return None
+
+    def snapshot_poll(self, wait: bool = False) -> Path | None:
+        """Finish the snapshot written in the background once it is on disk (``wait``: wait for it)."""
+        if self._writing is None:
             return None
+        job, writer = self._writing
+        if wait:
+            writer.join()
+        if writer.is_alive():
+            return None
+        self._writing = None
+        return self._snapshot_finished(job)
+
+    def _snapshot_finished(self, job) -> Path | None:
+        try:
+            path = self.journal.snapshot_done(job)
+        except OSError as e:
+            return self._snapshot_failed(e)
+        log.info("snapshot %s: %d sequences", path.name, job.sequences)
         return path
+
+    def _snapshot_failed(self, e: OSError) -> None:
+        self.status["snapshot_failures"] += 1
+        self._snapshot_retry_at = time.monotonic() + self.config.storage_retry_s
+        log.error("snapshot failed (%s: %s); the journal still holds every episode; retrying in %.0f s",
+                  type(e).__name__, e, self.config.storage_retry_s)
 
     def close(self, save: Callable[[], dict] | None) -> bool:
         """Commit and snapshot (``save`` builds the snapshot; None: as a crash leaves it); whether all is saved."""
+        self.snapshot_poll(wait=True)
         saved = False
         if save is not None and self.ok:
             try:
                 self.journal.commit()
-                saved = not self.journal.records_since_snapshot or self.snapshot(save()) is not None
+                saved = not self.journal.records_since_snapshot or self.snapshot(save(), wait=True) is not None
             except OSError as e:
                 log.error("could not commit at exit (%s)", e)
         if save is not None and not saved:
