@@ -12,8 +12,9 @@ vertical line at the paper's 280,000 moves (named in the title instead when the 
 before a tenth of that); ``fig4-seeds.json`` lists each seed's milestones and their median
 and range.
 
-Budget: 300,000 moves (the arm world makes 150-230 moves/s on one shared core, so this is
-about 25-35 minutes), capped at 38 minutes of wall time.
+Budget: 300,000 moves (the arm world in the kinematic motion makes 700-1,300 moves/s with
+its Planner in one process here, so this is about 4-7 minutes a seed), capped at 38
+minutes of wall time.
 """
 
 from __future__ import annotations
