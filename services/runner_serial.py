@@ -201,6 +201,7 @@ class SerialRunner:
             out["library_stats"] = self.library.stats()
             out["plans_found"] = self.learner.plans_found
             out["explored"] = self.learner.explored
+            out["off_track"] = self.learner.off_track
         return out
 
     def close(self) -> None:

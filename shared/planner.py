@@ -21,11 +21,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from slearn.shared.agent import Agent
-from slearn.shared.chaining import chain_plan
+from slearn.shared.chaining import ChainedPlan, chain_plan
 from slearn.shared.episode import Episode, PlanOutcome
 from slearn.shared.exploration import random_command
 from slearn.shared.library import SequenceLibrary
 from slearn.shared.plans import SELECT_RULES, GoalView, Plan, select_plan_fast
+from slearn.shared.similarity import overlap_matches
 
 
 @dataclass
@@ -59,6 +60,12 @@ class PlannerConfig:
     daisy_chain: bool = False
     """When no single sequence leads from the current state to the goals, chain several
     through matching stored states (section II.B's daisy-chaining; ``shared/chaining.py``)."""
+    drop_off_track: bool = False
+    """While a plan executes, compare each state it leads to with the state its sequence
+    stored at that step (Eq. 1 at the library's threshold); when they no longer match, the
+    plan has failed there: its outcome is recorded at that move and the next move matches
+    the library again, instead of replaying the rest of a trail the World has left. (The
+    paper replays a matched sequence to its end and says nothing of checking it on the way.)"""
 
     def __post_init__(self):
         if self.select not in SELECT_RULES:
@@ -97,6 +104,9 @@ class Planner:
         self.view = GoalView(library, agent.goals)
         self.plans_found = 0
         self.explored = 0
+        self.off_track = 0
+        """Plans dropped because the World left their trail (``drop_off_track``)."""
+        self.off_track_unknown = 0
         self._reset_episode([])
 
     def _reset_episode(self, states) -> None:
@@ -152,9 +162,28 @@ class Planner:
         """Record the state a move led to; return whether it reached the goals."""
         self.states.append(next_state)
         reached = self.agent.reached(next_state)
-        if self.plan is not None and (reached or self.plan_step >= self.plan.expected):
+        if self.plan is not None and (reached or self.plan_step >= self.plan.expected
+                                      or (self.config.drop_off_track and self._off_track(next_state))):
             self._close_plan(reached)
         return reached
+
+    def _off_track(self, state: np.ndarray) -> bool:
+        """Whether ``state`` no longer matches the one the plan's sequence stored at this step
+        (a sequence the library no longer holds, and a chain of several, are followed to
+        their end)."""
+        seq = self.library.sequences.get(self.plan.seq_id)
+        if isinstance(self.plan, ChainedPlan):
+            return False
+        if seq is None:
+            self.off_track_unknown += 1
+            return False
+        row = seq.rows[self.plan.offset + self.plan_step]
+        lib = self.library
+        shared = lib.index.overlaps(state, [row])[0]
+        if overlap_matches(shared, min(len(state), int(lib.row_nnz.view[row])), lib.config.threshold):
+            return False
+        self.off_track += 1
+        return True
 
     def _close_plan(self, success: bool) -> None:
         p = self.plan

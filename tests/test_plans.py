@@ -152,6 +152,22 @@ def test_planner_executes_plan_and_reports_outcome():
     assert ep.goal_reached and ep.plans[0].expected == 2 and len(commands) == 2
 
 
+def test_a_plan_off_its_trail_is_dropped_there_when_asked():
+    lib = lib_with(episode([1, 2, 3, 4], [5, 6, 7]))
+    planner = Planner(lib, Agent(flag_goal(GOAL)), 2, 9, PlannerConfig(careless=0.0, drop_off_track=True), seed=0)
+    # On the trail (a state with an extra channel still matches the stored one): followed to the goal.
+    ep, commands = run_plan(planner, [st(1), np.append(st(2), 500).astype(np.uint16), st(3), st(4, True)])
+    assert [int(c[0]) for c in commands] == [5, 6, 7] and ep.plans[0].success and planner.off_track == 0
+    # Off it after one move: the plan fails there, and the next move no longer replays it.
+    ep, commands = run_plan(planner, [st(1), st(20), st(21), st(22)])
+    assert ep.plans == [PlanOutcome(0, 0, 0, 3, 1, False)] and planner.off_track == 1
+    assert int(commands[0][0]) == 5 and planner.explored == 2
+    # Without the option the same trail replays all three commands before it fails.
+    planner = Planner(lib, Agent(flag_goal(GOAL)), 2, 9, PlannerConfig(careless=0.0), seed=0)
+    ep, commands = run_plan(planner, [st(1), st(20), st(21), st(22)])
+    assert ep.plans == [PlanOutcome(0, 0, 0, 3, 3, False)] and [int(c[0]) for c in commands] == [5, 6, 7]
+
+
 def test_carelessness_merges_two_plan_commands():
     lib = lib_with(episode([1, 2, 3, 4], [5, 6, 7]))
     merged = []
