@@ -65,7 +65,8 @@ class PlannerConfig:
     stored at that step (Eq. 1 at the library's threshold); when they no longer match, the
     plan has failed there: its outcome is recorded at that move and the next move matches
     the library again, instead of replaying the rest of a trail the World has left. (The
-    paper replays a matched sequence to its end and says nothing of checking it on the way.)"""
+    paper replays a matched sequence to its end and says nothing of checking it on the way;
+    on five seeds the check learns less: docs/results.md, section 1e.)"""
 
     def __post_init__(self):
         if self.select not in SELECT_RULES:
@@ -106,7 +107,6 @@ class Planner:
         self.explored = 0
         self.off_track = 0
         """Plans dropped because the World left their trail (``drop_off_track``)."""
-        self.off_track_unknown = 0
         self._reset_episode([])
 
     def _reset_episode(self, states) -> None:
@@ -172,10 +172,7 @@ class Planner:
         (a sequence the library no longer holds, and a chain of several, are followed to
         their end)."""
         seq = self.library.sequences.get(self.plan.seq_id)
-        if isinstance(self.plan, ChainedPlan):
-            return False
-        if seq is None:
-            self.off_track_unknown += 1
+        if seq is None or isinstance(self.plan, ChainedPlan):
             return False
         row = seq.rows[self.plan.offset + self.plan_step]
         lib = self.library

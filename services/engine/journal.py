@@ -296,12 +296,6 @@ class Journal:
         finally:
             path.unlink(missing_ok=True)
 
-    def write_snapshot(self, doc: dict) -> Path:
-        """Write the committed library as a snapshot, verify it, then delete what it makes redundant."""
-        job = self.snapshot_begin(doc)
-        self.snapshot_write(job)
-        return self.snapshot_done(job)
-
     def snapshot_begin(self, doc: dict) -> SnapshotWrite:
         """Pack a snapshot of the committed library.
 
