@@ -232,29 +232,30 @@ def test_a_snapshot_written_in_the_background_lets_ingest_go_on_and_loses_nothin
     """The service's mode: its tick starts a snapshot, a thread of its own writes the file
     while episodes are committed, and the next tick accounts it; what was committed meanwhile
     stays in the journal and is counted towards the next snapshot."""
-    cfg = EngineConfig(data_dir=str(tmp_path), snapshot_every=3, snapshot_journal_ratio=0.0)
+    data = tmp_path / "data"
+    cfg = EngineConfig(data_dir=str(data), snapshot_every=3, snapshot_journal_ratio=0.0)
     engine = Engine(WORLD, cfg, background_snapshots=True)
     gate = held_snapshots(engine)
     for i in range(3):
         ingest(engine, episode(i))
-    assert not list(tmp_path.glob("snapshot-*")), "ingest itself never snapshots in this mode"
+    assert not list(data.glob("snapshot-*")), "ingest itself never snapshots in this mode"
     engine.tick()  # due: packed here, written by the writer thread
     acked = []
     for i in range(3, 8):  # committed while the snapshot is being written
         acked += ingest(engine, episode(i))[0]["ids"]
     engine.tick()
     assert acked == [f"t:{i}:2" for i in range(3, 8)] and engine.storage.snapshot_due() is False
-    assert not list(tmp_path.glob("snapshot-*.snap"))
+    assert not list(data.glob("snapshot-*.snap"))
     gate.set()
     engine.storage.snapshot_poll(wait=True)
     j = engine.storage.journal
-    (snap,) = tmp_path.glob("snapshot-*.snap")
+    (snap,) = data.glob("snapshot-*.snap")
     assert snapshot_verifies(snap) and j.snapshot_lsn < j.committed_lsn
     assert j.records_since_snapshot == 5 and j.bytes_since_snapshot > 0
     engine.tick()  # due again: the five records written meanwhile
     engine.close(save=False)  # waits for the one in flight
-    assert len(list(tmp_path.glob("snapshot-*.snap"))) == 2 and not list(tmp_path.glob("*.tmp"))
-    back = offline(tmp_path, tmp_path.parent, "background-offline")
+    assert len(list(data.glob("snapshot-*.snap"))) == 2 and not list(data.glob("*.tmp"))
+    back = offline(data, tmp_path)
     assert set(back.seen) == {f"t:{i}:2" for i in range(8)} and back.storage.status["lost_records"] == 0
 
 
