@@ -187,6 +187,14 @@ class SequenceLibrary:
     def states_of(self, seq: Sequence) -> list[np.ndarray]:
         return [self.state(int(r)) for r in seq.rows]
 
+    def rows_match(self, state: np.ndarray, rows, threshold: float | None = None) -> np.ndarray:
+        """Eq. 1 between ``state`` and each of the stored ``rows``: whether they match at
+        ``threshold`` (the library's when None)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        shared = self.index.overlaps(state, rows)
+        m = np.minimum(self.row_nnz.view[rows], len(state)).astype(np.int64)
+        return overlap_matches(shared, m, self.config.threshold if threshold is None else threshold)
+
     def stats(self) -> dict[str, Any]:
         kinds = {k: 0 for k in SEQUENCE_KINDS}
         for s in self.sequences.values():

@@ -26,7 +26,6 @@ from slearn.shared.episode import Episode, PlanOutcome
 from slearn.shared.exploration import random_command
 from slearn.shared.library import SequenceLibrary
 from slearn.shared.plans import SELECT_RULES, GoalView, Plan, select_plan_fast
-from slearn.shared.similarity import overlap_matches
 
 
 @dataclass
@@ -174,10 +173,7 @@ class Planner:
         seq = self.library.sequences.get(self.plan.seq_id)
         if seq is None or isinstance(self.plan, ChainedPlan):
             return False
-        row = seq.rows[self.plan.offset + self.plan_step]
-        lib = self.library
-        shared = lib.index.overlaps(state, [row])[0]
-        if overlap_matches(shared, min(len(state), int(lib.row_nnz.view[row])), lib.config.threshold):
+        if self.library.rows_match(state, [seq.rows[self.plan.offset + self.plan_step]])[0]:
             return False
         self.off_track += 1
         return True

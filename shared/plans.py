@@ -30,7 +30,7 @@ import numpy as np
 from slearn.shared.goals import GoalSet
 from slearn.shared.growable import Growable
 from slearn.shared.library import FAILURE, KIND_CODE, SequenceLibrary, position_key
-from slearn.shared.similarity import overlap_matches, required_overlap
+from slearn.shared.similarity import required_overlap
 
 SELECT_RULES = ("length", "weight", "similarity")
 FAST_RULES = ("length", "weight")
@@ -170,7 +170,6 @@ def _sigmas(library, state, rows) -> np.ndarray:
 
 def _history_matches(library, rows, pos, recent, history, threshold) -> np.ndarray:
     """Whether the states before each candidate row match the states observed before now."""
-    t = library.config.threshold if threshold is None else threshold
     ok = np.ones(len(rows), dtype=bool)
     for back in range(1, min(history, len(recent))):
         prev_state = recent[-1 - back]
@@ -179,10 +178,7 @@ def _history_matches(library, rows, pos, recent, history, threshold) -> np.ndarr
         idx = np.flatnonzero(ok)
         if not idx.size:
             break
-        prev_rows = rows[idx] - back
-        shared = library.index.overlaps(prev_state, prev_rows)
-        m = np.minimum(library.row_nnz.view[prev_rows], len(prev_state))
-        ok[idx] = overlap_matches(shared, m.astype(np.int64), t)
+        ok[idx] = library.rows_match(prev_state, rows[idx] - back, threshold)
     return ok
 
 
