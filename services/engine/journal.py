@@ -313,17 +313,16 @@ class Journal:
         its own while the writer commits records to the journal."""
         tmp = job.path.with_name(job.path.name + ".tmp")
         try:
-            try:
-                write_snapshot_file(tmp, job.body)
-                os.replace(tmp, job.path)
-                self._sync_dir()
-            finally:
-                tmp.unlink(missing_ok=True)
+            write_snapshot_file(tmp, job.body)
+            os.replace(tmp, job.path)
+            self._sync_dir()
             if not snapshot_verifies(job.path):
                 raise OSError(f"snapshot {job.path.name} does not verify after writing it")
         except OSError as e:
             job.error = e
-        job.body = b""
+        finally:
+            tmp.unlink(missing_ok=True)  # (gone after the rename; left by a failed write)
+            job.body = b""
 
     def snapshot_done(self, job: SnapshotWrite) -> Path:
         """Account a written snapshot and delete the files it makes redundant; its OSError if it failed."""
