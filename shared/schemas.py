@@ -89,6 +89,49 @@ def pack(msg: dict[str, Any]) -> bytes:
     return msgpack.packb({"v": VERSION, **msg}, use_bin_type=True)
 
 
+class Packed:
+    """A list whose items are packed already, each as byte strings that follow one another:
+    :func:`pack_parts` puts it into a map by reference, without packing its items again."""
+
+    __slots__ = ("items",)
+
+    def __init__(self, items: list[tuple[bytes, ...]]):
+        self.items = items
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+
+def pack_parts(doc: dict[str, Any]) -> list[bytes]:
+    """``doc`` as msgpack, in pieces to write or join in order; a :class:`Packed` value goes in
+    as the array of its items. It unpacks as ``doc`` with each Packed value the list of its items
+    unpacked. (The Engine's snapshots: a large library's sequences are not copied once more.)"""
+    packer = msgpack.Packer(use_bin_type=True)
+    parts = [packer.pack_map_header(len(doc))]
+    for key, value in doc.items():
+        parts.append(packer.pack(key))
+        if isinstance(value, Packed):
+            parts.append(packer.pack_array_header(len(value.items)))
+            for item in value.items:
+                parts.extend(item)
+        else:
+            parts.append(packer.pack(value))
+    return parts
+
+
+def packed_map(fields: dict[str, Any]) -> tuple[int, bytes]:
+    """A map's entries packed, without the map's head: (how many, their bytes), for items of a
+    :class:`Packed` list that a map head joins to other entries."""
+    body = msgpack.packb(fields, use_bin_type=True)
+    return len(fields), body[len(msgpack.Packer().pack_map_header(len(fields))) :]
+
+
+@functools.lru_cache(maxsize=64)
+def map_head(n: int) -> bytes:
+    """The head of a msgpack map of ``n`` entries."""
+    return msgpack.Packer().pack_map_header(n)
+
+
 def unpack(data: bytes, limit: int, *types: str) -> dict[str, Any]:
     """Parse a payload of at most ``limit`` bytes (a :class:`Limit`) into a map, or raise ProtocolError.
 

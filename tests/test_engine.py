@@ -388,13 +388,51 @@ def test_a_frozen_copy_is_the_same_bytes_live_and_recovered(tmp_path):
     eps = synthetic_episodes(240, 0)
     engine = Engine(world, EngineConfig(data_dir=str(tmp_path), snapshot_every=10**9))
     engine.ingest_batch([S.pack({"t": "batch", "episodes": eps[:120]})])
-    first = [S.pack(a) for a in engine._frozen_copy()]
+    first = [b"".join(a) for a in engine._frozen_copy()]
     assert len(first) > 20
     for k, ep in enumerate(eps[120:140]):  # outcomes of stored plans: weights change, some fall
         ep["plans"] = [[k, 0, 0, 1, 1, k % 3 == 0]]
     engine.ingest_batch([S.pack({"t": "batch", "episodes": eps[120:]})])
-    live = [S.pack(a) for a in engine._frozen_copy()]
+    live = [b"".join(a) for a in engine._frozen_copy()]
     assert engine.library.counters.reinforced and engine.library.counters.weakened and live != first
     engine.close(save=False)
     again = Engine(world, EngineConfig(data_dir=str(tmp_path), snapshot_every=10**9))
-    assert [S.pack(a) for a in again._frozen_copy()] == live
+    assert [b"".join(a) for a in again._frozen_copy()] == live
+
+
+def test_a_snapshot_and_its_pages_hold_each_sequence_as_its_add_with_the_weights_of_the_moment(tmp_path):
+    """The snapshot file and the pages a replica downloads splice each sequence's packed add
+    in by reference; unpacked, they are the library's adds with its weights, as packing each
+    add afresh gives them."""
+    import msgpack
+
+    from slearn.services.bench.ingest import describe_world
+    from slearn.services.bench.pipeline import synthetic_episodes
+    from slearn.services.engine.frames import read_snapshot_file
+
+    world = describe_world("arm", motion="kinematic")
+    eps = synthetic_episodes(300, 1)
+    for k, ep in enumerate(eps[150:190]):  # outcomes of stored plans: weights change, some fall
+        ep["plans"] = [[k, 0, 0, 1, 1, k % 3 == 0]]
+    engine = Engine(world, EngineConfig(data_dir=str(tmp_path), snapshot_every=10**9, snapshot_page=7))
+    engine.ingest_batch([S.pack({"t": "batch", "episodes": eps[:150]})])
+    engine.write_snapshot()  # the first copy: the next one re-uses what this one packed
+    engine.ingest_batch([S.pack({"t": "batch", "episodes": eps[150:]})])
+    lib = engine.library
+    assert lib.counters.reinforced and lib.counters.weakened
+    rows = lib.index.packed_rows()
+    expected = [
+        msgpack.unpackb(msgpack.packb({**S.encode_change(lib.add_of(seq, rows), engine.layout), "weight": float(seq.weight),
+                                       "successes": seq.successes, "failures": seq.failures}, use_bin_type=True))
+        for seq in (lib.sequences[i] for i in sorted(lib.sequences))
+    ]
+    assert len(expected) > 40
+    doc = read_snapshot_file(engine.write_snapshot())
+    assert doc["sequences"] == expected and doc["version"] == lib.version
+    first = S.unpack(engine.snapshot(S.pack({"t": "snapshot"})), S.Limit.SNAPSHOT, "snapshot")
+    pages = [first] + [
+        S.unpack(engine.snapshot(S.pack({"t": "snapshot", "page": k, "version": first["version"]})), S.Limit.SNAPSHOT)
+        for k in range(1, first["pages"])
+    ]
+    assert [s for page in pages for s in page["sequences"]] == expected
+    engine.close(save=False)

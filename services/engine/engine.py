@@ -42,6 +42,8 @@ MAX_BATCH_EPISODES = 256
 """Most episodes one ingest request may carry."""
 MAX_SINCE = 5000
 """Most changes one catch-up reply carries (ask again from its ``to`` while ``more``)."""
+_WEIGHTS = ("weight", "successes", "failures")
+"""The fields of a sequence's add that change while it is stored (set anew in every frozen copy)."""
 
 
 @dataclass
@@ -97,11 +99,13 @@ class Engine:
         self.counts = {"episodes": 0, "duplicates": 0, "batches": 0, "matches": 0, "snapshots_served": 0}
         self.started = time.time()
         self._views: OrderedDict[str, GoalView] = OrderedDict()
-        self._frozen: tuple[int, int, list[dict]] | None = None  # version, next_id, encoded adds
-        self._encoded: dict[int, dict] = {}
+        self._frozen: tuple[int, int, list[tuple[bytes, bytes, bytes]]] | None = None  # version, next_id, items
+        self._encoded: dict[int, dict | tuple[int, bytes]] = {}
         """Each sequence of the last frozen copy (and each trail ingested packed since) as the
-        add that rebuilds it, encoded: the next copy encodes only the others, and sets the
-        weights of the moment."""
+        add that rebuilds it, encoded (a trail ingested since) or packed without its weight
+        fields (``schemas.packed_map``): the next copy encodes and packs only the others, and
+        adds the weights of the moment."""
+        self._tails: dict[tuple, bytes] = {}  # the weight fields packed, per (weight, successes, failures)
         self.default_goals = flag_goal(self.layout.offset("goal")) if "goal" in self.layout else None
         self.epochs = Epochs()
         """The library's history: replicas whose (epoch, version) it does not hold reload."""
@@ -145,7 +149,7 @@ class Engine:
             "layout": self.layout.to_list(),
             "version": self.library.version,
             "next_id": self.library.next_id,
-            "sequences": self._frozen_copy(),
+            "sequences": S.Packed(self._frozen_copy()),
             "counters": vars(self.library.counters),
             "episode_ids": list(self.seen),
             "curriculum": self.curriculum.state(),
@@ -296,17 +300,28 @@ class Engine:
         changes = [enc for k, enc in self.history if k > version][:MAX_SINCE]
         return S.pack({**head, "to": version + len(changes), "changes": changes, "more": version + len(changes) < now})
 
-    def _frozen_copy(self) -> list[dict]:
+    def _frozen_copy(self) -> list[tuple[bytes, bytes, bytes]]:
+        """Every sequence, in id order, as the add change that rebuilds it with the weights of
+        the moment, packed: (map head, the add's other fields, the weight fields), cached per
+        library version. Each sequence's add is packed once in its life; a copy packs only the
+        weight fields, and the snapshot file and pages take the add by reference."""
         if self._frozen is None or self._frozen[0] != self.library.version:
-            lib, rows, encoded, adds = self.library, None, {}, []
+            lib, rows, encoded, items = self.library, None, {}, []
+            tails = self._tails if len(self._tails) <= 4096 else {}
             for seq_id in sorted(lib.sequences):
                 seq, enc = lib.sequences[seq_id], self._encoded.get(seq_id)
                 if enc is None:  # new since the last copy: its states packed, as the index holds them
                     rows = lib.index.packed_rows() if rows is None else rows
                     enc = S.encode_change(lib.add_of(seq, rows), self.layout)
+                if isinstance(enc, dict):
+                    enc = S.packed_map({k: v for k, v in enc.items() if k not in _WEIGHTS})
                 encoded[seq_id] = enc
-                adds.append({**enc, "weight": seq.weight, "successes": seq.successes, "failures": seq.failures})
-            self._frozen, self._encoded = (lib.version, lib.next_id, adds), encoded
+                key = (seq.weight, seq.successes, seq.failures)
+                tail = tails.get(key)
+                if tail is None:
+                    tail = tails[key] = S.packed_map(dict(zip(_WEIGHTS, (float(seq.weight), *key[1:]))))[1]
+                items.append((S.map_head(enc[0] + len(_WEIGHTS)), enc[1], tail))
+            self._frozen, self._encoded, self._tails = (lib.version, lib.next_id, items), encoded, tails
         return self._frozen[2]
 
     def snapshot(self, payload: bytes) -> bytes:
@@ -326,11 +341,11 @@ class Engine:
             return self._error("snapshot", S.ProtocolError(
                 "schema", f"page {page} is past the last page of version {self._frozen[0]} (pages 0 to {pages - 1})"))
         self.counts["snapshots_served"] += page == 0
-        return S.pack({
-            "t": "snapshot", "version": self._frozen[0], "next_id": self._frozen[1],
-            "page": page, "pages": pages, "sequences": seqs[page * size : (page + 1) * size],
+        return b"".join(S.pack_parts({
+            "v": S.VERSION, "t": "snapshot", "version": self._frozen[0], "next_id": self._frozen[1],
+            "page": page, "pages": pages, "sequences": S.Packed(seqs[page * size : (page + 1) * size]),
             "world": self.world, "library": self.library_id, "epoch": self.epochs.current,
-        })
+        }))
 
     def _view(self, goals: GoalSet) -> GoalView:
         fp = goals.fingerprint

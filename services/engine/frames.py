@@ -18,6 +18,8 @@ from typing import Any
 
 import msgpack
 
+from slearn.shared.schemas import pack_parts
+
 MAGIC = b"SLJ1"
 _HEAD = struct.Struct("<4sIII")
 SNAP_MAGIC = b"SLSNAP01"
@@ -116,16 +118,20 @@ def ids_in(data: bytes, start: int, end: int) -> list[str]:
     return ids
 
 
-def pack_snapshot(doc: dict) -> bytes:
-    """A snapshot's body: ``doc`` as one msgpack map."""
-    return _pack(doc)
+def pack_snapshot(doc: dict) -> list[bytes]:
+    """A snapshot's body, ``doc`` as one msgpack map, in the pieces to write in order (a
+    ``schemas.Packed`` value, the library's sequences, by reference: :func:`schemas.pack_parts`)."""
+    return pack_parts(doc)
 
 
-def write_snapshot_file(path: Path, body: bytes) -> None:
+def write_snapshot_file(path: Path, parts: list[bytes]) -> None:
     """Write a packed snapshot (:func:`pack_snapshot`) with its head and fsync it."""
+    crc = 0
+    for part in parts:
+        crc = zlib.crc32(part, crc)
     with open(path, "wb") as f:
-        f.write(_SNAP_HEAD.pack(SNAP_MAGIC, len(body), zlib.crc32(body)))
-        f.write(body)
+        f.write(_SNAP_HEAD.pack(SNAP_MAGIC, sum(map(len, parts)), crc))
+        f.writelines(parts)
         f.flush()
         os.fsync(f.fileno())
 

@@ -63,7 +63,8 @@ class SnapshotWrite:
     lsn: int
     """The records it holds: every one below this LSN."""
     path: Path
-    body: bytes
+    parts: list[bytes]
+    """The body, in the pieces to write in order (:func:`frames.pack_snapshot`)."""
     journal_bytes: int
     """The journal bytes committed since the snapshot before it, when it was packed."""
     error: OSError | None = None
@@ -313,7 +314,7 @@ class Journal:
         its own while the writer commits records to the journal."""
         tmp = job.path.with_name(job.path.name + ".tmp")
         try:
-            write_snapshot_file(tmp, job.body)
+            write_snapshot_file(tmp, job.parts)
             os.replace(tmp, job.path)
             self._sync_dir()
             if not snapshot_verifies(job.path):
@@ -322,7 +323,7 @@ class Journal:
             job.error = e
         finally:
             tmp.unlink(missing_ok=True)  # (gone after the rename; left by a failed write)
-            job.body = b""
+            job.parts = []
 
     def snapshot_done(self, job: SnapshotWrite) -> Path:
         """Account a written snapshot and delete the files it makes redundant; its OSError if it failed."""
