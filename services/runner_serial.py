@@ -21,6 +21,7 @@ import logging
 import signal
 import threading
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -82,13 +83,16 @@ def make_learner(kind: str, world, agent: Agent, library: SequenceLibrary | None
     raise ValueError(f"unknown learner {kind!r}; known: {LEARNERS}")
 
 
-def episode_moves(world, control: Control) -> Iterator[Step]:
+def episode_moves(world, control: Control, reset_info: dict | None = None) -> Iterator[Step]:
     """One task attempt move by move: from a reset, the control step after each move.
 
     The last step yielded ends the episode. A runner that interleaves several Worlds (the
     lockstep pool of ``slearn experiment pooling-sim``) advances each by one ``next``.
+    ``reset_info``, when given, gets the reset's info (the arm's ``start_fraction``).
     """
-    obs, _ = world.reset(options={"progress": control.curriculum.p})
+    obs, info = world.reset(options={"progress": control.curriculum.p})
+    if reset_info is not None:
+        reset_info.update(info)
     step = control.step(world.layout.from_dense(obs), 0)
     move = 0
     while not step.ended:
@@ -98,15 +102,47 @@ def episode_moves(world, control: Control) -> Iterator[Step]:
         yield step
 
 
-def run_episode(world, control: Control, on_move: Callable[[bool], None] | None = None) -> Step:
+def run_episode(world, control: Control, on_move: Callable[[bool], None] | None = None,
+                reset_info: dict | None = None) -> Step:
     """One task attempt, from a reset to the control step that ends it (which it returns).
 
-    ``on_move`` hears, after every move, whether it reached the goals.
+    ``on_move`` hears, after every move, whether it reached the goals; ``reset_info`` as in
+    :func:`episode_moves`.
     """
-    for step in episode_moves(world, control):
+    for step in episode_moves(world, control, reset_info):
         if on_move:
             on_move(step.reached)
     return step
+
+
+class StartTally:
+    """Task attempts and successes by where along the start path each began (the World's
+    ``start_fraction``, in ``bins`` equal bins of [0, 1]): over the whole run, and over its
+    last ``window`` moves. Where the successes stop is what caps p under Eq. 2."""
+
+    def __init__(self, bins: int = 10, window: int = 100_000):
+        self.bins, self.window = bins, window
+        self.attempts, self.successes = np.zeros(bins, np.int64), np.zeros(bins, np.int64)
+        self._recent: deque[tuple[int, int, bool]] = deque()  # (moves at its end, bin, success)
+
+    def add(self, fraction: float, success: bool, moves: int) -> None:
+        b = min(self.bins - 1, max(0, int(fraction * self.bins)))
+        self.attempts[b] += 1
+        self.successes[b] += success
+        self._recent.append((moves, b, success))
+        while self._recent[0][0] <= moves - self.window:
+            self._recent.popleft()
+
+    def summary(self) -> dict[str, Any] | None:
+        if not self.attempts.any():
+            return None
+        recent_a, recent_s = np.zeros(self.bins, np.int64), np.zeros(self.bins, np.int64)
+        for _, b, ok in self._recent:
+            recent_a[b] += 1
+            recent_s[b] += ok
+        return {"bins": [round(k / self.bins, 3) for k in range(self.bins + 1)],
+                "attempts": self.attempts.tolist(), "successes": self.successes.tolist(),
+                "window_moves": self.window, "window_attempts": recent_a.tolist(), "window_successes": recent_s.tolist()}
 
 
 class SerialRunner:
@@ -135,6 +171,7 @@ class SerialRunner:
         self.started: float | None = None
         """``perf_counter`` at the start of :meth:`run`: every row's seconds and moves/s count from it."""
         self.first_reach: dict[int, int] = {}
+        self.starts = StartTally()
 
     @property
     def moves(self) -> int:
@@ -176,8 +213,11 @@ class SerialRunner:
         with heap.kept():
             while self.moves < budget and not (stop and stop()):
                 heap.tick()
-                step = run_episode(self.world, self.control)
+                reset_info: dict[str, Any] = {}
+                step = run_episode(self.world, self.control, reset_info=reset_info)
                 self.mark_progress()
+                if "start_fraction" in reset_info:
+                    self.starts.add(float(reset_info["start_fraction"]), step.reached, self.moves)
                 if step.episode is not None and self.library is not None:
                     self.library.ingest(step.episode)
                 if self.moves >= next_log:
@@ -196,7 +236,7 @@ class SerialRunner:
     def summary(self, final: dict[str, Any]) -> dict[str, Any]:
         out = {**final, "learner": self.cfg.learner, "world": self.cfg.world, "seed": self.cfg.seed,
                "first_reach": {str(k): v for k, v in self.first_reach.items()},
-               "max_p": max(r["p"] for r in self.metrics.rows)}
+               "max_p": max(r["p"] for r in self.metrics.rows), "by_start_fraction": self.starts.summary()}
         if self.library is not None:
             out["library_stats"] = self.library.stats()
             out["plans_found"] = self.learner.plans_found

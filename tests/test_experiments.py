@@ -272,3 +272,16 @@ def test_pooling_sim_lag_hides_the_library():
         assert len(pool.library) > 0 and not pool.lag.pending
     finally:
         pool.close()
+
+
+def test_the_start_tally_counts_where_attempts_began_over_the_run_and_its_last_window():
+    from slearn.services.runner_serial import StartTally
+
+    tally = StartTally(bins=4, window=100)
+    assert tally.summary() is None
+    for moves, fraction, ok in ((10, 0.0, True), (60, 0.3, False), (150, 0.99, True), (200, 1.0, False)):
+        tally.add(fraction, ok, moves)
+    got = tally.summary()
+    assert got["bins"] == [0.0, 0.25, 0.5, 0.75, 1.0]
+    assert got["attempts"] == [1, 1, 0, 2] and got["successes"] == [1, 0, 0, 1]
+    assert got["window_attempts"] == [0, 0, 0, 2] and got["window_successes"] == [0, 0, 0, 1]  # ended after move 100

@@ -95,6 +95,11 @@ def test_fig4_seeds_match_single_runs(tmp_path, single):
         assert set(rec["first_reach"]) == {"25", "50", "75", "100"} and rec["commit"] == alone["commit"]
         assert rec["first_reach"] == alone["results"]["first_reach"]
         assert [rec[k] for k in ("moves", "p", "max_p")] == [alone["results"][k] for k in ("moves", "p", "max_p")]
+        starts = rec["by_start_fraction"]  # every attempt, in the bin of where it began
+        assert starts == alone["results"]["by_start_fraction"] and len(starts["attempts"]) == len(starts["bins"]) - 1
+        assert sum(starts["attempts"]) == alone["results"]["episodes"] > sum(starts["successes"])
+        assert sum(starts["successes"]) == alone["results"]["successes"] > 0
+        assert starts["window_attempts"] == starts["attempts"]  # the run is shorter than the window
     reach = doc["summary"]["first_reach.25"]
     got = [r["first_reach"]["25"] for r in doc["seeds"]]
     assert reach["reached"] == 2 and reach["median"] == sum(got) / 2 and [reach["min"], reach["max"]] == sorted(got)

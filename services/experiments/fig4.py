@@ -10,7 +10,9 @@ With ``--seeds``, ``fig4.png`` draws every seed's curve (thin) and their median 
 median of p over the seeds at common move points, up to the shortest run's end) and a
 vertical line at the paper's 280,000 moves (named in the title instead when the runs end
 before a tenth of that); ``fig4-seeds.json`` lists each seed's milestones and their median
-and range.
+and range, and each seed's task attempts and successes by where along the start path they
+began (over the whole run and its last 100,000 moves), which a second panel of
+``fig4.png`` draws: where the successes stop is what caps p.
 
 Budget: 300,000 moves (the arm world in the kinematic motion makes 700-1,300 moves/s with
 its Planner in one process here, so this is about 4-7 minutes a seed), capped at 38
@@ -40,6 +42,14 @@ def milestones_text(res: dict) -> str:
         f"after {res['moves']:,} moves"
 
 
+def start_success(tally: dict) -> tuple[list[float], list[float]]:
+    """Bin centres and successes per attempt in each bin over a run's last window of moves
+    (``runner_serial.StartTally``); NaN where no attempt began."""
+    edges, a, s = tally["bins"], tally["window_attempts"], tally["window_successes"]
+    centres = [(lo + hi) / 2 for lo, hi in zip(edges, edges[1:])]
+    return centres, [ok / n if n else float("nan") for ok, n in zip(s, a)]
+
+
 def run(ctx) -> dict:
     runner, summary = train(ctx, "slearn", label="slearn")
     try:
@@ -62,7 +72,8 @@ def aggregate(out: Path, doc: dict) -> str:
     """Several seeds (``doc``: the multi-seed result): fig4-seeds.json, fig4.png, a headline."""
     ran = [r for r in doc["seeds"] if r["ok"]]
     records = [{"seed": r["seed"], "commit": r["commit"], "first_reach": r["results"]["first_reach"],
-                **{k: r["results"][k] for k in RECORD}} for r in ran]
+                **{k: r["results"][k] for k in RECORD}, "by_start_fraction": r["results"].get("by_start_fraction")}
+               for r in ran]
     failed = [{k: r[k] for k in ("seed", "exit_code", "stderr_tail")} for r in doc["seeds"] if not r["ok"]]
     (out / "fig4-seeds.json").write_text(json.dumps(
         {"experiment": "fig4", "command": doc["command"], "settings": doc.get("settings"), "seeds": records,
@@ -77,10 +88,17 @@ def aggregate(out: Path, doc: dict) -> str:
     # A quick run ends far before the paper's mark; its line would squeeze the curves to the left.
     paper = f"paper: p = 100 after {PAPER_MOVES_TO_100:,}"
     far = max(c["moves"][-1] for c in curves.values()) < PAPER_MOVES_TO_100 / 10
-    plot_panels(out / "fig4.png", [{
+    panels = [{
         "title": f"Fig. 4 on the {ran[0]['results']['world']} world" + (f" ({paper} moves)" if far else ""),
         "xlabel": "moves", "ylabel": "progress p", "ylim": (0, 100), "lines": lines, "styles": styles,
-        "vlines": {} if far else {paper: PAPER_MOVES_TO_100}}])
+        "vlines": {} if far else {paper: PAPER_MOVES_TO_100}}]
+    where = {f"seed {r['seed']}": start_success(r["by_start_fraction"]) for r in records if r["by_start_fraction"]}
+    if where:
+        window = next(r["by_start_fraction"]["window_moves"] for r in records if r["by_start_fraction"])
+        panels.append({"title": f"where the attempts succeed (last {window:,} moves)", "marker": "o",
+                       "xlabel": "start fraction along the start path", "ylabel": "successes per attempt",
+                       "ylim": (0, 1), "lines": where})
+    plot_panels(out / "fig4.png", panels)
     summary = doc["summary"]
     marks = []
     for m in MARKS:
