@@ -119,6 +119,11 @@ def pack_parts(doc: dict[str, Any]) -> list[bytes]:
     return parts
 
 
+def unpack_packed(data: bytes) -> Any:
+    """An item of a :class:`Packed` list, unpacked (it is trusted: this process packed it)."""
+    return msgpack.unpackb(data, raw=False, strict_map_key=False)
+
+
 def packed_map(fields: dict[str, Any]) -> tuple[int, bytes]:
     """A map's entries packed, without the map's head: (how many, their bytes), for items of a
     :class:`Packed` list that a map head joins to other entries."""

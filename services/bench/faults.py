@@ -191,7 +191,7 @@ class FaultSuite:
         served = self.client.snapshot()["sequences"]
         replay = recover_copy(start[1], self.root / "replay")
         replay.ingest_batch([S.pack({"t": "batch", "episodes": [ep]}) for _, ep in self.sender.acked[start[0]:]])
-        return differing(served, replay._frozen_copy())
+        return differing(served, replay.sequences())
 
     def verify(self, name: str, start: tuple[int, Path], t0: float, recovered: bool, corrupted: int = 0,
                reported: set | None = None, lost_by_restore: set | None = None, extra: dict | None = None) -> dict:
@@ -208,7 +208,7 @@ class FaultSuite:
         gone = lost_by_restore or set()
         missing = {i for i, _ in self.sender.acked if i not in back.seen}  # every fault so far: none may undo one
         self.excused |= reported | gone
-        corrupted += differing(served, back._frozen_copy())
+        corrupted += differing(served, back.sequences())
         shutil.rmtree(before, ignore_errors=True)
         self.start_engine()
         self.cluster.world("w0", seed=2)

@@ -324,6 +324,11 @@ class Engine:
             self._frozen, self._encoded, self._tails = (lib.version, lib.next_id, items), encoded, tails
         return self._frozen[2]
 
+    def sequences(self) -> list[dict]:
+        """Every sequence as the add that rebuilds it with the weights of the moment, in id
+        order: what a snapshot and its pages hold, unpacked (to compare libraries)."""
+        return [S.unpack_packed(b"".join(item)) for item in self._frozen_copy()]
+
     def snapshot(self, payload: bytes) -> bytes:
         """One page of a frozen copy of the library; ask with the same version for the next pages."""
         try:
