@@ -292,7 +292,8 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
 
     A panel is ``{"title", "xlabel", "ylabel", "lines": {label: (xs, ys)}}`` or, for grouped
     bars, ``{"title", "ylabel", "groups": [names], "bars": {label: [value per group]}}``;
-    optional ``"ylim"``, ``"logy"``, ``"logx"`` (base 2), ``"marker"`` (of every line), ``"colors"``
+    optional ``"ylim"``, ``"logy"``, ``"logx"`` (base 2), ``"plain_x"`` (x ticks as numbers, not
+    as 100k), ``"marker"`` (of every line), ``"colors"``
     (one per bar series), ``"hlines": {label: y}``, ``"vlines": {label: x}`` and
     ``"styles": {line label: matplotlib keyword arguments}``.
     A bar whose value is None is marked "none".
@@ -325,7 +326,7 @@ def plot_panels(path: Path, panels: list[dict], title: str = "") -> Path:
             ax.text(ax.get_xlim()[0], y, f" {label}", va="bottom", fontsize=7, color="grey")
         for label, x in panel.get("vlines", {}).items():
             ax.axvline(x, ls="--", lw=0.9, color="grey", label=label)
-        if "lines" in panel:  # moves run to 10^5 and more: 100k, not 100000 run together
+        if "lines" in panel and not panel.get("plain_x"):  # moves run to 10^5 and more: 100k, not 100000 run together
             ax.xaxis.set_major_formatter(EngFormatter(sep=""))
         if panel.get("logy"):
             ax.set_yscale("log")

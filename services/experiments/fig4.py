@@ -95,7 +95,7 @@ def aggregate(out: Path, doc: dict) -> str:
     where = {f"seed {r['seed']}": start_success(r["by_start_fraction"]) for r in records if r["by_start_fraction"]}
     if where:
         window = next(r["by_start_fraction"]["window_moves"] for r in records if r["by_start_fraction"])
-        panels.append({"title": f"where the attempts succeed (last {window:,} moves)", "marker": "o",
+        panels.append({"title": f"where the attempts succeed (last {window:,} moves)", "marker": "o", "plain_x": True,
                        "xlabel": "start fraction along the start path", "ylabel": "successes per attempt",
                        "ylim": (0, 1), "lines": where})
     plot_panels(out / "fig4.png", panels)
