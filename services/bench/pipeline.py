@@ -185,9 +185,10 @@ def engine_capacity(seconds: float, seed: int, senders: int = ENGINE_SENDERS) ->
     from slearn.shared.channels import arm_layout
 
     layout = arm_layout()
-    # Enough for the whole test at the target rate (10,000 a second), and that the first
-    # batches (warm-up) weigh little; fewer would end the test early once the Engine is fast.
-    episodes = synthetic_episodes(max(16000, int(ENGINE_TARGET_PER_S * seconds)), seed)
+    # Enough for the whole test at 1.5 times the target rate (10,000 a second), and that the
+    # first batches (warm-up) weigh little: an Engine that runs out of episodes before the
+    # clock stops is measured on a smaller library than the test's, which flatters it.
+    episodes = synthetic_episodes(max(16000, int(1.5 * ENGINE_TARGET_PER_S * seconds)), seed)
     queries = ArmLikeStates(seed + 1).states(500)
     with tempfile.TemporaryDirectory() as tmp, Cluster(tmp, world="arm") as cluster:
         cluster.router()
