@@ -128,7 +128,7 @@ def packed_map(fields: dict[str, Any]) -> tuple[int, bytes]:
     """A map's entries packed, without the map's head: (how many, their bytes), for items of a
     :class:`Packed` list that a map head joins to other entries."""
     body = msgpack.packb(fields, use_bin_type=True)
-    return len(fields), body[len(msgpack.Packer().pack_map_header(len(fields))) :]
+    return len(fields), body[len(map_head(len(fields))) :]
 
 
 @functools.lru_cache(maxsize=64)
