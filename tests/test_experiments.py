@@ -227,6 +227,7 @@ def test_pooling_sim(tmp_path):
     for (n, d), run in runs.items():
         assert run["moves"] >= 2_500 and not run["stopped_early"] and run["seed"] == 1
         assert run["ingested"] + run["pending"] == run["episodes"] > 0
+        assert 0 <= run["plans_failed_stale"] <= run["plans_failed"]
         for mark, total in run["moves_to"].items():
             per = run["moves_per_world_to"][mark]
             assert per == total is None or per == pytest.approx(total / n)
@@ -272,6 +273,25 @@ def test_pooling_sim_lag_hides_the_library():
         assert len(pool.library) > 0 and not pool.lag.pending
     finally:
         pool.close()
+
+
+def test_a_failed_plan_is_stale_when_it_began_after_its_sequence_failed_and_before_the_library_knew():
+    from types import SimpleNamespace
+
+    from slearn.services.experiments.pooling_sim import ReplicaLag
+    from slearn.shared.episode import PlanOutcome
+
+    ingested = []
+    lag = ReplicaLag(SimpleNamespace(ingest=ingested.append), delay=0, workers=2)
+
+    def episode(ended, *plans):  # five moves; a World moves every second pooled move
+        lag.submit(SimpleNamespace(states=[None] * 6, plans=[PlanOutcome(*p) for p in plans]), ended)
+
+    episode(100, (7, 0, 0, 3, 3, False))  # failed at pooled move 100 - 2 * 2 = 96, known at 100
+    episode(104, (7, 0, 2, 3, 5, False), (8, 0, 0, 2, 2, True))  # began at 98: the failure had happened, unknown
+    episode(130, (7, 0, 0, 3, 3, False))  # began at 120, when the library knew
+    episode(140, (9, 0, 1, 3, 4, False))  # another sequence's first failure
+    assert len(ingested) == 4 and lag.plans_failed == 4 and lag.plans_failed_stale == 1
 
 
 def test_the_start_tally_counts_where_attempts_began_over_the_run_and_its_last_window():

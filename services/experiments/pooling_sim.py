@@ -73,21 +73,47 @@ class ReplicaLag:
     m is ingested when the pool reaches move m + delay, in the order the episodes ended.
     """
 
-    def __init__(self, library: SequenceLibrary, delay: int):
+    def __init__(self, library: SequenceLibrary, delay: int, workers: int = 1):
         self.library = library
         self.delay = int(delay)
+        self.workers = int(workers)
         self.pending: deque = deque()
         self.ingested = 0
+        self.plans_failed = 0
+        self.plans_failed_stale = 0
+        """Failed plans that began after a failure of the same sequence had happened in the
+        pool but before the library had it (none known yet): what the pool lost to
+        replaying a plan at once in several Worlds, or within an episode, before its first
+        failure counted."""
+        self._failures: dict[int, tuple[int, int]] = {}  # sequence -> (first failure's move, when ingested)
 
     def submit(self, episode, now: int) -> None:
-        self.pending.append((now + self.delay, episode))
+        self.pending.append((now + self.delay, now, episode))
         self.release(now)
 
     def release(self, now: int) -> None:
         """Ingest every episode due at pooled move ``now``."""
         while self.pending and self.pending[0][0] <= now:
-            self.library.ingest(self.pending.popleft()[1])
+            _, ended, episode = self.pending.popleft()
+            self._count_failures(episode, ended, now)
+            self.library.ingest(episode)
             self.ingested += 1
+
+    def _count_failures(self, episode, ended: int, now: int) -> None:
+        """Count the episode's failed plans, and the stale ones. A World makes one move in N
+        pooled moves, so its move k of an episode of ``moves`` that ended at pooled move
+        ``ended`` is dated ``ended - (moves - k) * N`` (to within one tick)."""
+        moves = len(episode.states) - 1
+        for po in episode.plans:
+            if po.success:
+                continue
+            self.plans_failed += 1
+            began = ended - (moves - po.start) * self.workers
+            first = self._failures.get(po.seq_id)
+            if first is not None and first[0] < began < first[1]:
+                self.plans_failed_stale += 1
+            if first is None:
+                self._failures[po.seq_id] = (ended - (moves - po.end) * self.workers, now)
 
 
 class Pool:
@@ -102,7 +128,7 @@ class Pool:
         self.runners = [first] + [SerialRunner(cfg, library=self.library, curriculum=self.curriculum, worker=f"w{i}")
                                   for i, cfg in enumerate(cfgs[1:], 1)]
         self.order = [int(i) for i in np.random.default_rng(seed).permutation(workers)]
-        self.lag = ReplicaLag(self.library, delay)
+        self.lag = ReplicaLag(self.library, delay, workers)
         self.episodes: list = [None] * workers
         self.moves = 0
 
@@ -159,6 +185,7 @@ def run_config(ctx, workers: int, delay: int, seed: int, until: float | None, sh
                "episodes": rows[-1]["episodes"], "ingested": pool.lag.ingested, "pending": len(pool.lag.pending),
                "plans_found": sum(r.learner.plans_found for r in pool.runners),
                "explored": sum(r.learner.explored for r in pool.runners),
+               "plans_failed": pool.lag.plans_failed, "plans_failed_stale": pool.lag.plans_failed_stale,
                "stopped_early": pool.moves < ctx.moves and not (until is not None and pool.curriculum.p >= until)}
     finally:
         pool.close()
