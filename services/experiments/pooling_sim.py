@@ -19,7 +19,10 @@ library, and N = 1 with d = 0 is exactly `slearn learn` with the same seed.
 
 World i (0-based) has the seed ``seed + SEED_STRIDE * i`` (its Planner that plus one, as in
 `slearn learn`). Per (N, d, seed): total moves and moves per World to p = 25, 50, 75, 100
-(from metrics rows every ``LOG_EVERY`` pooled moves). ``--until P`` ends a configuration
+(from metrics rows every ``LOG_EVERY`` pooled moves), and the plans that failed, with the
+stale ones among them (``plans_failed_stale``: begun after a failure of the same sequence
+had happened in the pool, before the library had any: the price of replaying a plan in
+several Worlds at once, or again within an episode, before its failure counts). ``--until P`` ends a configuration
 once p reaches P, so a grid can stop at the mark it compares.
 
 Budget: 300,000 pooled moves per configuration on the arm world in the kinematic motion;
