@@ -107,7 +107,7 @@ def pack_parts(doc: dict[str, Any]) -> list[bytes]:
     as the array of its items. It unpacks as ``doc`` with each Packed value the list of its items
     unpacked. (The Engine's snapshots: a large library's sequences are not copied once more.)"""
     packer = msgpack.Packer(use_bin_type=True)
-    parts = [packer.pack_map_header(len(doc))]
+    parts = [map_head(len(doc))]
     for key, value in doc.items():
         parts.append(packer.pack(key))
         if isinstance(value, Packed):
@@ -117,11 +117,6 @@ def pack_parts(doc: dict[str, Any]) -> list[bytes]:
         else:
             parts.append(packer.pack(value))
     return parts
-
-
-def unpack_packed(data: bytes) -> Any:
-    """An item of a :class:`Packed` list, unpacked (it is trusted: this process packed it)."""
-    return msgpack.unpackb(data, raw=False, strict_map_key=False)
 
 
 def packed_map(fields: dict[str, Any]) -> tuple[int, bytes]:

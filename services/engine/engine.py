@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from slearn.services.engine.epochs import Epochs
+from slearn.services.engine.frames import unpack_body
 from slearn.services.engine.storage import Storage
 from slearn.shared import schemas as S
 from slearn.shared.channels import ChannelLayout, WireStates
@@ -327,7 +328,7 @@ class Engine:
     def sequences(self) -> list[dict]:
         """Every sequence as the add that rebuilds it with the weights of the moment, in id
         order: what a snapshot and its pages hold, unpacked (to compare libraries)."""
-        return [S.unpack_packed(b"".join(item)) for item in self._frozen_copy()]
+        return [unpack_body(b"".join(item)) for item in self._frozen_copy()]
 
     def snapshot(self, payload: bytes) -> bytes:
         """One page of a frozen copy of the library; ask with the same version for the next pages."""

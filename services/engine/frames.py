@@ -30,7 +30,8 @@ def _pack(obj: Any) -> bytes:
     return msgpack.packb(obj, use_bin_type=True)
 
 
-def _unpack(data: bytes) -> Any:
+def unpack_body(data: bytes) -> Any:
+    """A record's or snapshot's body (or an item of one) unpacked; msgpack's errors pass through."""
     return msgpack.unpackb(data, raw=False, strict_map_key=False)
 
 
@@ -52,7 +53,7 @@ def record_at(data: bytes, pos: int) -> tuple[dict, int] | None:
     if zlib.crc32(body) != crc:
         return None
     try:
-        rec = _unpack(body)
+        rec = unpack_body(body)
     except Exception:  # msgpack raises several types; a CRC-valid non-record is damage too
         return None
     return (rec, end) if isinstance(rec, dict) and isinstance(rec.get("n"), int) else None
@@ -155,7 +156,7 @@ def read_snapshot_file(path: Path) -> dict | None:
     """The snapshot in ``path`` if it verifies, else None."""
     body = _snapshot_body(path)
     try:
-        doc = _unpack(body) if body is not None else None
+        doc = unpack_body(body) if body is not None else None
     except Exception:  # msgpack raises several types; a checksummed non-snapshot is damage too
         return None
     return doc if isinstance(doc, dict) else None
