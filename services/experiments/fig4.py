@@ -92,12 +92,12 @@ def aggregate(out: Path, doc: dict) -> str:
         "title": f"Fig. 4 on the {ran[0]['results']['world']} world" + (f" ({paper} moves)" if far else ""),
         "xlabel": "moves", "ylabel": "progress p", "ylim": (0, 100), "lines": lines, "styles": styles,
         "vlines": {} if far else {paper: PAPER_MOVES_TO_100}}]
-    where = {f"seed {r['seed']}": start_success(r["by_start_fraction"]) for r in records if r["by_start_fraction"]}
-    if where:
-        window = next(r["by_start_fraction"]["window_moves"] for r in records if r["by_start_fraction"])
+    tallies = {r["seed"]: r["by_start_fraction"] for r in records if r["by_start_fraction"]}
+    if tallies:
+        window = next(iter(tallies.values()))["window_moves"]
         panels.append({"title": f"where the attempts succeed (last {window:,} moves)", "marker": "o", "plain_x": True,
                        "xlabel": "start fraction along the start path", "ylabel": "successes per attempt",
-                       "ylim": (0, 1), "lines": where})
+                       "ylim": (0, 1), "lines": {f"seed {k}": start_success(t) for k, t in tallies.items()}})
     plot_panels(out / "fig4.png", panels)
     summary = doc["summary"]
     marks = []
