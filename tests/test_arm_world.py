@@ -329,6 +329,30 @@ def test_start_distribution_follows_progress(world):
     assert np.linalg.norm(world.tcp_position()[:2] - world.block_xy) > 0.3
 
 
+def test_a_far_pose_in_the_block_frame_lies_as_far_from_every_block():
+    table, block = (ArmWorld(ArmConfig(far_frame=f, **QUIET), seed=0) for f in ("table", "block"))
+    nominal = np.asarray(table.config.block_xy)
+    try:
+        for a, b in zip(table.start_path(nominal), block.start_path(nominal)):
+            assert np.array_equal(a, b)  # the nominal block's path is the same in both frames
+        legs = []
+        for xy in ([0.3, 0.2], [0.7, -0.2], [0.55, 0.05]):
+            ready, lifted, far = block.start_path(np.asarray(xy))
+            assert np.array_equal(table.start_path(np.asarray(xy))[2], table.start_path(nominal)[2])
+            assert not np.allclose(far, table.start_path(nominal)[2], atol=0.05)
+            legs.append(far[:6] - lifted[:6])
+            block._set_q(far)
+            assert np.linalg.norm(block.tcp_position()[:2] - xy) > 0.3
+            _, info = block.reset(seed=5, options={"progress": 100})
+            assert info["start_fraction"] <= 1.0
+        # the last leg of the start path is the same move for every block
+        assert all(np.allclose(leg, legs[0], atol=1e-9) for leg in legs)
+    finally:
+        table.close(), block.close()
+    with pytest.raises(ValueError):
+        ArmWorld(ArmConfig(far_frame="world"))
+
+
 def test_progress_out_of_range_is_refused(world):
     with pytest.raises(ValueError):
         world.reset(options={"progress": 101})

@@ -73,7 +73,14 @@ class ArmConfig:
     lift_height: float = 0.15
     """The start path first lifts the hand this far straight up from the grasp-ready pose, m."""
     far_pose: tuple[float, ...] = (-1.3, -0.3, -1.6, 0.0, 1.6, 0.785)
-    """The six rotary joints at the maximum initial distance (p = 100), rad: raised, turned 75 deg right."""
+    """The six rotary joints at the maximum initial distance (p = 100), rad: raised, turned 75 deg right
+    (for the nominal block; see ``far_frame``)."""
+    far_frame: str = "table"
+    """Where the far pose is fixed: "table" (``far_pose`` for every block, so its distance from the
+    block varies with the block's offset) or "block" (``far_pose`` moved with the block: plus the
+    joint offset of this block's lifted pose from the nominal block's, so that every start lies as
+    far from its target as the nominal block's; the paper measures the start by its "distance
+    from the target")."""
     grip_force: float = 20.0
     """Finger motor force limit, N (the Panda's)."""
     goal_effort: float = 0.5
@@ -186,6 +193,8 @@ class ArmWorld(World):
             raise ValueError(f"block_marker must be a radius >= 0 in pixels, got {cfg.block_marker!r}")
         if cfg.block_marker_mode not in ("over", "invert"):
             raise ValueError(f"block_marker_mode must be 'over' or 'invert', got {cfg.block_marker_mode!r}")
+        if cfg.far_frame not in ("table", "block"):
+            raise ValueError(f"far_frame must be 'table' or 'block', got {cfg.far_frame!r}")
         self._declare_spaces()
         self.render_mode = render_mode
         half = cfg.n_magnitudes // 2
@@ -301,6 +310,9 @@ class ArmWorld(World):
             ready = self.ik(tcp, seed_q)
             lifted = self.ik(tcp + [0, 0, cfg.lift_height], ready)
             far = np.r_[cfg.far_pose, cfg.ready_opening]
+            if cfg.far_frame == "block" and key != tuple(np.round(cfg.block_xy, 6)):
+                nominal_lifted = self.start_path(np.asarray(cfg.block_xy))[1]
+                far[:6] = np.clip(far[:6] + lifted[:6] - nominal_lifted[:6], self.lower[:6], self.upper[:6])
             if len(self._ready_cache) > 256:
                 self._ready_cache.clear()
             self._ready_cache[key] = [ready, lifted, far]
