@@ -227,13 +227,15 @@ class WireStates(abc.Sequence):
         self._unpacked = not self._packed
 
     @classmethod
-    def packed(cls, layout: ChannelLayout, datas: list[bytes], rows: np.ndarray) -> WireStates:
-        """States that all came packed and are already checked: ``datas`` as they came, ``rows``
-        the same bytes as a ``(len, n_bytes)`` array (a batch's episodes checked together,
+    def packed(cls, layout: ChannelLayout, rows: np.ndarray, datas: list[bytes] | None = None) -> WireStates:
+        """States that all came packed and are already checked: ``rows`` their bytes as a
+        ``(len, n_bytes)`` array, ``datas`` the states' bytes as they came (None: they came as
+        one block, the rows' bytes; a batch's episodes are checked together,
         :func:`slearn.shared.schemas.decode_episodes`)."""
         ws = object.__new__(cls)
-        ws.layout, ws._forms, ws._datas, ws.rows = layout, [PACKED] * len(datas), datas, rows
-        ws._items, ws._packed, ws._row_of, ws._unpacked = [None] * len(datas), range(len(datas)), None, not datas
+        n = len(rows)
+        ws.layout, ws._forms, ws._datas, ws.rows = layout, [PACKED] * n, datas, rows
+        ws._items, ws._packed, ws._row_of, ws._unpacked = [None] * n, range(n), None, not n
         return ws
 
     def packed_row(self, i: int) -> np.ndarray | None:
@@ -245,6 +247,8 @@ class WireStates(abc.Sequence):
     def wire(self) -> list[tuple[str, bytes]]:
         """Each state as it came: (form, bytes), the same that :meth:`ChannelLayout.encode` gives
         or the other form of the same state (the library's changes re-use them)."""
+        if self._datas is None:  # they came as one block
+            self._datas = [r.tobytes() for r in self.rows]
         return list(zip(self._forms, self._datas))
 
     def packed_rows(self) -> np.ndarray | None:
@@ -266,7 +270,8 @@ class WireStates(abc.Sequence):
     def _part(self, sl: slice) -> WireStates:
         part = object.__new__(WireStates)
         part.layout = self.layout
-        part._forms, part._datas, part._items = self._forms[sl], self._datas[sl], self._items[sl]
+        part._forms, part._items = self._forms[sl], self._items[sl]
+        part._datas = None if self._datas is None else self._datas[sl]
         if self._row_of is None:  # all packed: the rows are the states
             part._packed, part._row_of, part.rows = range(len(part._items)), None, self.rows[sl]
         else:

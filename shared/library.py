@@ -448,7 +448,7 @@ class SequenceLibrary:
     def snapshot(self, packed: bool = False) -> dict[str, Any]:
         """The whole library as changes that rebuild it (sequences in id order).
 
-        With ``packed`` each add carries ``packed_states`` (the index's packed rows as bytes)
+        With ``packed`` each add carries ``packed_states`` (the index's packed rows as one block of bytes)
         instead of sparse ``states``: no unpacking, for the Engine's snapshots of a large library.
         """
         rows = self.index.packed_rows() if packed else None
@@ -457,7 +457,8 @@ class SequenceLibrary:
 
     def add_of(self, seq: Sequence, packed_rows: np.ndarray | None = None) -> dict[str, Any]:
         """The add change that rebuilds ``seq`` as it is now; with ``packed_rows`` (the index's
-        :meth:`packed_rows`) its states as ``packed_states`` bytes, else as sparse ``states``."""
+        :meth:`packed_rows`) its states as ``packed_states``, one block of packed rows (bytes), else as
+        sparse ``states``."""
         add = {
             "op": "add",
             "id": seq.id,
@@ -471,7 +472,7 @@ class SequenceLibrary:
             "worker": seq.worker,
         }
         if packed_rows is not None:
-            add["packed_states"] = [packed_rows[int(r)].tobytes() for r in seq.rows]
+            add["packed_states"] = packed_rows[seq.rows].tobytes()
         else:
             add["states"] = self.states_of(seq)
         return add

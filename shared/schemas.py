@@ -1,7 +1,8 @@
 """Message schemas: msgpack maps with a schema version, validated on the way in.
 
 Every payload is a msgpack map with ``"v": 1``. States travel as ``{"f": form, "d": bytes}``
-(form ``"packed"`` or ``"sparse"``, see :mod:`slearn.shared.channels`), commands as bytes of
+(form ``"packed"`` or ``"sparse"``, see :mod:`slearn.shared.channels`), a message's states all
+packed as one block of rows (bytes, :func:`encode_states`), commands as bytes of
 one uint8 magnitude index per actuator. :func:`unpack` refuses payloads over their :class:`Limit`
 before parsing, and every ``decode_*`` raises :class:`ProtocolError` with a short code
 (``size``, ``msgpack``, ``version``, ``schema``) and a message naming the bad field: the
@@ -218,9 +219,42 @@ def decode_state(layout: ChannelLayout, obj: Any, what: str = "state") -> np.nda
         raise ProtocolError("schema", f"{what}: {e}") from None
 
 
-def decode_states(layout: ChannelLayout, objs: list, what: str = "states") -> WireStates:
+def encode_states(layout: ChannelLayout, states) -> bytes | list[dict[str, Any]]:
+    """A message's states (a :class:`WireStates`, or sparse states): one block of packed rows
+    (``n x layout.n_bytes`` bytes) when every state is packed, as their smaller form or as they
+    came, else one ``{"f": form, "d": bytes}`` map each."""
+    if isinstance(states, WireStates):
+        rows = states.packed_rows()
+        return rows.tobytes() if rows is not None else [{"f": f, "d": d} for f, d in states.wire()]
+    encoded = [layout.encode(s) for s in states]
+    if encoded and all(f == PACKED for f, _ in encoded):
+        return b"".join(d for _, d in encoded)
+    return [{"f": f, "d": d} for f, d in encoded]
+
+
+def states_count(layout: ChannelLayout, states: Any, what: str = "states") -> int:
+    """How many states a message's ``states`` (a list of maps or a block of packed rows) holds."""
+    if isinstance(states, bytes):
+        if len(states) % layout.n_bytes:
+            raise ProtocolError("schema", f"{what}: a block of packed states is a multiple of "
+                                f"{layout.n_bytes} bytes, not {len(states)}")
+        return len(states) // layout.n_bytes
+    if not isinstance(states, list):
+        raise ProtocolError("schema", f"{what} must be a list of states or a block of packed states (bytes)")
+    return len(states)
+
+
+def decode_states(layout: ChannelLayout, objs: list | bytes, what: str = "states") -> WireStates:
     """``[decode_state(layout, o, f"{what}[i]") ...]`` as :class:`WireStates`: all checked now,
-    the packed ones unpacked together when first read."""
+    the packed ones unpacked together when first read. ``objs`` may also be one block of
+    packed rows (bytes)."""
+    if isinstance(objs, bytes):
+        n = states_count(layout, objs, what)
+        rows = np.frombuffer(objs, dtype=np.uint8).reshape(n, layout.n_bytes)
+        stray = np.flatnonzero(rows[:, -1] & layout.tail_mask) if n else ()
+        if len(stray):
+            raise ProtocolError("schema", f"{what}[{int(stray[0])}]: packed state has bits set past the last channel")
+        return WireStates.packed(layout, rows)
     try:  # the common case in two comprehensions; a bad item is then found and named one by one
         forms, datas = [o["f"] for o in objs], [o["d"] for o in objs]
         well_formed = all(type(f) is str for f in forms) and all(type(d) is bytes for d in datas)
@@ -275,7 +309,7 @@ def encode_episode(ep: Episode, layout: ChannelLayout, episode_id: str, goals: l
         "worker": ep.worker,
         "progress": float(ep.progress),
         "goal": bool(ep.goal_reached),
-        "states": [encode_state(layout, s) for s in ep.states],
+        "states": encode_states(layout, ep.states),
         "commands": encode_command(ep.commands.reshape(-1)) if ep.commands.size else b"",
         "plans": [[p.seq_id, p.offset, p.start, p.expected, p.end, bool(p.success)] for p in ep.plans],
     }
@@ -329,8 +363,8 @@ def decode_episode(msg: dict, layout: ChannelLayout, n_actuators: int, n_magnitu
         worker = check_id(field(msg, "worker", str), "worker")
     except ValueError as e:
         raise ProtocolError("schema", str(e)) from None
-    states_raw = field(msg, "states", list)
-    if not 1 <= len(states_raw) <= max_moves + 1:
+    states_raw = field(msg, "states", (list, bytes))
+    if not 1 <= states_count(layout, states_raw) <= max_moves + 1:
         raise ProtocolError("schema", f"an episode holds 1 to {max_moves + 1} states")
     if states is None:
         states = decode_states(layout, states_raw)
@@ -381,28 +415,42 @@ def decode_episodes(items: list, layout: ChannelLayout, n_actuators: int, n_magn
 
 def _wire_checked_together(items: list, layout: ChannelLayout, n_actuators: int, n_magnitudes: int,
                            max_moves: int) -> dict[int, tuple[WireStates, np.ndarray]]:
-    """For the items whose states all came packed with the layout's width and whose commands
-    have the right length: item index -> (states, commands), checked as decode_states and
-    decode_commands check them (no bit past the last channel, magnitudes in range)."""
-    width, picked, datas, cmds, sizes = layout.n_bytes, [], [], [], []
+    """For the items whose states all came packed with the layout's width (as one block, or a
+    map each) and whose commands have the right length: item index -> (states, commands),
+    checked as decode_states and decode_commands check them (no bit past the last channel,
+    magnitudes in range)."""
+    width, picked, blocks, datas, cmds, sizes = layout.n_bytes, [], [], [], [], []
     for k, item in enumerate(items):
         try:
             objs, c = item["states"], item["commands"]
-            if (type(objs) is not list or type(c) is not bytes or not 1 <= len(objs) <= max_moves + 1
-                    or len(c) != (len(objs) - 1) * n_actuators):
-                continue
-            forms, d = [o["f"] for o in objs], [o["d"] for o in objs]
-        except (TypeError, KeyError, AttributeError):
+        except (TypeError, KeyError):
             continue
-        # Each a set of one: every form packed, every state bytes of the layout's width.
-        if forms.count(PACKED) == len(forms) and set(map(type, d)) == {bytes} and set(map(len, d)) == {width}:
-            picked.append(k)
-            datas.append(d)
-            cmds.append(c)
-            sizes.append(len(d))
+        if type(c) is not bytes:
+            continue
+        if type(objs) is bytes:  # one block of packed rows
+            n, d = divmod(len(objs), width)
+            if d or not 1 <= n <= max_moves + 1 or len(c) != (n - 1) * n_actuators:
+                continue
+            block, d = objs, None
+        else:
+            if type(objs) is not list or not 1 <= len(objs) <= max_moves + 1 or len(c) != (len(objs) - 1) * n_actuators:
+                continue
+            try:
+                forms, d = [o["f"] for o in objs], [o["d"] for o in objs]
+            except (TypeError, KeyError):
+                continue
+            # Each a set of one: every form packed, every state bytes of the layout's width.
+            if not (forms.count(PACKED) == len(forms) and set(map(type, d)) == {bytes} and set(map(len, d)) == {width}):
+                continue
+            block, n = b"".join(d), len(d)
+        picked.append(k)
+        blocks.append(block)
+        datas.append(d)
+        cmds.append(c)
+        sizes.append(n)
     if not picked:
         return {}
-    rows = np.frombuffer(b"".join([x for d in datas for x in d]), dtype=np.uint8).reshape(-1, width)
+    rows = np.frombuffer(b"".join(blocks), dtype=np.uint8).reshape(-1, width)
     commands = np.frombuffer(b"".join(cmds), dtype=np.uint8)
     ends = np.cumsum(sizes)
     cmd_ends = (ends - np.arange(1, len(sizes) + 1)) * n_actuators  # an episode of s states has s - 1 commands
@@ -412,7 +460,7 @@ def _wire_checked_together(items: list, layout: ChannelLayout, n_actuators: int,
     out, a, c0 = {}, 0, 0
     for j, (k, b, c1) in enumerate(zip(picked, ends.tolist(), cmd_ends.tolist())):
         if j not in bad:
-            out[k] = (WireStates.packed(layout, datas[j], rows[a:b]), commands[c0:c1].reshape(-1, n_actuators))
+            out[k] = (WireStates.packed(layout, rows[a:b], datas[j]), commands[c0:c1].reshape(-1, n_actuators))
         a, c0 = b, c1
     return out
 
@@ -432,12 +480,8 @@ def encode_change(change: dict[str, Any], layout: ChannelLayout) -> dict[str, An
     if change["op"] != "add":
         return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in change.items()}
     out = {k: v for k, v in change.items() if k not in ("states", "packed_states", "commands")}
-    if "packed_states" in change:  # already packed rows (a snapshot of the library)
-        out["states"] = [{"f": PACKED, "d": b} for b in change["packed_states"]]
-    elif isinstance(change["states"], WireStates):  # an episode's trail: its states as they came
-        out["states"] = [{"f": f, "d": d} for f, d in change["states"].wire()]
-    else:
-        out["states"] = [encode_state(layout, s) for s in change["states"]]
+    # Already packed rows (a snapshot of the library), or the states (an episode's trail: as they came).
+    out["states"] = change["packed_states"] if "packed_states" in change else encode_states(layout, change["states"])
     cmds = np.asarray(change["commands"])
     out["commands"] = encode_command(cmds.reshape(-1)) if cmds.size else b""
     out["weight"] = float(out["weight"])
@@ -459,7 +503,7 @@ def decode_change(obj: Any, layout: ChannelLayout, n_actuators: int, n_magnitude
     kind = field(obj, "kind", str)
     if kind not in SEQUENCE_KINDS:
         raise ProtocolError("schema", f"kind must be one of {SEQUENCE_KINDS}")
-    states = decode_states(layout, field(obj, "states", list))
+    states = decode_states(layout, field(obj, "states", (list, bytes)))
     if not states:
         raise ProtocolError("schema", "a sequence holds at least one state")
     return {

@@ -120,3 +120,36 @@ def test_an_episodes_states_decode_together_as_each_alone(numba, monkeypatch):
     bad[10] = bad[10][:-1] + bytes([bad[10][-1] | 1])  # a bit past the last channel
     with pytest.raises(ValueError, match=r"^\[10\]: packed state has bits set past"):
         WireStates(layout, [f for f, _ in wire], bad)
+
+
+def test_an_episode_sent_as_one_block_of_packed_rows_decodes_as_its_states_one_by_one():
+    """A message's states all packed travel as one block of rows (bytes): decoded alone or in a
+    batch, an episode so sent is the same as sent state by state; a ragged block, a stray pad
+    bit or an empty block is refused, naming the state, and the rest of a batch is taken."""
+    from slearn.shared import schemas as S
+    from slearn.shared.episode import Episode
+
+    layout = arm_layout()
+    rng = np.random.default_rng(1)
+    states = [np.sort(rng.choice(layout.size - 1, 290, replace=False)).astype(layout.dtype) for _ in range(11)]
+    ep = Episode(states, rng.integers(0, 33, (10, 7)), False, [], "w0", 5.0)
+    block = S.encode_episode(ep, layout, "b")
+    assert type(block["states"]) is bytes and len(block["states"]) == 11 * layout.n_bytes
+    maps = {**block, "id": "m", "states": [S.encode_state(layout, s, PACKED) for s in states]}
+    ragged = {**block, "id": "r", "states": block["states"][:-1]}
+    stray = {**block, "id": "s", "states": block["states"][:-1] + bytes([block["states"][-1] | 1])}
+    empty = {**block, "id": "e", "states": b"", "commands": b""}
+    got = S.decode_episodes([block, maps, ragged, stray, empty], layout, 7, 33)
+    alone = [S.decode_episode(m, layout, 7, 33) for m in (block, maps)]
+    for (_, a), (_, b) in [(got[0], got[1]), (got[0], alone[0]), (alone[0], alone[1])]:
+        assert [list(x) for x in a.states] == [list(s) for s in states] == [list(x) for x in b.states]
+        np.testing.assert_array_equal(a.states.packed_rows(), b.states.packed_rows())
+        np.testing.assert_array_equal(a.commands, b.commands)
+    assert got[0][1].states.wire() == alone[1][1].states.wire() == [layout.encode(s, PACKED) for s in states]
+    assert S.encode_states(layout, got[0][1].states[2:5]) == block["states"][2 * 518 : 5 * 518]
+    assert S.encode_states(layout, got[1][1].states) == block["states"]  # maps of packed states: sent on as a block
+    assert "a multiple of 518 bytes, not 5697" in got[2].message
+    assert "states[10]: packed state has bits set past the last channel" in got[3].message
+    assert "an episode holds 1 to" in got[4].message
+    sparse = [layout.sparse([1, 2])]  # the smaller form is sparse: a map each
+    assert S.encode_states(layout, sparse) == [{"f": SPARSE, "d": layout.encode(sparse[0])[1]}]

@@ -175,8 +175,10 @@ def test_an_episode_from_the_wire_makes_the_same_changes_and_library():
     plain, wire = SequenceLibrary(N), SequenceLibrary(N)
     for i, ep in enumerate(eps):
         msg = S.encode_episode(ep, layout, f"e{i}")
-        if i != 1:  # packed, as an arm World's states come; episode 1 sparse
+        if i != 1:  # packed, as an arm World's states come (a map each, or one block); episode 1 sparse
             msg["states"] = [S.encode_state(layout, s, PACKED) for s in ep.states]
+            if i % 2 == 0:
+                msg["states"] = b"".join(s["d"] for s in msg["states"])
         _, back = S.decode_episode(msg, layout, 2, 10)
         got = [S.decode_change(S.encode_change(c, layout), layout, 2, 10) for c in wire.ingest(back)]
         want = [S.decode_change(S.encode_change(c, layout), layout, 2, 10) for c in plain.ingest(ep)]

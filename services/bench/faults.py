@@ -57,7 +57,7 @@ def planar_episode(i: int, moves: int = 2, goal: bool = True, prefix: str = "t")
     states = [LAYOUT.sparse([3 + k, 40 + i % 300, 450 + k]) for k in range(moves)]
     states.append(LAYOUT.sparse([4, 41 + i % 300, 460] + ([goal_ch] if goal else [])))
     return {"t": "episode", "id": f"{prefix}:{i}:{moves}", "worker": "w0", "progress": 0.0, "goal": goal,
-            "states": [S.encode_state(LAYOUT, s) for s in states], "commands": bytes([4, 4, 0] * moves), "plans": []}
+            "states": S.encode_states(LAYOUT, states), "commands": bytes([4, 4, 0] * moves), "plans": []}
 
 
 def recover_copy(data_dir, copy) -> Engine:

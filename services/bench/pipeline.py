@@ -172,7 +172,7 @@ def synthetic_episodes(n: int, seed: int) -> list[dict]:
         if goal:
             trail[-1] = np.append(trail[-1], flag).astype(layout.dtype)
         eps.append({"t": "episode", "id": f"bench:{seed}:{i}", "worker": "bench", "progress": 0.0, "goal": goal,
-                    "states": [S.encode_state(layout, s) for s in trail],
+                    "states": S.encode_states(layout, trail),
                     "commands": rng.integers(0, 33, 70).astype(np.uint8).tobytes(), "plans": []})
     return eps
 

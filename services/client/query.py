@@ -90,7 +90,7 @@ def main(args) -> int:
             else:
                 with open(args.out, "w") as f:
                     for seq in snap["sequences"]:
-                        states = [S.decode_state(layout, s).tolist() for s in seq["states"]]
+                        states = [s.tolist() for s in S.decode_states(layout, seq["states"])]
                         cmds = np.frombuffer(seq["commands"], dtype=np.uint8).reshape(-1, n).tolist()
                         f.write(json.dumps({**{k: v for k, v in seq.items() if k not in ("states", "commands")},
                                             "states": states, "commands": cmds}) + "\n")

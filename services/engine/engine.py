@@ -365,10 +365,10 @@ class Engine:
         """The best plan for the given most recent state(s) under the given goals."""
         try:
             msg = S.unpack(payload, S.Limit.MATCH, "match")
-            raw = S.field(msg, "states", list)
-            if not 1 <= len(raw) <= self.library.config.max_length + 1:
+            raw = S.field(msg, "states", (list, bytes))
+            if not 1 <= S.states_count(self.layout, raw) <= self.library.config.max_length + 1:
                 raise S.ProtocolError("schema", "states must hold 1 to N + 1 states, most recent last")
-            recent = [S.decode_state(self.layout, s, f"states[{i}]") for i, s in enumerate(raw)]
+            recent = list(S.decode_states(self.layout, raw))
             goals_raw = S.field(msg, "goals", list, None)
             try:
                 goals = GoalSet.from_list(goals_raw, self.layout.size) if goals_raw is not None else self.default_goals
