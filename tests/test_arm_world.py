@@ -329,7 +329,7 @@ def test_start_distribution_follows_progress(world):
     assert np.linalg.norm(world.tcp_position()[:2] - world.block_xy) > 0.3
 
 
-def test_a_far_pose_in_the_block_frame_lies_as_far_from_every_block():
+def test_a_far_pose_in_the_block_frame_makes_the_same_last_leg_for_every_block():
     table, block = (ArmWorld(ArmConfig(far_frame=f, **QUIET), seed=0) for f in ("table", "block"))
     nominal = np.asarray(table.config.block_xy)
     try:
