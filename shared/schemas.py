@@ -428,8 +428,8 @@ def _wire_checked_together(items: list, layout: ChannelLayout, n_actuators: int,
         if type(c) is not bytes:
             continue
         if type(objs) is bytes:  # one block of packed rows
-            n, d = divmod(len(objs), width)
-            if d or not 1 <= n <= max_moves + 1 or len(c) != (n - 1) * n_actuators:
+            n, ragged = divmod(len(objs), width)
+            if ragged or not 1 <= n <= max_moves + 1 or len(c) != (n - 1) * n_actuators:
                 continue
             block, d = objs, None
         else:

@@ -78,9 +78,9 @@ class ArmConfig:
     far_frame: str = "table"
     """Where the far pose is fixed: "table" (``far_pose`` for every block, so its distance from the
     block varies with the block's offset) or "block" (``far_pose`` moved with the block: plus the
-    joint offset of this block's lifted pose from the nominal block's, so that every start lies as
-    far from its target as the nominal block's; the paper measures the start by its "distance
-    from the target")."""
+    joint offset of this block's lifted pose from the nominal block's, so that the start path's
+    last leg is the same joint-space move for every block; the paper measures the start by its
+    "distance from the target"). docs/world.md, "Task resets"."""
     grip_force: float = 20.0
     """Finger motor force limit, N (the Panda's)."""
     goal_effort: float = 0.5
