@@ -1,6 +1,7 @@
 """Message schemas: msgpack maps with a schema version, validated on the way in.
 
-Every payload is a msgpack map with ``"v": 1``. States travel as ``{"f": form, "d": bytes}``
+Every payload is a msgpack map with ``"v": 2`` (:data:`VERSION`; version 1 is read too).
+States travel as ``{"f": form, "d": bytes}``
 (form ``"packed"`` or ``"sparse"``, see :mod:`slearn.shared.channels`), a message's states all
 packed as one block of rows (bytes, :func:`encode_states`), commands as bytes of
 one uint8 magnitude index per actuator. :func:`unpack` refuses payloads over their :class:`Limit`
@@ -25,7 +26,13 @@ from slearn.shared.goals import GoalSet, flag_goal
 from slearn.shared.keys import check_id
 from slearn.shared.library import SEQUENCE_KINDS
 
-VERSION = 1
+VERSION = 2
+"""The schema version this release sends: 2, in which a message's states may travel as one
+block of packed rows (:func:`encode_states`)."""
+VERSIONS = (1, 2)
+"""The schema versions this release reads: 1 (every state its own map) is 2 without the block,
+so old journals, snapshots and senders are still read, while a receiver of release 1 refuses
+what this one sends as ``version`` (send it again later), never as a verdict."""
 KB = 1024
 MB = 1024 * KB
 
@@ -139,7 +146,7 @@ def unpack(data: bytes, limit: int, *types: str) -> dict[str, Any]:
     With ``types``, the map's ``t`` must be one of them (the message types this key takes).
     """
     if not data:
-        raise ProtocolError("msgpack", "empty payload (a msgpack map with \"v\": 1 was expected)")
+        raise ProtocolError("msgpack", f"empty payload (a msgpack map with \"v\": {VERSION} was expected)")
     if len(data) > limit:
         raise ProtocolError("size", f"payload of {len(data)} bytes exceeds the limit of {limit}")
     try:
@@ -149,8 +156,9 @@ def unpack(data: bytes, limit: int, *types: str) -> dict[str, Any]:
     if not isinstance(msg, dict):
         raise ProtocolError("schema", "a payload must be a map")
     v = msg.get("v")
-    if type(v) is not int or v != VERSION:  # True and 1.0 equal 1 in Python; only the integer is version 1
-        raise ProtocolError("version", f"schema version {v!r} is not the integer {VERSION}")
+    if type(v) is not int or v not in VERSIONS:  # True and 1.0 equal 1 in Python; only the integer is version 1
+        raise ProtocolError("version", f"schema version {v!r} is not one of the integers {VERSIONS[0]}-{VERSIONS[-1]} "
+                            f"(this release reads those and sends {VERSION})")
     if types:
         message_type(msg, types)
     return msg
@@ -532,7 +540,7 @@ def error_reply(err: ProtocolError) -> bytes:
     return pack({"t": "error", "code": err.code, "error": err.message})
 
 
-_ERROR_PREFIX = pack({"t": "error"})[1:]  # after the map header: "v": 1, "t": "error"
+_ERROR_PREFIX = pack({"t": "error"})[1:]  # after the map header: "v": VERSION, "t": "error"
 
 
 def is_error(reply: bytes) -> bool:

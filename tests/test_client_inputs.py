@@ -54,12 +54,14 @@ def engine():
     return e
 
 
-def test_only_the_integer_1_is_version_1():
-    for v in (True, 1.0, "1", None):
+def test_only_the_integers_1_and_2_are_versions_read_and_2_is_sent():
+    for v in (True, 1.0, "1", None, 0, 3, 2.0):
         with pytest.raises(S.ProtocolError) as e:
             S.unpack(msgpack.packb({"v": v, "t": "stats"}), S.Limit.REQUEST)
-        assert e.value.code == "version" and "is not the integer 1" in e.value.message
-    assert S.unpack(msgpack.packb({"v": 1, "t": "stats"}), S.Limit.REQUEST, "stats")["t"] == "stats"
+        assert e.value.code == "version" and "is not one of the integers 1-2" in e.value.message
+    for v in (1, 2):
+        assert S.unpack(msgpack.packb({"v": v, "t": "stats"}), S.Limit.REQUEST, "stats")["t"] == "stats"
+    assert msgpack.unpackb(S.pack({"t": "stats"}))["v"] == 2
 
 
 ENGINE_REQUESTS = {"ingest": ("episode", "batch"), "match": ("match",), "stats": ("stats",),
