@@ -319,6 +319,10 @@ def test_match_answers_a_plan_for_a_stored_state():
     plan = reply["plan"]
     assert plan["expected"] == 2 and plan["offset"] == 0
     assert np.frombuffer(plan["commands"], np.uint8).tolist() == [4, 4, 0, 4, 4, 0]
+    block = S.pack({"t": "match", "states": S.encode_state(LAYOUT, start, "packed")["d"]})  # one packed row
+    assert S.unpack(engine.match(block), S.Limit.PLAN)["plan"] == plan
+    ragged = S.unpack(engine.match(S.pack({"t": "match", "states": b"\x00" * 3})), S.Limit.ERROR)
+    assert ragged["code"] == "schema" and "a multiple of" in ragged["error"]
     other = S.unpack(engine.match(S.pack({"t": "match", "states": [S.encode_state(LAYOUT, LAYOUT.sparse([300]))]})),
                      S.Limit.PLAN)
     assert other["plan"] is None and other["candidates"] == 0
