@@ -238,6 +238,17 @@ class WireStates(abc.Sequence):
         ws._items, ws._packed, ws._row_of, ws._unpacked = [None] * n, range(n), None, not n
         return ws
 
+    @classmethod
+    def block(cls, layout: ChannelLayout, data: bytes) -> WireStates:
+        """States that came as one block of packed rows (``len(data)`` a multiple of
+        ``layout.n_bytes``), each checked as :meth:`ChannelLayout.decode` checks it."""
+        rows = np.frombuffer(data, dtype=np.uint8).reshape(-1, layout.n_bytes)
+        stray = np.flatnonzero(rows[:, -1] & layout.tail_mask)
+        if len(stray):
+            bad = int(stray[0])
+            layout._decode_at(bad, PACKED, rows[bad].tobytes())  # raises, naming it
+        return cls.packed(layout, rows)
+
     def packed_row(self, i: int) -> np.ndarray | None:
         """State ``i`` as its packed bits (one row of ``ceil(size / 8)`` bytes), None if it came sparse."""
         i = range(len(self))[i]

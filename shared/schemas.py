@@ -257,12 +257,11 @@ def decode_states(layout: ChannelLayout, objs: list | bytes, what: str = "states
     the packed ones unpacked together when first read. ``objs`` may also be one block of
     packed rows (bytes)."""
     if isinstance(objs, bytes):
-        n = states_count(layout, objs, what)
-        rows = np.frombuffer(objs, dtype=np.uint8).reshape(n, layout.n_bytes)
-        stray = np.flatnonzero(rows[:, -1] & layout.tail_mask) if n else ()
-        if len(stray):
-            raise ProtocolError("schema", f"{what}[{int(stray[0])}]: packed state has bits set past the last channel")
-        return WireStates.packed(layout, rows)
+        states_count(layout, objs, what)  # a whole number of rows
+        try:
+            return WireStates.block(layout, objs)
+        except ValueError as e:
+            raise ProtocolError("schema", f"{what}{e}") from None
     try:  # the common case in two comprehensions; a bad item is then found and named one by one
         forms, datas = [o["f"] for o in objs], [o["d"] for o in objs]
         well_formed = all(type(f) is str for f in forms) and all(type(d) is bytes for d in datas)
