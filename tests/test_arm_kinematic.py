@@ -152,6 +152,23 @@ def test_goals_are_fingers_held_apart_by_the_block(kin):
         world.close()
 
 
+def test_an_arm_pressed_on_the_table_does_not_grasp(kin):
+    # Forearm pressed down on the table while the gripper closes, far from the block: the
+    # joints jam there together (no one of them alone drives the forearm in), and the fingers,
+    # which touch nothing, close on. When a jam stopped them too, this was a "grasp": a learner
+    # found it and reached p = 100 with the block half a metre away (docs/results.md, 1e).
+    kin.reset(seed=0, options={"progress": 0})
+    kin.put_block([0.517, -0.134, 0.04])
+    kin.motion.place(np.array([-1.17, 0.768, -2.225, -0.1, 1.189, 0.815, 0.04]))
+    _, _, terminated, _, info = kin.step(np.array([28, 29, 11, 0, 13, 9, 0]))
+    forearm = [k for k, link in enumerate(kin.motion.links) if link == 5]
+    assert kin.motion.depths()[forearm, 0].max() > -0.001  # it is on the table
+    assert kin.motion.blocked[:6].any()  # and held there
+    assert not info["goal"] and not terminated
+    assert not kin.motion.blocked[6:].any()  # the fingers closed their whole step
+    assert kin.joint_states()[0][6] == pytest.approx(0.04 + kin.magnitudes[6, 0])
+
+
 def test_an_arm_started_inside_an_obstruction_can_move_out(kin):
     lid = F.Obstruction(position=(0.35, 0.0, 0.35), half_extents=(0.1, 0.1, 0.02))  # through the forearm
     kin.reset(seed=5, options={"faults": [lid]})

@@ -378,7 +378,15 @@ def move(start, target, ints, floats, base, links, vstart, pstart, verts, planes
         pushing(q, direction, active, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes,
                 touch, 2 * resolution, rate, stop)
         if not stop.any():
-            stop[:] = active  # jammed: nothing moves on
+            # Jammed: together the joints drive a link in, no one of them alone does. The
+            # rotary joints stop there; the fingers go on, since they move nothing but
+            # themselves (if they are what touches, their own next walk meets it, and
+            # stops them alone). Stopping them too would hold them open as the block
+            # does, and an arm pressed on the table would report a grasp.
+            for k in range(8):
+                stop[k] = active[k] and ints[COMMANDED[k], 1] != PRISMATIC
+            if not stop.any():
+                stop[:] = active
         blocked |= stop
         active &= ~stop
     out_q[:] = q
