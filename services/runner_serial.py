@@ -237,6 +237,9 @@ class SerialRunner:
         out = {**final, "learner": self.cfg.learner, "world": self.cfg.world, "seed": self.cfg.seed,
                "first_reach": {str(k): v for k, v in self.first_reach.items()},
                "max_p": max(r["p"] for r in self.metrics.rows), "by_start_fraction": self.starts.summary()}
+        counts = getattr(self.world, "counts", {})
+        if "goals" in counts:  # the arm world's check of its goal flag (docs/world.md)
+            out["grasps"] = {"goals": counts["goals"], "on_block": counts["goals_on_block"]}
         if self.library is not None:
             out["library_stats"] = self.library.stats()
             out["plans_found"] = self.learner.plans_found

@@ -148,6 +148,7 @@ def test_goals_are_fingers_held_apart_by_the_block(kin):
                 if terminated or truncated:
                     break
         assert goals >= 2
+        assert world.counts["goals"] == world.counts["goals_on_block"] == goals
     finally:
         world.close()
 
@@ -165,6 +166,7 @@ def test_an_arm_pressed_on_the_table_does_not_grasp(kin):
     assert kin.motion.depths()[forearm, 0].max() > -0.001  # it is on the table
     assert kin.motion.blocked[:6].any()  # and held there
     assert not info["goal"] and not terminated
+    assert kin.counts["goals"] == kin.counts["goals_on_block"]
     assert not kin.motion.blocked[6:].any()  # the fingers closed their whole step
     assert kin.joint_states()[0][6] == pytest.approx(0.04 + kin.magnitudes[6, 0])
 
@@ -193,6 +195,7 @@ def test_both_motions_grasp_from_the_grasp_ready_pose(pair):
         world.reset(seed=2, options={"progress": 0})
         _, reward, terminated, _, info = world.step(command(world, j6=0))  # close
         assert info["goal"] and terminated and reward == 1.0
+        assert world.motion.fingers_on(world.block) and not world.motion.fingers_on(world.table)
         openings.append(world.joint_states()[0][6])
         world.reset(seed=2)
         world.step(command(world, j6=10))  # a small closing step reaches nothing

@@ -10,8 +10,8 @@ from slearn.shared.metrics import read_jsonl
 MOVES = 6000
 
 
-def run(learner, seed=7, **kw):
-    runner = SerialRunner(LearnConfig(learner=learner, moves=MOVES, seed=seed, **kw))
+def run(learner, seed=7, moves=MOVES, **kw):
+    runner = SerialRunner(LearnConfig(learner=learner, moves=moves, seed=seed, **kw))
     try:
         return runner.run(), runner
     finally:
@@ -88,3 +88,11 @@ def test_planar_world_passes_gymnasium_env_checker():
     check_env(world, skip_render_check=True)
     obs, info = world.reset(seed=3, options={"progress": 0})
     assert obs.shape == (world.layout.size,) and info["start_fraction"] == 0.0
+
+
+def test_every_goal_on_the_arm_is_a_grasp_of_the_block():
+    # The arm world counts the moves that raise its goal flag and those with both fingers on
+    # the block; a run's summary carries both, and each success is one such move.
+    s, _ = run("slearn", seed=2, world="arm", moves=1000)
+    assert s["successes"] >= 10
+    assert s["grasps"] == {"goals": s["successes"], "on_block": s["successes"]}

@@ -154,6 +154,8 @@ def run_result(runner: SerialRunner, summary: dict[str, Any]) -> dict[str, Any]:
     out["first_reach"] = {str(m): summary["first_reach"].get(str(m)) for m in MARKS}
     out["library"] = summary.get("library_stats")
     out["by_start_fraction"] = summary.get("by_start_fraction")
+    if "grasps" in summary:
+        out["grasps"] = summary["grasps"]
     if "qtable" in rows[-1]:
         out["qtable"] = rows[-1]["qtable"]
     out["curve"] = curve(rows)

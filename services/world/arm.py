@@ -203,7 +203,10 @@ class ArmWorld(World):
         self.timings = {"physics": 0.0, "vision": 0.0, "encode": 0.0, "reset": 0.0}
         groups = self.layout.groups[1 : 1 + N_CMD]
         self._joint_groups = (np.array([g.offset for g in groups]), np.array([g.size for g in groups]))
-        self.counts = {"moves": 0, "resets": 0, "physics_steps": 0, "checks": 0}
+        self.counts = {"moves": 0, "resets": 0, "physics_steps": 0, "checks": 0, "goals": 0, "goals_on_block": 0}
+        """``goals``: moves that raised the goal flag; ``goals_on_block``: those with both fingers
+        on the block. The flag is the gripper's own (held apart, whatever holds it); the second
+        count checks that nothing but the block does (a jam once did: docs/world.md)."""
         self._bullet = self._synced = None
         self._obstruction_body = None
         self._build()
@@ -437,6 +440,9 @@ class ArmWorld(World):
         limited = [int(j) for j in np.flatnonzero(np.abs(target - want) > 1e-12)]
         self.motion.go(target)
         self._goal = self._grips()
+        if self._goal:
+            self.counts["goals"] += 1
+            self.counts["goals_on_block"] += self.motion.fingers_on(self.block)
         return limited
 
     def _grips(self) -> bool:

@@ -241,6 +241,14 @@ class KinematicMotion:
         """Each finger's travel (m) and motor force (N, negative when closing)."""
         return self.q[6:].copy(), self.effort.copy()
 
+    def fingers_on(self, body: int) -> bool:
+        """Whether both fingers touch ``body`` (the block or an obstruction) now."""
+        w = self.world
+        bodies = [w.table, w.block] + ([w._obstruction_body] if w._obstruction_body is not None else [])
+        depth = self.depths()[:, bodies.index(body)]
+        reach = 2 * self.config.contact_resolution
+        return all((depth[self.links == f] > -reach).any() for f in FINGERS)
+
 
 class DynamicMotion:
     """The arm moved by PyBullet's physics: position-controlled motors, 240 Hz steps.
@@ -313,6 +321,11 @@ class DynamicMotion:
     def fingers(self) -> tuple[np.ndarray, np.ndarray]:
         st = self._joint_states(self.arm, FINGERS)
         return np.array([s[0] for s in st]), np.array([s[3] for s in st])
+
+    def fingers_on(self, body: int) -> bool:
+        """Whether both fingers touch ``body`` (within PyBullet's 1 mm contact margin) now."""
+        c = self.world._bullet
+        return all(c.getClosestPoints(self.arm, body, 0.001, linkIndexA=f) for f in FINGERS)
 
     def go(self, target: np.ndarray) -> None:
         cfg = self.config
