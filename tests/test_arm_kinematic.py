@@ -171,6 +171,20 @@ def test_an_arm_pressed_on_the_table_does_not_grasp(kin):
     assert kin.joint_states()[0][6] == pytest.approx(0.04 + kin.magnitudes[6, 0])
 
 
+def test_one_finger_against_the_block_does_not_grasp(kin):
+    # The hand comes down on the block's side: one finger touches it, the joints jam, and
+    # the other finger, which touches nothing, closes its whole step. When a jam stopped
+    # both, that was a goal with one finger in the air (found by random commands).
+    kin.reset(seed=0, options={"progress": 0})
+    kin.put_block([0.5183840607959435, 0.022123538215771392, 0.04])
+    kin.motion.place(np.array([0.028305585765211923, 0.4274696207335446, -2.3022391400845263,
+                               -0.00826095694918502, 2.5485070447349423, 0.7265725704511331, 0.035]))
+    _, _, terminated, _, info = kin.step(np.array([1, 23, 25, 13, 16, 26, 0]))
+    assert kin.motion.blocked[:6].any() and kin.motion.blocked[7]  # jammed, finger 2 on the block
+    assert not kin.motion.blocked[6] and kin.motion.q[6] == pytest.approx(0.035 + kin.magnitudes[6, 0])
+    assert not info["goal"] and not terminated
+
+
 def test_an_arm_started_inside_an_obstruction_can_move_out(kin):
     lid = F.Obstruction(position=(0.35, 0.0, 0.35), half_extents=(0.1, 0.1, 0.02))  # through the forearm
     kin.reset(seed=5, options={"faults": [lid]})

@@ -290,6 +290,20 @@ def _contact(pose, verts, planes, box, margin, normal, points):
     return count
 
 
+def _touches(q8, link, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes, touch):
+    """Whether a hull of ``link`` is deeper than ``touch`` in some box at pose ``q8``."""
+    q, com, frame, m, u = _scratch(q8, ints.shape[0])
+    link_frames(q, ints, floats, base, com, frame)
+    for k in range(links.shape[0]):
+        if links[k] != link:
+            continue
+        for b in range(boxes.shape[0]):
+            if pair_depth(com[link], verts[vstart[k]:vstart[k + 1]], planes[pstart[k]:pstart[k + 1]], spheres[k],
+                          boxes[b], touch, m, u) > touch:
+                return True
+    return False
+
+
 def pushing(q8, direction, active, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes,
             touch, margin, rate, out):
     """Which of the eight ``active`` joints, each moving along ``direction``, drive a link
@@ -379,12 +393,15 @@ def move(start, target, ints, floats, base, links, vstart, pstart, verts, planes
                 touch, 2 * resolution, rate, stop)
         if not stop.any():
             # Jammed: together the joints drive a link in, no one of them alone does. The
-            # rotary joints stop there; the fingers go on, since they move nothing but
-            # themselves (if they are what touches, their own next walk meets it, and
-            # stops them alone). Stopping them too would hold them open as the block
-            # does, and an arm pressed on the table would report a grasp.
+            # rotary joints stop there, and so does a finger that touches something; a
+            # finger that touches nothing goes on, since it moves nothing but itself.
+            # Stopping it too would hold it open as the block does: an arm pressed on the
+            # table, or one finger against the block's side, would report a grasp.
             for k in range(8):
-                stop[k] = active[k] and ints[COMMANDED[k], 1] != PRISMATIC
+                if active[k]:
+                    joint = COMMANDED[k]
+                    stop[k] = ints[joint, 1] != PRISMATIC or _touches(q, joint, ints, floats, base, links, vstart,
+                                                                     pstart, verts, planes, spheres, boxes, touch)
             if not stop.any():
                 stop[:] = active
         blocked |= stop
@@ -411,6 +428,6 @@ def kernels():
     compiled = K.kernels()
     g["link_frames"], g["_joint_values"] = compiled["link_frames"], compiled["_joint_values"]
     for name in ("_in_box", "sphere_gap", "pair_depth", "_scratch", "depths", "_free", "_free_at", "_reach", "walk",
-                 "_contact", "pushing", "move"):  # callees first
+                 "_contact", "_touches", "pushing", "move"):  # callees first
         g[name] = numba.njit(cache=True, nogil=True)(g[name])
     return {**compiled, **{name: g[name] for name in ("pair_depth", "depths", "walk", "pushing", "move")}}
