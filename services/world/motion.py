@@ -81,7 +81,7 @@ class KinematicMotion:
         self.levers = np.concatenate([self._levers(), [1.0, 1.0]])  # a finger moves its points 1 m per m
         self._com = np.empty((len(self.chain[0]), 3, 4))
         self._frame = np.empty_like(self._com)
-        self.boxes = np.zeros((0, 15))
+        self.boxes, self.bodies = np.zeros((0, 15)), []
         self._shapes: dict[int, tuple] = {}
         self.thin = np.zeros(0, dtype=np.bool_)
         self._ref = np.zeros((len(pieces), 0))
@@ -133,7 +133,7 @@ class KinematicMotion:
             pos, orn = c.getBasePositionAndOrientation(body)
             rot = quat_matrix(orn)
             boxes.append(np.concatenate([(rot @ local_rot).ravel(), rot @ local_pos + pos, half]))
-        self.boxes = np.array(boxes)
+        self.boxes, self.bodies = np.array(boxes), bodies
         self.thin = np.array([body != w.table for body in bodies], dtype=np.bool_)
 
     def depths(self, q8: np.ndarray | None = None) -> np.ndarray:
@@ -243,9 +243,7 @@ class KinematicMotion:
 
     def fingers_on(self, body: int) -> bool:
         """Whether both fingers touch ``body`` (the block or an obstruction) now."""
-        w = self.world
-        bodies = [w.table, w.block] + ([w._obstruction_body] if w._obstruction_body is not None else [])
-        depth = self.depths()[:, bodies.index(body)]
+        depth = self.depths()[:, self.bodies.index(body)]
         reach = 2 * self.config.contact_resolution
         return all((depth[self.links == f] > -reach).any() for f in FINGERS)
 
