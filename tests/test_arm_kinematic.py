@@ -172,17 +172,31 @@ def test_an_arm_pressed_on_the_table_does_not_grasp(kin):
 
 
 def test_one_finger_against_the_block_does_not_grasp(kin):
-    # The hand comes down on the block's side: one finger touches it, the joints jam, and
-    # the other finger, which touches nothing, closes its whole step. When a jam stopped
-    # both, that was a goal with one finger in the air (found by random commands).
+    # The hand comes down on the block's side: one finger touches it and the joints jam. A
+    # jam holds no finger, so this is no goal. When a jam stopped both fingers, it was one,
+    # with one finger in the air (found by random commands).
     kin.reset(seed=0, options={"progress": 0})
     kin.put_block([0.5183840607959435, 0.022123538215771392, 0.04])
     kin.motion.place(np.array([0.028305585765211923, 0.4274696207335446, -2.3022391400845263,
                                -0.00826095694918502, 2.5485070447349423, 0.7265725704511331, 0.035]))
     _, _, terminated, _, info = kin.step(np.array([1, 23, 25, 13, 16, 26, 0]))
-    assert kin.motion.blocked[:6].any() and kin.motion.blocked[7]  # jammed, finger 2 on the block
-    assert not kin.motion.blocked[6] and kin.motion.q[6] == pytest.approx(0.035 + kin.magnitudes[6, 0])
-    assert not info["goal"] and not terminated
+    assert kin.motion.blocked[:6].any()  # jammed
+    assert not kin.motion.blocked[6:].all() and not info["goal"] and not terminated
+
+
+def test_fingertips_closing_along_the_table_do_not_grasp(kin):
+    # Both fingertips on the table, 17 cm from the block, the gripper closing a little: one
+    # finger is held where its closing drives into the table, the other slides on. When a jam
+    # held both, that was a goal (found by random commands).
+    kin.reset(seed=0, options={"progress": 0})
+    kin.put_block([0.4795770605907694, 0.017615213060083876, 0.04])
+    kin.motion.place(np.array([0.61261012974907, 0.4777481701821463, -2.424819615099784, -0.01883979648158795,
+                               2.9406402824431064, 0.815930375706587, 0.04]))
+    _, _, terminated, _, info = kin.step(np.array([9, 26, 1, 14, 12, 6, 12]))
+    fingers = [k for k, link in enumerate(kin.motion.links) if link in (9, 10)]
+    assert kin.motion.depths()[fingers, 0].max() > 0.0  # on the table
+    assert not kin.motion.blocked[6:].all() and not info["goal"] and not terminated
+    assert kin.counts["goals"] == kin.counts["goals_on_block"]
 
 
 def test_an_arm_started_inside_an_obstruction_can_move_out(kin):

@@ -290,20 +290,6 @@ def _contact(pose, verts, planes, box, margin, normal, points):
     return count
 
 
-def _link_depth(q8, link, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes):
-    """How deep the deepest hull of ``link`` is in any box at pose ``q8`` (negative: apart)."""
-    q, com, frame, m, u = _scratch(q8, ints.shape[0])
-    link_frames(q, ints, floats, base, com, frame)
-    deepest = -np.inf
-    for k in range(links.shape[0]):
-        if links[k] != link:
-            continue
-        for b in range(boxes.shape[0]):
-            deepest = max(deepest, pair_depth(com[link], verts[vstart[k]:vstart[k + 1]], planes[pstart[k]:pstart[k + 1]],
-                                              spheres[k], boxes[b], -np.inf, m, u))
-    return deepest
-
-
 def pushing(q8, direction, active, ints, floats, base, links, vstart, pstart, verts, planes, spheres, boxes,
             touch, margin, rate, out):
     """Which of the eight ``active`` joints, each moving along ``direction``, drive a link
@@ -393,25 +379,15 @@ def move(start, target, ints, floats, base, links, vstart, pstart, verts, planes
                 touch, 2 * resolution, rate, stop)
         if not stop.any():
             # Jammed: together the joints drive a link in, no one of them alone does. The
-            # rotary joints stop there, and so does a finger that touches something; a
-            # finger that touches nothing goes on, since it moves nothing but itself.
-            # Stopping it too would hold it open as the block does: an arm pressed on the
-            # table, or one finger against the block's side, would report a grasp.
-            # When only fingers move and none is found touching, the deepest stops alone.
-            deepest, pick = -np.inf, -1
+            # rotary joints stop there. A finger is held only where its own closing drives
+            # into what it touches (found above), never by a jam: it moves nothing but
+            # itself. Held by a jam, it would read as held open by the block: an arm pressed
+            # on the table, or fingertips closing along it, would report a grasp.
             for k in range(8):
-                if active[k]:
-                    joint = COMMANDED[k]
-                    if ints[joint, 1] != PRISMATIC:
-                        stop[k] = True
-                        continue
-                    depth = _link_depth(q, joint, ints, floats, base, links, vstart, pstart, verts, planes, spheres,
-                                        boxes)
-                    stop[k] = depth > touch
-                    if depth > deepest:
-                        deepest, pick = depth, k
+                stop[k] = active[k] and ints[COMMANDED[k], 1] != PRISMATIC
             if not stop.any():
-                stop[pick] = True
+                active[:] = False  # only the fingers move and they cannot go on: they stay, not held
+                continue
         blocked |= stop
         active &= ~stop
     out_q[:] = q
@@ -436,6 +412,6 @@ def kernels():
     compiled = K.kernels()
     g["link_frames"], g["_joint_values"] = compiled["link_frames"], compiled["_joint_values"]
     for name in ("_in_box", "sphere_gap", "pair_depth", "_scratch", "depths", "_free", "_free_at", "_reach", "walk",
-                 "_contact", "_link_depth", "pushing", "move"):  # callees first
+                 "_contact", "pushing", "move"):  # callees first
         g[name] = numba.njit(cache=True, nogil=True)(g[name])
     return {**compiled, **{name: g[name] for name in ("pair_depth", "depths", "walk", "pushing", "move")}}
