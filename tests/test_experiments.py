@@ -95,10 +95,16 @@ def test_ablation(tmp_path):
 
 
 def test_frontier(tmp_path):
-    r = run_quick("frontier", tmp_path, "--variants", "default,sparse-explore")
+    r = run_quick("frontier", tmp_path, "--variants", "default,sparse-explore", "--trace", seed=ARM_SEED)
     assert set(r["runs"]) == {"default", "sparse-explore"} and r["hold"] == 20.0
-    for run in r["runs"].values():
+    for name, run in r["runs"].items():
         check_run(run, "slearn")
+        # --trace: every held attempt, with its plans; every success a grasp of the block.
+        rows = [json.loads(line) for line in (tmp_path / "frontier" / name / "attempts.jsonl").read_text().splitlines()]
+        assert len(rows) == run["held_episodes"] and {"block_offset", "commands", "plans", "on_block"} <= set(rows[0])
+        assert run["held_grasps"]["goals"] == sum(x["success"] for x in rows) > 0
+        assert run["held_grasps"]["on_block"] == run["held_grasps"]["goals"]
+        assert all(0 <= p["start"] <= p["end"] <= len(x["commands"]) for x in rows for p in x["plans"])
         fractions = run["by_fraction"]
         assert fractions[0]["lo"] == 0.0 and fractions[-1]["hi"] == pytest.approx(0.2)
         # Every held attempt lands in one start-fraction bin and one offset bin.

@@ -13,11 +13,18 @@ is drawn beside it): starts
 beyond it are lost attempts, and Eq. 2 settles where the starts inside it give n_t = 5
 successes per 100 moves.
 
+``--trace`` also writes every held attempt to ``VARIANT/attempts.jsonl``: its start fraction,
+the block's offset, the commands, the plans replayed (sequence, offset in it, first and
+last move, success) and, for a success, whether both fingers ended on the block. That is
+how a learner's trick shows (docs/results.md, 1e, "The false grasp").
+
 Budget: 150,000 training moves per variant, then 1,500 attempts at p = 60, the arm world
 (about 3 minutes a variant on an idle core).
 """
 
 from __future__ import annotations
+
+import json
 
 import numpy as np
 
@@ -29,7 +36,7 @@ from slearn.shared.metrics import save_figure
 
 FULL = {"world": "arm", "moves": 150_000, "hold": 60.0, "episodes": 1_500}
 QUICK = {"world": "arm", "moves": 1_500, "hold": 20.0, "episodes": 60}
-EXTRA_FLAGS = ("variants", "hold", "episodes")
+EXTRA_FLAGS = ("variants", "hold", "episodes", "trace")
 SUMMARY = {"runs.*.frontier": "value", "runs.*.held_success": "value", "runs.*.p": "value",
            "runs.*.first_reach.25": "reach", "runs.*.first_reach.50": "reach"}
 FRACTION_BIN = 0.05
@@ -43,10 +50,14 @@ def add_arguments(p) -> None:
     p.add_argument("--variants", help=f"comma-separated variants (default: default; known: {', '.join(VARIANTS)})")
     p.add_argument("--hold", type=float, help="the p the attempts are held at (default: 60; --quick: 20)")
     p.add_argument("--episodes", type=int, help="attempts at the held p (default: 1,500; --quick: 60)")
+    p.add_argument("--trace", action="store_true",
+                   help="write every held attempt (start, block offset, commands, plans, the grasp) to "
+                        "VARIANT/attempts.jsonl")
 
 
-def attempts(runner, p: float, episodes: int, stop) -> list[dict]:
-    """``episodes`` attempts at a fixed p by the trained learner, which goes on learning."""
+def attempts(runner, p: float, episodes: int, stop, trace: bool = False) -> list[dict]:
+    """``episodes`` attempts at a fixed p by the trained learner, which goes on learning;
+    with ``trace`` each row also holds the attempt's commands and plans."""
     control = Control(runner.learner, held(runner, p))
     world, library, rows = runner.world, runner.library, []
     for _ in range(episodes):
@@ -57,9 +68,16 @@ def attempts(runner, p: float, episodes: int, stop) -> list[dict]:
         if ep is not None and library is not None:
             library.ingest(ep)
         offset = np.asarray(world.block_xy) - np.asarray(world.config.block_xy)
-        rows.append({"fraction": float(world.start_fraction), "offset": float(np.hypot(*offset)),
-                     "success": bool(step.reached),
-                     "plan_at_start": bool(ep is not None and any(o.start == 0 for o in ep.plans))})
+        row = {"fraction": float(world.start_fraction), "offset": float(np.hypot(*offset)),
+               "success": bool(step.reached),
+               "plan_at_start": bool(ep is not None and any(o.start == 0 for o in ep.plans)),
+               "on_block": bool(step.reached and world.motion.fingers_on(world.block))}
+        if trace:
+            row.update(block_offset=[round(float(v), 5) for v in offset],
+                       commands=[] if ep is None else ep.commands.tolist(),
+                       plans=[] if ep is None else [{"seq": o.seq_id, "offset": o.offset, "start": o.start,
+                                                     "end": o.end, "success": o.success} for o in ep.plans])
+        rows.append(row)
     return rows
 
 
@@ -102,16 +120,22 @@ def run(ctx) -> dict:
         raise SystemExit("frontier: --hold must be in (0, 100] and --episodes at least 1")
     edges = np.round(np.arange(0.0, hold / 100.0 + FRACTION_BIN / 2, FRACTION_BIN), 4)
     edges[-1] = hold / 100.0 + 1e-9
+    trace = bool(getattr(args, "trace", False))
     runs = {}
     for k, name in enumerate(names):
         kw = {key: v for key, v in VARIANTS[name].items() if key != "name"}
         runner, summary = train(ctx, label=name, share=0.8 / (len(names) - k), **kw)
         try:
-            rows = attempts(runner, hold, episodes, ctx.stop_at(1.0 / (len(names) - k)))
+            rows = attempts(runner, hold, episodes, ctx.stop_at(1.0 / (len(names) - k)), trace)
+            if trace:
+                with open(ctx.out / name / "attempts.jsonl", "w") as f:
+                    f.writelines(json.dumps(r) + "\n" for r in rows)
             by_fraction = bins(rows, "fraction", edges)
             runs[name] = {**run_result(runner, summary), "hold": hold, "held_episodes": len(rows),
                           "lift_end": lift_end(runner.world),
                           "held_success": float(np.mean([r["success"] for r in rows])) if rows else None,
+                          "held_grasps": {"goals": sum(r["success"] for r in rows),
+                                          "on_block": sum(r["on_block"] for r in rows)},
                           "frontier": frontier(by_fraction), "by_fraction": by_fraction,
                           "by_offset": bins(rows, "offset", OFFSET_BINS)}
         finally:
