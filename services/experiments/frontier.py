@@ -63,6 +63,7 @@ def attempts(runner, p: float, episodes: int, stop, trace: bool = False) -> list
     for _ in range(episodes):
         if stop():
             break
+        grasps = world.counts["goals_on_block"]
         step = run_episode(world, control)
         ep = step.episode
         if ep is not None and library is not None:
@@ -71,7 +72,7 @@ def attempts(runner, p: float, episodes: int, stop, trace: bool = False) -> list
         row = {"fraction": float(world.start_fraction), "offset": float(np.hypot(*offset)),
                "success": bool(step.reached),
                "plan_at_start": bool(ep is not None and any(o.start == 0 for o in ep.plans)),
-               "on_block": bool(step.reached and world.motion.fingers_on(world.block))}
+               "on_block": world.counts["goals_on_block"] > grasps}  # the world's own check of its goal
         if trace:
             row.update(block_offset=[round(float(v), 5) for v in offset],
                        commands=[] if ep is None else ep.commands.tolist(),
