@@ -144,7 +144,7 @@ def test_goals_are_fingers_held_apart_by_the_block(kin):
                     goals += 1
                     depth = world.motion.depths()[fingers, 1]  # each finger in the block box
                     assert np.all(depth > -0.001)  # both touch it
-                    assert world.motion.q[6:].min() >= world.config.goal_min_opening
+                    assert abs(world.motion.q[6:].sum() - world.config.block_size[1]) < 0.003  # the block between
                 if terminated or truncated:
                     break
         assert goals >= 2
@@ -197,6 +197,24 @@ def test_fingertips_closing_along_the_table_do_not_grasp(kin):
     assert kin.motion.depths()[fingers, 0].max() > 0.0  # on the table
     assert not kin.motion.blocked[6:].all() and not info["goal"] and not terminated
     assert kin.counts["goals"] == kin.counts["goals_on_block"]
+
+
+def test_a_block_off_centre_between_the_fingers_is_grasped_as_the_paper_reads_the_goal(kin):
+    # The block 12 mm to one side of the hand's centre line: each finger stops where it touches
+    # it, one 27 mm open, the other 3 mm, held 30 mm apart. The paper's test reads the distance
+    # between the fingers, so that is a grasp; each finger 5 mm open (the first reading) is not.
+    for each, grasped in ((0.0, True), (0.005, False)):
+        kin.config.goal_min_opening = each
+        try:
+            kin.reset(seed=0, options={"progress": 0})
+            kin.put_block([0.5, 0.012, 0.04])
+            kin.step(command(kin, j6=0))  # close by 20 mm: the far finger is still 7 mm short
+            _, _, terminated, _, info = kin.step(command(kin, j6=0))
+        finally:
+            kin.config.goal_min_opening = ArmConfig.goal_min_opening
+        opening = kin.joint_states()[0][6] * 2  # the gripper's sensor: the fingers' mean
+        assert kin.motion.fingers_on(kin.block) and abs(opening - 0.03) < 0.003
+        assert min(kin.motion.q[6:]) < 0.005 and info["goal"] == terminated == grasped
 
 
 def test_an_arm_started_inside_an_obstruction_can_move_out(kin):

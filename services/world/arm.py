@@ -85,8 +85,15 @@ class ArmConfig:
     """Finger motor force limit, N (the Panda's)."""
     goal_effort: float = 0.5
     """Goal: both finger motors push closed with at least this fraction of ``grip_force``..."""
-    goal_min_opening: float = 0.005
-    """...while each finger is still at least this far open, m (the block holds them apart)."""
+    goal_min_gap: float = 0.01
+    """...while the two fingers are still at least this far apart, m: the paper's "significant
+    distance between the two fingers" (a 3 cm block holds them 30 mm apart, wherever it lies
+    between them)..."""
+    goal_min_opening: float = 0.0
+    """...and each finger at least this far open, m. 0: the paper's test, the distance between
+    the fingers alone. 0.005 was this project's first reading, stricter than the paper's: with
+    the block fixed and each finger stopping at its own contact, it asked the hand to be
+    centred on the block within 1 cm across the fingers (docs/world.md, "The goal flag")."""
     table_friction: float = 0.1
     """Table friction coefficient (combined by product with the block's and the fingers' 1.0)."""
     contact_tolerance: float = 0.001
@@ -450,7 +457,8 @@ class ArmWorld(World):
         cfg = self.config
         opening, force = self.motion.fingers()
         effort = min(-force)  # closing is toward 0, so a closing push is negative
-        return bool(effort >= cfg.goal_effort * cfg.grip_force and opening.min() >= cfg.goal_min_opening)
+        return bool(effort >= cfg.goal_effort * cfg.grip_force and opening.sum() >= cfg.goal_min_gap
+                    and opening.min() >= cfg.goal_min_opening)
 
     # -- sensors ----------------------------------------------------------------------
 
