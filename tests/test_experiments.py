@@ -95,7 +95,7 @@ def test_ablation(tmp_path):
 
 
 def test_frontier(tmp_path):
-    r = run_quick("frontier", tmp_path, "--variants", "default,sparse-explore", "--trace", seed=ARM_SEED)
+    r = run_quick("frontier", tmp_path, "--variants", "default,sparse-explore", "--trace", "--replay", seed=ARM_SEED)
     assert set(r["runs"]) == {"default", "sparse-explore"} and r["hold"] == 20.0
     for name, run in r["runs"].items():
         check_run(run, "slearn")
@@ -105,6 +105,14 @@ def test_frontier(tmp_path):
         assert run["held_grasps"]["goals"] == sum(x["success"] for x in rows) > 0
         assert run["held_grasps"]["on_block"] == run["held_grasps"]["goals"]
         assert all(0 <= p["start"] <= p["end"] <= len(x["commands"]) for x in rows for p in x["plans"])
+        # --replay: each plan at the start replayed without noise; a failed one whose replay failed
+        # too has the nearest block place where it would have grasped (or none within reach).
+        replayed = [x for x in rows if x["plan_at_start"]]
+        assert replayed and all(x["replay"]["success"] == next(p["success"] for p in x["plans"] if p["start"] == 0)
+                                for x in replayed)
+        assert all("nearest" in x["replay"] for x in replayed if not x["replay"]["success"] and not x["replay"]["quiet"])
+        failed = sum(b.get("failed_plans", 0) for b in run["by_fraction"])
+        assert failed == sum(not x["replay"]["success"] for x in replayed)
         fractions = run["by_fraction"]
         assert fractions[0]["lo"] == 0.0 and fractions[-1]["hi"] == pytest.approx(0.2)
         # Every held attempt lands in one start-fraction bin and one offset bin.
@@ -113,6 +121,28 @@ def test_frontier(tmp_path):
         assert 0.1 < run["lift_end"] < 0.5
     with pytest.raises(SystemExit, match="--hold"):
         cli.main(["experiment", "frontier", "--quick", "--hold", "0", "--out", str(tmp_path / "x"), "--quiet"])
+
+
+def test_the_replay_finds_where_a_plan_would_have_grasped():
+    from slearn.services.experiments.frontier import Replayer
+    from slearn.services.world.arm import ArmWorld
+
+    world = ArmWorld(seed=0)
+    twin = Replayer(world)
+    try:
+        world.reset(options={"progress": 0})
+        close = world.null_command.copy()
+        close[6] = 0
+        plan = [close, close]
+        assert twin.row(world.start_q, world.block_xy, plan, success=True) == {"quiet": True}
+        away = world.block_xy + [0.0, 0.03]  # 3 cm across the fingers: no grasp
+        miss = twin.row(world.start_q, away, plan, success=False)
+        assert not miss["quiet"] and miss["nearest"][0] == 0.0 and -0.03 < miss["nearest"][1] <= -0.01
+        assert twin.grasps(world.start_q, away + miss["nearest"], plan)
+        assert not twin.grasps(world.start_q, away + [0.0, miss["nearest"][1] + 0.01], plan)  # it is the nearest
+    finally:
+        twin.close()
+        world.close()
 
 
 def test_daisy_chain(tmp_path):

@@ -18,6 +18,15 @@ the block's offset, the commands, the plans replayed (sequence, offset in it, fi
 last move, success) and, for a success, whether both fingers ended on the block. That is
 how a learner's trick shows (docs/results.md, 1e, "The false grasp").
 
+``--replay`` asks why a plan matched at the start failed. For every attempt with a plan at
+its start, that plan's commands are replayed from the same start and block in a twin world
+without command noise or carelessness: a failed plan whose replay grasps was right and the
+noise undid it. For one whose replay fails too, block places on a 1 cm grid within
+``SCAN`` of the real one are tried, nearest first, for the nearest where the replay would
+have grasped: how far from this block the plan's own block lay. Each bin then reports
+``replay_grasps`` (the share of its failed plans whose noise-free replay grasps) and
+``miss`` (the median distance, m, to the nearest block place where it would have).
+
 Budget: 150,000 training moves per variant, then 1,500 attempts at p = 60, the arm world
 (about 3 minutes a variant on an idle core).
 """
@@ -25,6 +34,7 @@ Budget: 150,000 training moves per variant, then 1,500 attempts at p = 60, the a
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 
@@ -36,7 +46,7 @@ from slearn.shared.metrics import save_figure
 
 FULL = {"world": "arm", "moves": 150_000, "hold": 60.0, "episodes": 1_500}
 QUICK = {"world": "arm", "moves": 1_500, "hold": 20.0, "episodes": 60}
-EXTRA_FLAGS = ("variants", "hold", "episodes", "trace")
+EXTRA_FLAGS = ("variants", "hold", "episodes", "trace", "replay")
 SUMMARY = {"runs.*.frontier": "value", "runs.*.held_success": "value", "runs.*.p": "value",
            "runs.*.first_reach.25": "reach", "runs.*.first_reach.50": "reach"}
 FRACTION_BIN = 0.05
@@ -44,6 +54,8 @@ OFFSET_BINS = (0.0, 0.04, 0.08, 0.12, 0.2, 0.29)
 """Block offset bins, m (the largest offset at p = 100 is 20 cm in x and y: 0.28 m)."""
 LOST = 0.25
 """A start-fraction bin whose success rate is below this is past the frontier."""
+SCAN = 0.08
+"""``--replay``: how far from the real block (m, in x and y) the block places tried reach."""
 
 
 def add_arguments(p) -> None:
@@ -53,13 +65,47 @@ def add_arguments(p) -> None:
     p.add_argument("--trace", action="store_true",
                    help="write every held attempt (start, block offset, commands, plans, the grasp) to "
                         "VARIANT/attempts.jsonl")
+    p.add_argument("--replay", action="store_true",
+                   help="replay each attempt's plan at the start without noise, and find the nearest block "
+                        "place where it would have grasped (why plans fail)")
 
 
-def attempts(runner, p: float, episodes: int, stop, trace: bool = False) -> list[dict]:
+class Replayer:
+    """The ``--replay`` twin: the World's arm without command noise or carelessness."""
+
+    def __init__(self, world):
+        from slearn.services.world.arm import ArmWorld
+
+        self.world = ArmWorld(replace(world.config, command_noise=0.0, careless_rate=0.0), seed=0)
+        self.world.reset()
+        grid = np.round(np.arange(-SCAN, SCAN + 1e-9, 0.01), 3)
+        places = np.array([(dx, dy) for dx in grid for dy in grid])
+        self.places = places[np.argsort(np.hypot(*places.T), kind="stable")]
+
+    def grasps(self, q7, block_xy, commands) -> bool:
+        w = self.world
+        w.start_at(q7, block_xy)
+        return any(w.step(c)[2] for c in commands)
+
+    def row(self, q7, block_xy, commands, success: bool) -> dict:
+        quiet = self.grasps(q7, block_xy, commands)
+        out = {"quiet": quiet}
+        if not success and not quiet:
+            hit = next((d for d in self.places[1:] if self.grasps(q7, block_xy + d, commands)), None)
+            out["nearest"] = None if hit is None else [float(v) for v in hit]
+        return out
+
+    def close(self) -> None:
+        self.world.close()
+
+
+def attempts(runner, p: float, episodes: int, stop, trace: bool = False, replay: bool = False) -> list[dict]:
     """``episodes`` attempts at a fixed p by the trained learner, which goes on learning;
-    with ``trace`` each row also holds the attempt's commands and plans."""
+    with ``trace`` each row also holds the attempt's commands and plans, with ``replay`` what
+    the noise-free replay of its plan at the start did (:class:`Replayer`)."""
     control = Control(runner.learner, held(runner, p))
     world, library, rows = runner.world, runner.library, []
+    twin = Replayer(world) if replay else None
     for _ in range(episodes):
         if stop():
             break
@@ -78,7 +124,14 @@ def attempts(runner, p: float, episodes: int, stop, trace: bool = False) -> list
                        commands=[] if ep is None else ep.commands.tolist(),
                        plans=[] if ep is None else [{"seq": o.seq_id, "offset": o.offset, "start": o.start,
                                                      "end": o.end, "success": o.success} for o in ep.plans])
+        first = [o for o in (ep.plans if ep is not None else []) if o.start == 0]
+        if twin is not None and first:
+            o = first[0]
+            row["replay"] = {"success": bool(o.success),
+                             **twin.row(world.start_q, world.block_xy, ep.commands[o.start:o.end], o.success)}
         rows.append(row)
+    if twin is not None:
+        twin.close()
     return rows
 
 
@@ -89,6 +142,11 @@ def bins(rows: list[dict], key: str, edges) -> list[dict]:
         out.append({"lo": round(float(lo), 4), "hi": round(float(hi), 4), "n": len(sel),
                     "success": float(np.mean([r["success"] for r in sel])) if sel else None,
                     "plan_at_start": float(np.mean([r["plan_at_start"] for r in sel])) if sel else None})
+        failed = [r["replay"] for r in sel if "replay" in r and not r["replay"]["success"]]
+        if failed:
+            near = [np.hypot(*f["nearest"]) for f in failed if f.get("nearest")]
+            out[-1].update(failed_plans=len(failed), replay_grasps=float(np.mean([f["quiet"] for f in failed])),
+                           miss=float(np.median(near)) if near else None)
     return out
 
 
@@ -121,13 +179,13 @@ def run(ctx) -> dict:
         raise SystemExit("frontier: --hold must be in (0, 100] and --episodes at least 1")
     edges = np.round(np.arange(0.0, hold / 100.0 + FRACTION_BIN / 2, FRACTION_BIN), 4)
     edges[-1] = hold / 100.0 + 1e-9
-    trace = bool(getattr(args, "trace", False))
+    trace, replay = bool(getattr(args, "trace", False)), bool(getattr(args, "replay", False))
     runs = {}
     for k, name in enumerate(names):
         kw = {key: v for key, v in VARIANTS[name].items() if key != "name"}
         runner, summary = train(ctx, label=name, share=0.8 / (len(names) - k), **kw)
         try:
-            rows = attempts(runner, hold, episodes, ctx.stop_at(1.0 / (len(names) - k)), trace)
+            rows = attempts(runner, hold, episodes, ctx.stop_at(1.0 / (len(names) - k)), trace, replay)
             if trace:
                 with open(ctx.out / name / "attempts.jsonl", "w") as f:
                     f.writelines(json.dumps(r) + "\n" for r in rows)

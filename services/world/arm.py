@@ -387,17 +387,31 @@ class ArmWorld(World):
         for fault in faults:
             if isinstance(fault, F.FrozenJoint) and fault.position is not None:
                 q[fault.joint] = fault.position
-        q = np.clip(q, self.lower, self.upper)
-        c.resetBasePositionAndOrientation(self.block, [*block_xy, cfg.block_size[2] / 2], [0, 0, 0, 1])
-        c.resetBaseVelocity(self.block, [0, 0, 0], [0, 0, 0])
-        self.set_faults(faults, _keep_frozen=False, q=q)
-        self.motion.place(q)
-        self.moves, self._deferred, self._goal = 0, None, False
-        self.block_xy, self.start_fraction, self.progress = block_xy, fraction, progress
+        self._start(np.clip(q, self.lower, self.upper), block_xy, faults)
+        self.start_fraction, self.progress = fraction, progress
         self.timings["reset"] += time.perf_counter() - t0
         self.counts["resets"] += 1
         obs = self._observe()
         return obs, {"goal": self._goal, "progress": progress, "start_fraction": fraction, "moves": 0}
+
+    def _start(self, q7: np.ndarray, block_xy, faults) -> None:
+        """A task's start: the block at ``block_xy``, the faults, the arm at ``q7``."""
+        c = self._client
+        c.resetBasePositionAndOrientation(self.block, [*block_xy, self.config.block_size[2] / 2], [0, 0, 0, 1])
+        c.resetBaseVelocity(self.block, [0, 0, 0], [0, 0, 0])
+        self.set_faults(faults, _keep_frozen=False, q=q7)
+        self.motion.place(q7)
+        self.moves, self._deferred, self._goal = 0, None, False
+        self.block_xy, self.start_q = np.asarray(block_xy, dtype=np.float64), np.array(q7, dtype=np.float64)
+
+    def start_at(self, q7, block_xy) -> np.ndarray:
+        """Start a task from a given start instead of a drawn one: the arm at ``q7`` (the seven
+        commanded DOFs, as ``start_q`` holds a reset's), the block at ``block_xy``, the faults in
+        force kept. A diagnostic's tool, to replay an attempt from where it began (``slearn
+        experiment frontier --replay``); returns the observation."""
+        self._restore_clean_state()
+        self._start(np.clip(np.asarray(q7, dtype=np.float64), self.lower, self.upper), block_xy, self._faults)
+        return self._observe()
 
     def step(self, action):
         cmd = self.validate_command(action)
