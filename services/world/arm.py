@@ -374,7 +374,7 @@ class ArmWorld(World):
         progress = float(options.get("progress", 0.0))
         if not 0.0 <= progress <= 100.0:
             raise ValueError(f"progress must be in [0, 100], got {progress}")
-        cfg, rng, c = self.config, self.np_random, self._client
+        cfg, rng = self.config, self.np_random
         scale = progress / 100.0
         block_xy = np.asarray(cfg.block_xy) + rng.uniform(-1, 1, 2) * cfg.block_jitter * scale
         fraction = float(rng.uniform(0.0, scale)) if scale > 0 else 0.0
