@@ -115,16 +115,15 @@ def attempts(runner, p: float, episodes: int, stop, trace: bool = False, replay:
         if ep is not None and library is not None:
             library.ingest(ep)
         offset = np.asarray(world.block_xy) - np.asarray(world.config.block_xy)
+        first = [o for o in (ep.plans if ep is not None else []) if o.start == 0]  # the plan at the start
         row = {"fraction": float(world.start_fraction), "offset": float(np.hypot(*offset)),
-               "success": bool(step.reached),
-               "plan_at_start": bool(ep is not None and any(o.start == 0 for o in ep.plans)),
+               "success": bool(step.reached), "plan_at_start": bool(first),
                "on_block": world.counts["goals_on_block"] > grasps}  # the world's own check of its goal
         if trace:
             row.update(block_offset=[round(float(v), 5) for v in offset],
                        commands=[] if ep is None else ep.commands.tolist(),
                        plans=[] if ep is None else [{"seq": o.seq_id, "offset": o.offset, "start": o.start,
                                                      "end": o.end, "success": o.success} for o in ep.plans])
-        first = [o for o in (ep.plans if ep is not None else []) if o.start == 0]
         if twin is not None and first:
             o = first[0]
             row["replay"] = {"success": bool(o.success),

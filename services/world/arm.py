@@ -387,7 +387,7 @@ class ArmWorld(World):
         for fault in faults:
             if isinstance(fault, F.FrozenJoint) and fault.position is not None:
                 q[fault.joint] = fault.position
-        self._start(np.clip(q, self.lower, self.upper), block_xy, faults)
+        self._start(q, block_xy, faults)
         self.start_fraction, self.progress = fraction, progress
         self.timings["reset"] += time.perf_counter() - t0
         self.counts["resets"] += 1
@@ -395,14 +395,16 @@ class ArmWorld(World):
         return obs, {"goal": self._goal, "progress": progress, "start_fraction": fraction, "moves": 0}
 
     def _start(self, q7: np.ndarray, block_xy, faults) -> None:
-        """A task's start: the block at ``block_xy``, the faults, the arm at ``q7``."""
+        """A task's start: the block at ``block_xy``, the faults, the arm at ``q7`` (clipped to
+        the joint limits)."""
+        q7 = np.clip(np.asarray(q7, dtype=np.float64), self.lower, self.upper)
         c = self._client
         c.resetBasePositionAndOrientation(self.block, [*block_xy, self.config.block_size[2] / 2], [0, 0, 0, 1])
         c.resetBaseVelocity(self.block, [0, 0, 0], [0, 0, 0])
         self.set_faults(faults, _keep_frozen=False, q=q7)
         self.motion.place(q7)
         self.moves, self._deferred, self._goal = 0, None, False
-        self.block_xy, self.start_q = np.asarray(block_xy, dtype=np.float64), np.array(q7, dtype=np.float64)
+        self.block_xy, self.start_q = np.asarray(block_xy, dtype=np.float64), q7.copy()
 
     def start_at(self, q7, block_xy) -> np.ndarray:
         """Start a task from a given start instead of a drawn one: the arm at ``q7`` (the seven
@@ -410,7 +412,7 @@ class ArmWorld(World):
         force kept. A diagnostic's tool, to replay an attempt from where it began (``slearn
         experiment frontier --replay``); returns the observation."""
         self._restore_clean_state()
-        self._start(np.clip(np.asarray(q7, dtype=np.float64), self.lower, self.upper), block_xy, self._faults)
+        self._start(q7, block_xy, self._faults)
         return self._observe()
 
     def step(self, action):
