@@ -33,6 +33,7 @@ from pathlib import Path
 
 from slearn.services.common.cluster import (Cluster, RestartPolicy, ServiceDied, Supervisor, answered, free_port,
                                             listening)
+from slearn.services.common.inbox import add_spin_argument
 from slearn.services.common.lifecycle import stop_event
 from slearn.shared import keys
 from slearn.shared import schemas as S
@@ -56,6 +57,7 @@ def add_arguments(p) -> None:
     p.add_argument("--hot-path", choices=HOT_PATHS, default="peer",
                    help="worlds and planners as Zenoh peers linked straight to each other, or as clients "
                         "of the router (default: peer)")
+    add_spin_argument(p)
     p.add_argument("--out", help="run folder (default: runs/up-<world>-<time>)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out: its library, its moves, its metrics (without it a folder "
@@ -93,7 +95,7 @@ class UpCluster(Cluster):
 
     def __init__(self, out: Path, world: str, workers: int, planners: int = 1, port: int = 0,
                  namespace: str = keys.DEFAULT_NAMESPACE, seed: int = 0, settings: str | None = None,
-                 rematch: bool = False, hot_path: str = "peer", trace: Path | None = None):
+                 rematch: bool = False, hot_path: str = "peer", trace: Path | None = None, spin_us: float = 0.0):
         super().__init__(out, namespace=namespace, world=world, port=port,
                          flags=["--settings", settings] if settings else [])
         self.out = out
@@ -105,6 +107,8 @@ class UpCluster(Cluster):
         # Peers: each World and Planner also listens on loopback and links straight to the
         # others it learns of from the router, so states and commands skip the router.
         self.hot_flags = ["--mode", "peer"] if hot_path == "peer" else []
+        if spin_us:  # the Worlds and Planners spin for their next message (services/common/inbox.py)
+            self.hot_flags += ["--spin-us", f"{spin_us:g}"]
         self.trace = trace
         """A folder: Worlds and Planners run as `slearn bench trace` and write their timings there."""
 
@@ -333,7 +337,7 @@ def run(args, stop: threading.Event) -> dict:
     sessions = (done if isinstance(done, int) else 1) + 1
     budget = args.moves if args.moves is not None else (None if args.minutes else 20000)
     cluster = UpCluster(out, args.world, args.workers, args.planners, args.port, args.namespace, args.seed,
-                        args.settings, args.rematch, args.hot_path)
+                        args.settings, args.rematch, args.hot_path, spin_us=args.spin_us)
     supervisor = Supervisor(cluster, RestartPolicy(args.restart_backoff, args.restart_backoff_max, args.max_restarts,
                                                    args.restart_window))
     printer = ProgressPrinter(quiet=args.quiet, interval=1.0)

@@ -47,12 +47,15 @@ def test_a_planner_and_world_behind_router_b_learn_with_the_engine_behind_router
         assert client.planner_stats("p0")["library"] == engine["library"]["sequences"]
 
 
-def test_the_parts_of_a_traced_move_tile_its_time(tmp_path):
+@pytest.mark.parametrize("spin_us", [0, 2000])
+def test_the_parts_of_a_traced_move_tile_its_time(tmp_path, spin_us):
     """`slearn bench trace`: every part is a difference of one machine-wide clock taken in the
-    order the move happens, so none is negative, and nearly every state's round trip is whole."""
+    order the move happens, so none is negative, and nearly every state's round trip is whole;
+    with the services spinning for their messages too (no callback: the loop stamps a hot
+    message when it finds it)."""
     trace = tmp_path / "trace"
     trace.mkdir()
-    with UpCluster(tmp_path / "run", "planar", 1, namespace="trace", trace=trace) as cluster:
+    with UpCluster(tmp_path / "run", "planar", 1, namespace="trace", trace=trace, spin_us=spin_us) as cluster:
         cluster.start_all()
         client = cluster.client()
         cluster.wait(lambda: client.planner_stats("p0")["moves"] >= 500, 120, "500 moves")

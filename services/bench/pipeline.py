@@ -46,6 +46,8 @@ ENGINE_TARGET_PER_S = 10_000
 
 
 def add_arguments(p) -> None:
+    from slearn.services.common.inbox import add_spin_argument
+
     p.add_argument("--world", choices=("arm", "planar"), default="arm",
                    help="arm (in the kinematic motion, so that the hop shows) or planar (default: arm)")
     p.add_argument("--moves", type=int, default=1500, help="moves per measurement (default: 1500)")
@@ -53,6 +55,7 @@ def add_arguments(p) -> None:
     p.add_argument("--workers", default="1,2,4", help="worker counts to measure (default: 1,2,4)")
     p.add_argument("--hot-paths", default="peer,client",
                    help="how the World and Planner reach each other, each measured: peer, client (default: both)")
+    add_spin_argument(p)
     p.add_argument("--topology", choices=("one-router", "two-routers"), default="one-router",
                    help="two-routers: also the same run through two routers linked as sites (docs/deploy.md)")
     p.add_argument("--engine-seconds", type=float, default=8.0, help="seconds per engine load test (default: 8)")
@@ -102,7 +105,7 @@ def inproc_moves_per_s(world: str, moves: int, seed: int) -> float:
 
 
 def cluster_run(world: str, workers: int, moves: int, seed: int, hot_path: str = "peer", topology: str = "one-router",
-                trace: Path | None = None) -> dict:
+                trace: Path | None = None, spin_us: float = 0.0) -> dict:
     """Aggregate moves/s over ``moves`` moves after warm-up, the cores the processes used, and
     the replica's lag (the Engine's library version minus the Planner's asked just before,
     sampled every 0.2 s)."""
@@ -112,7 +115,8 @@ def cluster_run(world: str, workers: int, moves: int, seed: int, hot_path: str =
     kind = TwoSites if topology == "two-routers" else UpCluster
     with tempfile.TemporaryDirectory() as tmp:
         settings = settings_file(world, Path(tmp))
-        with kind(Path(tmp), world, workers, seed=seed, settings=settings, hot_path=hot_path, trace=trace) as cluster:
+        with kind(Path(tmp), world, workers, seed=seed, settings=settings, hot_path=hot_path, trace=trace,
+                  spin_us=spin_us) as cluster:
             cluster.start_all()
             monitor, client = Monitor(cluster.session, cluster.ns), cluster.client(timeout=2.0)
 
@@ -148,12 +152,12 @@ def hop_ms(zenoh_rate: float, inproc_rate: float) -> float:
     return (1 / zenoh_rate - 1 / inproc_rate) * 1e3
 
 
-def traced_parts(world: str, moves: int, seed: int, hot_path: str) -> dict:
+def traced_parts(world: str, moves: int, seed: int, hot_path: str, spin_us: float = 0.0) -> dict:
     """One run of World and Planner as `slearn bench trace`: the hop split into its parts."""
     from slearn.services.bench.trace import hop_parts
 
     with tempfile.TemporaryDirectory() as tmp:
-        cluster_run(world, 1, moves, seed, hot_path, trace=Path(tmp))
+        cluster_run(world, 1, moves, seed, hot_path, trace=Path(tmp), spin_us=spin_us)
         return hop_parts(json.loads((Path(tmp) / "w0.json").read_text()), json.loads((Path(tmp) / "p0.json").read_text()))
 
 
@@ -259,12 +263,12 @@ def main(args) -> int:
         line = f"run {r + 1}: in-process {inproc[-1]:7.1f} moves/s"
         for name, got in runs.items():
             hot, topo = ("peer", name) if name == "two-routers" else (name, "one-router")
-            got.append(cluster_run(args.world, 1, args.moves, args.seed + r, hot, topo))
+            got.append(cluster_run(args.world, 1, args.moves, args.seed + r, hot, topo, spin_us=args.spin_us))
             line += f"   {name} {got[-1]['moves_per_s']:7.1f}"
         print(line, flush=True)
     med = statistics.median
-    result = {"world": args.world, "world_settings": WORLD_SETTINGS[args.world], "inproc_moves_per_s": med(inproc),
-              "inproc_runs": inproc}
+    result = {"world": args.world, "world_settings": WORLD_SETTINGS[args.world], "spin_us": args.spin_us,
+              "inproc_moves_per_s": med(inproc), "inproc_runs": inproc}
     for name, got in runs.items():
         rates = [g["moves_per_s"] for g in got]
         key = {"peer": "zenoh", "client": "zenoh_client", "two-routers": "two_routers"}[name]
@@ -288,7 +292,7 @@ def main(args) -> int:
               flush=True)
     result["hop_parts"] = {}
     for hot in hot_paths:
-        result["hop_parts"][hot] = parts = traced_parts(args.world, args.moves, args.seed, hot)
+        result["hop_parts"][hot] = parts = traced_parts(args.world, args.moves, args.seed, hot, args.spin_us)
         print_parts(f"hop parts ({hot})", parts)
     result["workers"], result["workers_cpu_cores"] = {}, {}
     for n in counts:

@@ -14,11 +14,11 @@ can be subtracted. At exit the service writes what it timed, one JSON document, 
 from __future__ import annotations
 
 import json
-import queue
 import statistics
 import time
 from pathlib import Path
 
+from slearn.services.common.inbox import Inbox
 from slearn.services.planner import service as planner_service
 from slearn.services.world import actor
 from slearn.shared import schemas as S
@@ -51,16 +51,23 @@ IN_PROCESS = ("match_select", "world_step", "world_observe")
 """The parts a move costs in one process too: the rest is what the hop adds."""
 
 
-class TimedInbox(queue.SimpleQueue):
-    """The hand-off queue, stamping each item when the callback puts it and when it is taken."""
+class TimedInbox(Inbox):
+    """The inbox, stamping each item when the callback puts it (or the loop finds it in a hot
+    channel) and when the loop takes it."""
 
     last = (0, 0)
 
-    def put(self, item, block=True, timeout=None):
-        super().put((now(), item))
+    def __init__(self, spin_s: float = 0.0):
+        super().__init__(spin_s)
+        put = self.put
+        self.put = lambda item: put((now(), item))
 
-    def get(self, block=True, timeout=None):
-        t, item = super().get(block, timeout)
+    def _take_hot(self):
+        item = super()._take_hot()
+        return None if item is None else (now(), item)
+
+    def get(self, timeout=None):
+        t, item = super().get(timeout)
         self.last = (t, now())
         return item
 
@@ -98,8 +105,8 @@ class TracedWorld(actor.WorldActor):
     Inbox = TimedInbox
     out: str = ""
 
-    def __init__(self, world, session, ns: str, wid: str):
-        super().__init__(world, session, ns, wid)
+    def __init__(self, world, session, ns: str, wid: str, spin_s: float = 0.0):
+        super().__init__(world, session, ns, wid, spin_s)
         self.trace: dict[str, list] = {"take": [], "pub": []}
         self._cur: dict = {}
         self.pub = TimedPublisher(self.pub, lambda: self._cur)

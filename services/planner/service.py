@@ -31,6 +31,7 @@ import numpy as np
 import zenoh
 
 from slearn.services.common import heap
+from slearn.services.common.inbox import Inbox, add_spin_argument
 from slearn.services.common.kernels import compiled
 from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
@@ -89,12 +90,13 @@ class Slot:
 class PlannerService:
     """The move loop of every World of this Planner, on one thread."""
 
-    Inbox = queue.SimpleQueue
-    """The type of the hand-off from Zenoh's callbacks to ``serve`` (a bench times it)."""
+    Inbox = Inbox
+    """The type of the hand-off from Zenoh to ``serve`` (a bench times it)."""
 
     def __init__(self, session, ns: str, pid: str, world: dict, worlds: list[str] | None,
                  planner_cfg: PlannerConfig | None = None, curriculum_cfg: CurriculumConfig | None = None,
-                 library_cfg: LibraryConfig | None = None, engine_id: str = keys.DEFAULT_ENGINE, seed: int = 0):
+                 library_cfg: LibraryConfig | None = None, engine_id: str = keys.DEFAULT_ENGINE, seed: int = 0,
+                 spin_s: float = 0.0):
         self.session = session
         self.ns = ns
         self.pid = keys.check_id(pid, "planner id")
@@ -114,7 +116,7 @@ class PlannerService:
         self.boot = uuid.uuid4().hex[:8]
         self.slots: dict[str, Slot] = {}
         self.errors: dict[str, int] = {}
-        self.inbox = self.Inbox()
+        self.inbox = self.Inbox(spin_s)
         self.sender = EpisodeSender(session, keys.key(ns, keys.ENGINE_INGEST, engine_id))
         put = self.inbox.put
         # The states of the Worlds it was told to drive, or of every World (``--worlds all``):
@@ -122,13 +124,10 @@ class PlannerService:
         state_keys = [keys.key(ns, keys.WORLD_STATE)] if self.wanted is None else [
             keys.key(ns, keys.WORLD_STATE, w) for w in sorted(self.wanted)]
         self._decls = [
-            *(session.declare_subscriber(k, lambda s: put(("state", s.payload.to_bytes()))) for k in state_keys),
-            session.declare_subscriber(keys.key(ns, keys.ENGINE_CHANGES, engine_id),
-                                       lambda s: put(("changes", s.payload.to_bytes()))),
-            session.declare_subscriber(keys.key(ns, keys.ENGINE_CURRICULUM, engine_id),
-                                       lambda s: put(("curriculum", s.payload.to_bytes()))),
-            session.declare_subscriber(keys.key(ns, keys.PLANNER_GOALS, self.pid),
-                                       lambda s: put(("goals", s.payload.to_bytes()))),
+            *(self.inbox.subscribe(session, k, "state", hot=True) for k in state_keys),
+            self.inbox.subscribe(session, keys.key(ns, keys.ENGINE_CHANGES, engine_id), "changes"),
+            self.inbox.subscribe(session, keys.key(ns, keys.ENGINE_CURRICULUM, engine_id), "curriculum"),
+            self.inbox.subscribe(session, keys.key(ns, keys.PLANNER_GOALS, self.pid), "goals"),
             session.liveliness().declare_subscriber(keys.key(ns, keys.WORLD_ALIVE),
                                                     lambda s: put(("alive", (str(s.key_expr), s.kind))),
                                                     history=True),
@@ -418,6 +417,7 @@ def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of exploration (default: 0)")
     p.add_argument("--rematch", action="store_true", help="re-match at every move instead of executing plans")
     p.add_argument("--settings", help="TOML settings ([planner], [curriculum], [library]; see deploy/slearn.toml)")
+    add_spin_argument(p)
 
 
 def main(args, service_type=PlannerService) -> int:
@@ -434,8 +434,10 @@ def main(args, service_type=PlannerService) -> int:
     stop = stop_event()
     compiled(world)
     with zenoh.open(zenoh_config(args)) as session:
-        service = service_type(session, namespace(args), args.id, world, worlds, pcfg, ccfg, lcfg, args.engine, args.seed)
-        print(f"planner {args.id} up, driving {args.worlds}", flush=True)
+        service = service_type(session, namespace(args), args.id, world, worlds, pcfg, ccfg, lcfg, args.engine, args.seed,
+                               args.spin_us / 1e6)
+        spin = f", spinning up to {args.spin_us:.0f} us for each state" if args.spin_us else ""
+        print(f"planner {args.id} up, driving {args.worlds}{spin}", flush=True)
         try:
             service.serve(stop)
         finally:

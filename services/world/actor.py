@@ -17,6 +17,7 @@ import threading
 import zenoh
 
 from slearn.services.common import heap
+from slearn.services.common.inbox import Inbox, add_spin_argument
 from slearn.services.common.kernels import world_compiled
 from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
@@ -30,15 +31,15 @@ log = logging.getLogger("slearn.world")
 class WorldActor:
     """Serves one World over a Zenoh session; ``serve`` runs until ``stop`` is set."""
 
-    Inbox = queue.SimpleQueue
-    """The type of the hand-off from Zenoh's callbacks to ``serve`` (a bench times it)."""
+    Inbox = Inbox
+    """The type of the hand-off from Zenoh to ``serve`` (a bench times it)."""
 
-    def __init__(self, world, session, ns: str, wid: str):
+    def __init__(self, world, session, ns: str, wid: str, spin_s: float = 0.0):
         self.world = world
         self.layout = world.layout
         self.session = session
         self.wid = keys.check_id(wid, "world id")
-        self.inbox = self.Inbox()
+        self.inbox = self.Inbox(spin_s)
         self.seq = 0
         self.episode = 0
         self.moves = 0
@@ -50,8 +51,8 @@ class WorldActor:
         # a state dropped under congestion would leave its Planner waiting for the reset timeout.
         self.pub = session.declare_publisher(k(keys.WORLD_STATE), express=True, congestion_control=zenoh.CongestionControl.BLOCK)
         self._decls = [
-            session.declare_subscriber(k(keys.WORLD_COMMAND), lambda s: self.inbox.put(("command", s.payload.to_bytes()))),
-            session.declare_subscriber(k(keys.WORLD_RESET), lambda s: self.inbox.put(("reset", s.payload.to_bytes()))),
+            self.inbox.subscribe(session, k(keys.WORLD_COMMAND), "command", hot=True),
+            self.inbox.subscribe(session, k(keys.WORLD_RESET), "reset", hot=True),
             session.declare_queryable(k(keys.WORLD_INFO), lambda q: self.inbox.put(("info", q))),
         ]
         self.token = session.liveliness().declare_token(k(keys.WORLD_ALIVE))
@@ -158,12 +159,14 @@ def add_arguments(p) -> None:
     p.add_argument("--world", default="arm", help="World kind: arm (PyBullet) or planar (default: arm)")
     p.add_argument("--seed", type=int, default=None, help="seed of the World's noise and starts")
     p.add_argument("--settings", help="TOML settings; its [world] section sets the World's config")
+    add_spin_argument(p)
 
 
-def run(world, conf, ns: str, wid: str, stop: threading.Event, actor_type=WorldActor) -> None:
+def run(world, conf, ns: str, wid: str, stop: threading.Event, actor_type=WorldActor, spin_s: float = 0.0) -> None:
     with zenoh.open(conf) as session:
-        actor = actor_type(world, session, ns, wid)
-        print(f"world {wid} ({world.name}) up: {world.layout.size} channels", flush=True)
+        actor = actor_type(world, session, ns, wid, spin_s)
+        spin = f", spinning up to {spin_s * 1e6:.0f} us for each command" if spin_s else ""
+        print(f"world {wid} ({world.name}) up: {world.layout.size} channels{spin}", flush=True)
         try:
             actor.serve(stop)
         finally:
@@ -180,5 +183,5 @@ def main(args, actor_type=WorldActor) -> int:
     world_compiled(make())  # a throwaway World of the same settings
     world = make()
     stop = stop_event()
-    run(world, zenoh_config(args), namespace(args), args.id, stop, actor_type)
+    run(world, zenoh_config(args), namespace(args), args.id, stop, actor_type, args.spin_us / 1e6)
     return 0

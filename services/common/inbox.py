@@ -1,0 +1,93 @@
+"""A service's inbox: what Zenoh delivers, handed to the service's one move-loop thread.
+
+Every service (World, Planner) does its work on one thread and reads what arrives from an
+inbox, as ``(kind, item)`` pairs. By default every key is read through a Zenoh callback
+that puts its payload on a queue; the loop blocks on the queue, so an idle service costs
+nothing, and each message wakes the loop's thread from its sleep.
+
+With ``spin_s > 0`` the hot keys (a World's commands and resets, a Planner's states) skip
+the callback: Zenoh keeps their samples in its own channel (``FifoChannel``) and the loop's
+thread takes them from there itself, spinning (``sched_yield`` between two looks) for up to
+``spin_s`` after the last message before it sleeps again in short naps. A move then needs
+no Python callback, no thread hand-off and no wake-up on either side, at the price of the
+core the waiting side spins on. So it pays where each World and its Planner have a core of
+their own, and costs where processes outnumber the cores (a pool of 8 Worlds on 2 cores
+spins away the CPU its Worlds need): off by default, ``--spin-us`` turns it on.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import time
+
+import zenoh
+
+HOT_CAPACITY = 4096
+"""Samples Zenoh holds in a hot key's channel: a World has at most one command in flight, a
+Planner one state per World it drives, so it never fills unless the loop is stalled; when
+it does, Zenoh waits (its rx thread blocks) rather than drop a sample."""
+NAP_S = 0.0005
+"""When the spin is over, how long the loop sleeps between two looks at the hot channels
+(the longest a hot message waits after a pause of more than ``spin_s``)."""
+
+
+class Inbox:
+    """The hand-off from Zenoh to the service's loop; ``get`` blocks as ``queue.SimpleQueue.get``."""
+
+    def __init__(self, spin_s: float = 0.0):
+        if not 0.0 <= spin_s <= 1.0:
+            raise ValueError("spin_s must be between 0 and 1 second")
+        self.spin_s = spin_s
+        self._queue = queue.SimpleQueue()
+        self._hot: list[tuple[str, object]] = []
+        self._last = 0.0
+        self.put = self._queue.put
+        """For callbacks: ``put((kind, item))``."""
+
+    def subscribe(self, session, key: str, kind: str, hot: bool = False):
+        """A subscriber whose payloads arrive as ``(kind, bytes)``; a ``hot`` one is spun on when ``spin_s`` > 0."""
+        if hot and self.spin_s > 0:
+            sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(HOT_CAPACITY))
+            self._hot.append((kind, sub))
+            return sub
+        return session.declare_subscriber(key, lambda s: self.put((kind, s.payload.to_bytes())))
+
+    def _take_hot(self):
+        for kind, sub in self._hot:
+            sample = sub.try_recv()
+            if sample is not None:
+                self._last = time.perf_counter()
+                return kind, sample.payload.to_bytes()
+        return None
+
+    def get(self, timeout: float | None = None):
+        """The next ``(kind, item)``; ``queue.Empty`` when ``timeout`` seconds pass without one."""
+        if not self._hot:
+            return self._queue.get(timeout=timeout)
+        start = time.perf_counter()
+        while True:
+            item = self._take_hot()
+            if item is not None:
+                return item
+            try:
+                return self._queue.get_nowait()
+            except queue.Empty:
+                pass
+            now = time.perf_counter()
+            if timeout is not None and now - start >= timeout:
+                raise queue.Empty
+            if now - self._last < self.spin_s:
+                os.sched_yield()  # lets the other threads of this core run, and this process's have the GIL
+            else:
+                nap = NAP_S if timeout is None else min(NAP_S, max(0.0, timeout - (now - start)))
+                try:
+                    return self._queue.get(timeout=nap)
+                except queue.Empty:
+                    pass
+
+
+def add_spin_argument(p) -> None:
+    p.add_argument("--spin-us", type=float, default=0.0, metavar="US",
+                   help="spin up to this many microseconds after each message for the next one on the hot "
+                        "path, instead of sleeping (costs a core while it spins; default: 0, off)")
