@@ -7,9 +7,12 @@ publishes, the other's inbox receives. Then `slearn up` with its Worlds and Plan
 from __future__ import annotations
 
 import json
+import os
 import queue
+import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -68,6 +71,45 @@ def test_hot_and_callback_keys_arrive_in_the_inbox_as_kind_and_payload(sessions,
     assert time.monotonic() - t < 2.0, "an empty inbox gives up at its timeout"
     for s in subs:
         s.undeclare()
+
+
+@pytest.mark.parametrize("spin_s", [0.0, 0.002])
+def test_a_signal_during_a_short_wait_does_not_make_it_endless(sessions, spin_s):
+    """A service stops on SIGINT, whose handler runs in the middle of the loop's wait. Python
+    3.11's SimpleQueue.get(timeout) then waits forever if the handler ends past the deadline;
+    the inbox's get must keep returning at its timeout."""
+    inbox = Inbox(spin_s)
+    sub = inbox.subscribe(sessions[1], "test/quiet", "state", hot=True)
+    handled = []
+    old = signal.signal(signal.SIGUSR1, lambda *_: (handled.append(1), time.sleep(0.002)))
+    stuck = threading.Event()
+
+    def kick():
+        for _ in range(100):
+            time.sleep(0.003)
+            os.kill(os.getpid(), signal.SIGUSR1)
+
+    def watchdog():  # a get that never returns is unblocked by an item, and the test fails
+        if not done.wait(10.0):
+            stuck.set()
+            inbox.put(("stuck", None))
+
+    done = threading.Event()
+    threads = [threading.Thread(target=kick, daemon=True), threading.Thread(target=watchdog, daemon=True)]
+    try:
+        for t in threads:
+            t.start()
+        end = time.monotonic() + 0.6
+        while time.monotonic() < end and not stuck.is_set():
+            with pytest.raises(queue.Empty):
+                inbox.get(timeout=0.0005)
+    finally:
+        done.set()
+        threads[0].join()
+        signal.signal(signal.SIGUSR1, old)
+        sub.undeclare()
+    assert not stuck.is_set(), "a get interrupted by a signal never returned"
+    assert len(handled) > 20, "the signals arrived during the waits"
 
 
 def test_a_spin_outside_zero_to_one_second_is_refused():

@@ -52,7 +52,7 @@ IN_PROCESS = ("match_select", "world_step", "world_observe")
 
 
 class TimedInbox(Inbox):
-    """The inbox, stamping each item when the callback puts it (or the loop finds it in a hot
+    """The inbox, stamping each item when the callback puts it (or the loop finds it in a
     channel) and when the loop takes it."""
 
     last = (0, 0)
@@ -62,8 +62,8 @@ class TimedInbox(Inbox):
         put = self.put
         self.put = lambda item: put((now(), item))
 
-    def _take_hot(self):
-        item = super()._take_hot()
+    def _take(self):
+        item = super()._take()
         return None if item is None else (now(), item)
 
     def get(self, timeout=None):

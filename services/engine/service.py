@@ -48,7 +48,9 @@ class EngineService:
         self.engine = engine
         self.session = session
         self.ns = ns
-        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        # Not a SimpleQueue: its timed get can wait forever once a signal interrupts it
+        # (services/common/inbox.py).
+        self.inbox: queue.Queue = queue.Queue()
         self.dropped = 0
         eid = engine.config.id
         self._decls = [
