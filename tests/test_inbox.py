@@ -116,6 +116,10 @@ def test_a_spin_outside_zero_to_one_second_is_refused():
     for bad in (-0.001, 2.0):
         with pytest.raises(ValueError, match="spin_s"):
             Inbox(bad)
+    for bad in ("-5", "2e6", "fast"):
+        proc = subprocess.run([sys.executable, "-m", "slearn.services.cli", "world", "--spin-us", bad],
+                              capture_output=True, text=True, timeout=60)
+        assert proc.returncode == 2 and "--spin-us" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
 
 
 def test_slearn_up_with_spinning_services_makes_every_move(tmp_path):

@@ -100,7 +100,20 @@ class Inbox:
                 pass
 
 
+def spin_us(text: str) -> float:
+    """``--spin-us``: microseconds from 0 to 1,000,000."""
+    import argparse
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of microseconds: {text!r}") from None
+    if not 0.0 <= value <= 1e6:
+        raise argparse.ArgumentTypeError(f"{text} is outside 0 to 1,000,000 microseconds")
+    return value
+
+
 def add_spin_argument(p) -> None:
-    p.add_argument("--spin-us", type=float, default=0.0, metavar="US",
+    p.add_argument("--spin-us", type=spin_us, default=0.0, metavar="US",
                    help="spin up to this many microseconds after each message for the next one on the hot "
                         "path, instead of sleeping (costs a core while it spins; default: 0, off)")
