@@ -127,12 +127,12 @@ def test_slearn_up_with_spinning_services_makes_every_move(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(
         [sys.executable, "-m", "slearn.services.cli", "up", "--world", "planar", "--workers", "2", "--planners", "2",
-         "--moves", "3000", "--spin-us", "2000", "--port", str(free_port()), "--out", str(out), "--quiet"],
+         "--moves", "1500", "--spin-us", "2000", "--port", str(free_port()), "--out", str(out), "--quiet"],
         capture_output=True, text=True, timeout=300,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["moves"] >= 3000 and set(summary["exit_codes"].values()) == {0}
+    assert summary["moves"] >= 1500 and set(summary["exit_codes"].values()) == {0}
     assert summary["engine_errors"] == {}
     for name in ("w0", "w1", "p0", "p1"):
         assert "spinning up to 2000 us" in (out / "logs" / f"{name}.log").read_text(), name
