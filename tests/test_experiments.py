@@ -253,6 +253,21 @@ def test_pooling(tmp_path):
     assert two["p_at_50000"]["median"] is None  # a quick run ends far below 50,000 moves
 
 
+def test_pooling_counts_a_pool_that_never_got_there_as_the_worst():
+    from slearn.services.experiments.pooling import never_worst
+
+    def rec(base, eff, wall):
+        return {"base_moves_to_50": base, "efficiency_50": eff, "wall_ratio_50": wall}
+
+    recs = [rec(40_000, 2.0, 0.5), rec(40_000, 0.5, 1.5), rec(40_000, None, None), rec(None, None, None)]
+    # The seed whose one World never got there is left out; of the other three the pool that
+    # never did ranks last, so the middle one is the worse of the two that did.
+    assert never_worst(recs, "50") == (0.5, 1.5)
+    # Over the two that did, the plain median would say 1.25 and 1.0.
+    assert never_worst(recs[:1] + recs[2:], "50") == (2.0, 0.5)  # lower middle of two: the one that reached
+    assert never_worst([rec(40_000, None, None)], "50") == (None, None)
+
+
 def test_pooling_p_at_equal_moves_is_the_mean_over_the_window():
     from slearn.services.experiments.pooling import p_near
 

@@ -30,7 +30,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 from slearn.services.experiments.common import curve, first_reach, json_default, median_curve, plot_panels
-from slearn.services.experiments.seeds import DEFAULT_SUMMARY, spread
+from slearn.services.experiments.seeds import DEFAULT_SUMMARY, median_reach, spread
 from slearn.shared.metrics import read_jsonl
 
 FULL = {"world": "arm", "moves": 60_000, "workers": [1, 2, 4, 8]}
@@ -189,6 +189,17 @@ def run(ctx) -> dict:
             "marks": marks, "scope": "pool" if one["pool"] else "world", "headline": head}
 
 
+def never_worst(recs: list[dict], mark: str) -> tuple[float | None, float | None]:
+    """The median efficiency and wall-time ratio to ``mark`` over the seeds whose one World
+    reached it, a pool that never did counted as the worst of them (None when fewer than half
+    of those pools reached it). Both rank by the ratio moves(N) / moves(1), seconds(N) /
+    seconds(1), lower better: a "reach" median (``median_reach``)."""
+    based = [r for r in recs if r[f"base_moves_to_{mark}"] is not None]
+    moves = median_reach([None if r[f"efficiency_{mark}"] is None else 1.0 / r[f"efficiency_{mark}"] for r in based])
+    wall = median_reach([r[f"wall_ratio_{mark}"] for r in based])
+    return (None if not moves else 1.0 / moves), wall
+
+
 def aggregate(out: Path, doc: dict) -> str:
     """Several seeds: pooling.json (per N and seed the moves and seconds to p = 25, 50, 100;
     per N the medians, the pooling efficiency and the wall-time ratio to one World), pooling.png."""
@@ -205,6 +216,7 @@ def aggregate(out: Path, doc: dict) -> str:
                 moves, base = run["moves_to"][m], one["moves_to"][m]
                 secs, base_s = run["seconds_to"][m], one["seconds_to"][m]
                 rec[f"moves_to_{m}"], rec[f"seconds_to_{m}"] = moves, secs
+                rec[f"base_moves_to_{m}"] = base
                 rec[f"efficiency_{m}"] = None if moves is None or base is None else base / max(moves, 1)
                 rec[f"wall_ratio_{m}"] = None if secs is None or base_s is None else secs / max(base_s, 1e-9)
             for at in AT_MOVES:
@@ -215,8 +227,14 @@ def aggregate(out: Path, doc: dict) -> str:
             by_n.setdefault(n, []).append(rec)
     # Moves and seconds to a mark are reaches (a seed that never got there ranks last), the rest values.
     kind = lambda k: "reach" if k.startswith(("moves_to_", "seconds_to_")) else "value"
-    summary = {n: {k: spread([rec[k] for rec in recs], kind(k)) for k in recs[0] if k not in ("seed", "workers", "commit")}
+    summary = {n: {k: spread([rec[k] for rec in recs], kind(k)) for k in recs[0]
+                   if k not in ("seed", "workers", "commit") and not k.startswith("base_")}
                for n, recs in sorted(by_n.items(), key=lambda kv: int(kv[0]))}
+    for n, recs in by_n.items():
+        for m in map(str, MARKS):
+            eff, wall = never_worst(recs, m)
+            summary[n][f"efficiency_{m}"]["median_never_worst"] = eff
+            summary[n][f"wall_ratio_{m}"]["median_never_worst"] = wall
     (out / "pooling.json").write_text(json.dumps(
         {"experiment": "pooling", "command": doc["command"], "settings": doc.get("settings"), "seeds": seeds,
          "summary": summary, "marks": list(MARKS)}, indent=1, default=json_default))
@@ -240,8 +258,9 @@ def aggregate(out: Path, doc: dict) -> str:
     for n, s in summary.items():
         e, w = s["efficiency_50"], s["wall_ratio_50"]
         parts.append(f"{n}w: p 50 in {s['moves_to_50']['reached']} of {s['moves_to_50']['n']}"
-                     + (f", efficiency {e['median']:.2f}" if e["median"] is not None else "")
-                     + (f", wall {w['median']:.2f} of one World's" if w["median"] is not None and n != "1" else "")
+                     + (f", efficiency {e['median_never_worst']:.2f}" if e["median_never_worst"] is not None else "")
+                     + (f", wall {w['median_never_worst']:.2f} of one World's"
+                        if w["median_never_worst"] is not None and n != "1" else "")
                      + "; p at " + ", ".join(f"{at:,} moves {s[f'p_at_{at}']['median']:.1f}" for at in AT_MOVES
                                              if s[f"p_at_{at}"]["median"] is not None))
-    return "to p 50 (medians): " + "; ".join(parts)
+    return "to p 50 (medians, a pool that never got there counted worst): " + "; ".join(parts)
