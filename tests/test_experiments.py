@@ -57,6 +57,8 @@ def test_fig4(tmp_path):
     reached = [m for m, v in r["first_reach"].items() if v is not None]
     assert "25" in reached and all(r["first_reach"][a] < r["first_reach"][b] for a, b in zip(reached, reached[1:]))
     assert r["library"]["success_sequences"] > 0 and r["paper_moves_to_100"] == 280_000
+    # The Planner's counters: plans taken from the library, random commands issued.
+    assert r["planner"]["plans_found"] > 0 and 0 < r["planner"]["explored"] < r["moves"]
 
 
 def test_baseline(tmp_path):

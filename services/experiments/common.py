@@ -156,6 +156,8 @@ def run_result(runner: SerialRunner, summary: dict[str, Any]) -> dict[str, Any]:
     out["by_start_fraction"] = summary.get("by_start_fraction")
     if "grasps" in summary:
         out["grasps"] = summary["grasps"]
+    if "explored" in summary:  # the Planner's: plans taken from the library, random commands
+        out["planner"] = {k: summary[k] for k in ("plans_found", "explored", "off_track")}
     if "qtable" in rows[-1]:
         out["qtable"] = rows[-1]["qtable"]
     out["curve"] = curve(rows)
