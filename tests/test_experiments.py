@@ -243,7 +243,7 @@ def test_pooling(tmp_path):
 
     doc = {"command": "slearn experiment pooling --quick --seeds 0,1",
            "seeds": [{"ok": True, "seed": s, "commit": None, "results": r} for s in (0, 1)]}
-    assert pooling.aggregate(tmp_path, doc).startswith("to p 50 (medians)")
+    assert pooling.aggregate(tmp_path, doc).startswith("to p 50 (medians, a pool that never got there counted worst)")
     out = json.loads((tmp_path / "pooling.json").read_text())
     assert {(x["workers"], x["seed"]) for x in out["seeds"]} == {(1, 0), (2, 0), (1, 1), (2, 1)}
     one, two = out["summary"]["1"], out["summary"]["2"]
@@ -253,6 +253,7 @@ def test_pooling(tmp_path):
                                                         or r["runs"]["1"]["seconds_to"]["25"] is None)
     assert 5_000 < (tmp_path / "pooling.png").stat().st_size < 300_000
     assert two["p_at_50000"]["median"] is None  # a quick run ends far below 50,000 moves
+    assert "median_never_worst" in two["efficiency_50"] and "median_never_worst" in two["wall_ratio_50"]
 
 
 def test_pooling_counts_a_pool_that_never_got_there_as_the_worst():
