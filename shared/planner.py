@@ -52,6 +52,11 @@ class PlannerConfig:
     stores failures "allowing future prediction of the same failure" but does not say what
     a prediction changes; with 21-channel joint bands exploring ends the early plateau on
     every seed measured (docs/results.md, section 1e)."""
+    avoid_chance: float = 1.0
+    """With ``avoid_predicted_failures``: the chance that a predicted failure is avoided
+    (explored instead); otherwise it is replayed. 1.0 always avoids, 0.0 is the same as
+    ``avoid_predicted_failures = false``; in between, each move that finds only predicted
+    failures draws which (docs/results.md, section 1e)."""
     explore_moving: float = 1.0
     """When exploring: the chance that the random command moves each actuator (1.0: every
     actuator gets a uniformly random magnitude, zero included; below 1, the others hold;
@@ -72,6 +77,8 @@ class PlannerConfig:
             raise ValueError(f"select must be one of {SELECT_RULES}")
         if self.history < 1:
             raise ValueError("history must be at least 1")
+        if not 0.0 <= self.avoid_chance <= 1.0:
+            raise ValueError("avoid_chance must be in [0, 1]")
         if not 0.0 < self.explore_moving <= 1.0:
             raise ValueError("explore_moving must be in (0, 1]")
 
@@ -130,9 +137,12 @@ class Planner:
     def act(self, state: np.ndarray) -> np.ndarray:
         """The command for this move."""
         if self.plan is None or self.config.rematch:
+            avoid = self.config.avoid_predicted_failures
+            partly = avoid and self.config.avoid_chance < 1.0
             found = select_plan_fast(self.library, self.view, self.states[-self.config.history :],
-                                     self.config.select, self.config.history,
-                                     avoid_predicted=self.config.avoid_predicted_failures)
+                                     self.config.select, self.config.history, avoid_predicted=avoid and not partly)
+            if partly and found is not None and found.predicted_failure and self.rng.random() < self.config.avoid_chance:
+                found = None
             if found is None and self.config.daisy_chain:
                 found = chain_plan(self.library, self.view, self.states[-1])
             if found is not None and not self._continues(found):

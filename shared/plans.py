@@ -49,6 +49,9 @@ class Plan:
     candidates: int | None
     """How many candidate rows the match had (a figure worth watching); None from
     :func:`select_plan_fast`, which does not look at them all."""
+    predicted_failure: bool = False
+    """A stored failure record of this candidate matches the state: it was taken because
+    every candidate is so predicted."""
 
     @property
     def expected(self) -> int:
@@ -160,6 +163,7 @@ def select_plan(
         similarity=float(sims.max()),
         weight=float(weight[pick]),
         candidates=int(len(rows)),
+        predicted_failure=bool(demoted[best]),
     )
 
 
@@ -234,7 +238,8 @@ def select_plan_fast(
     seq = library.sequences[int(library.row_seq.view[row])]
     p0 = int(library.row_pos.view[row])
     return Plan(seq_id=seq.id, offset=p0, commands=seq.commands[p0 : p0 + int(to_goal[row])].copy(),
-                similarity=float(best_f[2]), weight=float(library.seq_weight.view[seq.id]), candidates=None)
+                similarity=float(best_f[2]), weight=float(library.seq_weight.view[seq.id]), candidates=None,
+                predicted_failure=bool(best_i[1]))
 
 
 class _ForestKeys:

@@ -93,6 +93,9 @@ def test_predicted_failure_is_demoted():
     assert select_plan(lib, view, [st(1)]).seq_id in (0, 1)
     # From state 2 the only candidate is the first trail: predicted to fail, still returned.
     assert select_plan(lib, view, [st(2)]).seq_id == 0
+    # It says so; so does the selection that walks the index.
+    assert select_plan(lib, view, [st(2)]).predicted_failure and select_plan_fast(lib, view, [st(2)]).predicted_failure
+    assert not select_plan(lib, view, [st(1)]).predicted_failure and not select_plan_fast(lib, view, [st(1)]).predicted_failure
     # ... unless predicted failures are avoided: then nothing (the Planner explores).
     assert select_plan(lib, view, [st(2)], avoid_predicted=True) is None
     assert select_plan(lib, view, [st(1)], avoid_predicted=True) is not None
@@ -103,6 +106,29 @@ def test_predicted_failure_is_demoted():
     lib2.ingest(episode([1, 2, 31], [5, 6] if first == 0 else [2, 3], goal=False,
                         plans=[PlanOutcome(first, 0, 0, 2, 2, False)]))
     assert select_plan(lib2, v2, [st(1)]).seq_id == 1 - first
+
+
+def test_a_predicted_failure_is_avoided_by_chance_when_asked():
+    lib = lib_with(episode([1, 2, 3, 4], [5, 6, 7]))
+    lib.ingest(episode([2, 3, 30], [6, 7], goal=False, plans=[PlanOutcome(0, 1, 0, 2, 2, False)]))
+
+    def replayed(chance, tries=400):
+        cfg = PlannerConfig(careless=0.0, avoid_predicted_failures=True, avoid_chance=chance)
+        planner = Planner(lib, Agent(flag_goal(GOAL)), 2, 9, cfg, seed=0)
+        n = 0
+        for _ in range(tries):  # from state 2 the only plan is predicted to fail
+            planner.begin_episode(st(2))
+            n += int(planner.act(st(2))[0]) == 6 and planner.plan is not None
+            planner.observe(st(3))
+            planner.end_episode()
+        return n / tries, planner.explored
+
+    assert replayed(0.0) == (1.0, 0)  # always replayed, as avoid_predicted_failures = false
+    assert replayed(1.0) == (0.0, 400)  # always avoided: a random command
+    share, explored = replayed(0.5)
+    assert 0.4 < share < 0.6 and explored == 400 - round(share * 400)
+    with pytest.raises(ValueError):
+        PlannerConfig(avoid_chance=1.5)
 
 
 def test_goal_change_plans_to_a_state_inside_a_trail():
