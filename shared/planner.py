@@ -57,6 +57,10 @@ class PlannerConfig:
     (explored instead); otherwise it is replayed. 1.0 always avoids, 0.0 is the same as
     ``avoid_predicted_failures = false``; in between, each move that finds only predicted
     failures draws which (docs/results.md, section 1e)."""
+    avoid_within: int = 0
+    """With ``avoid_predicted_failures``: avoid only a predicted failure that has at most this
+    many moves to the goal (near it, where a random command often grasps), and replay a
+    longer one; 0 avoids any."""
     explore_moving: float = 1.0
     """When exploring: the chance that the random command moves each actuator (1.0: every
     actuator gets a uniformly random magnitude, zero included; below 1, the others hold;
@@ -77,6 +81,8 @@ class PlannerConfig:
             raise ValueError(f"select must be one of {SELECT_RULES}")
         if self.history < 1:
             raise ValueError("history must be at least 1")
+        if self.avoid_within < 0:
+            raise ValueError("avoid_within must be at least 0")
         if not 0.0 <= self.avoid_chance <= 1.0:
             raise ValueError("avoid_chance must be in [0, 1]")
         if not 0.0 < self.explore_moving <= 1.0:
@@ -137,12 +143,7 @@ class Planner:
     def act(self, state: np.ndarray) -> np.ndarray:
         """The command for this move."""
         if self.plan is None or self.config.rematch:
-            avoid = self.config.avoid_predicted_failures
-            partly = avoid and self.config.avoid_chance < 1.0
-            found = select_plan_fast(self.library, self.view, self.states[-self.config.history :],
-                                     self.config.select, self.config.history, avoid_predicted=avoid and not partly)
-            if partly and found is not None and found.predicted_failure and self.rng.random() < self.config.avoid_chance:
-                found = None
+            found = self._select()
             if found is None and self.config.daisy_chain:
                 found = chain_plan(self.library, self.view, self.states[-1])
             if found is not None and not self._continues(found):
@@ -161,6 +162,19 @@ class Planner:
             self.explored += 1
         self.commands.append(np.asarray(cmd, dtype=np.int64))
         return self.commands[-1]
+
+    def _select(self) -> Plan | None:
+        """The library's plan for the newest state(s), None where a predicted failure is avoided."""
+        cfg = self.config
+        avoid = cfg.avoid_predicted_failures
+        partly = avoid and (cfg.avoid_chance < 1.0 or cfg.avoid_within > 0)
+        found = select_plan_fast(self.library, self.view, self.states[-cfg.history :], cfg.select, cfg.history,
+                                 avoid_predicted=avoid and not partly)
+        if (partly and found is not None and found.predicted_failure
+                and (not cfg.avoid_within or found.expected <= cfg.avoid_within)
+                and (cfg.avoid_chance >= 1.0 or self.rng.random() < cfg.avoid_chance)):
+            return None
+        return found
 
     def _continues(self, found: Plan) -> bool:
         """In rematch mode: the newly found plan is just the current one, one move on."""

@@ -108,12 +108,12 @@ def test_predicted_failure_is_demoted():
     assert select_plan(lib2, v2, [st(1)]).seq_id == 1 - first
 
 
-def test_a_predicted_failure_is_avoided_by_chance_when_asked():
+def test_a_predicted_failure_is_avoided_by_chance_or_near_the_goal_when_asked():
     lib = lib_with(episode([1, 2, 3, 4], [5, 6, 7]))
     lib.ingest(episode([2, 3, 30], [6, 7], goal=False, plans=[PlanOutcome(0, 1, 0, 2, 2, False)]))
 
-    def replayed(chance, tries=400):
-        cfg = PlannerConfig(careless=0.0, avoid_predicted_failures=True, avoid_chance=chance)
+    def replayed(chance, tries=400, within=0):
+        cfg = PlannerConfig(careless=0.0, avoid_predicted_failures=True, avoid_chance=chance, avoid_within=within)
         planner = Planner(lib, Agent(flag_goal(GOAL)), 2, 9, cfg, seed=0)
         n = 0
         for _ in range(tries):  # from state 2 the only plan is predicted to fail
@@ -127,6 +127,8 @@ def test_a_predicted_failure_is_avoided_by_chance_when_asked():
     assert replayed(1.0) == (0.0, 400)  # always avoided: a random command
     share, explored = replayed(0.5)
     assert 0.4 < share < 0.6 and explored == 400 - round(share * 400)
+    # Avoided only near the goal: the predicted failure from state 2 has 2 moves to go.
+    assert replayed(1.0, within=1) == (1.0, 0) and replayed(1.0, within=2) == (0.0, 400)
     with pytest.raises(ValueError):
         PlannerConfig(avoid_chance=1.5)
 
