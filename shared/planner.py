@@ -61,6 +61,10 @@ class PlannerConfig:
     """With ``avoid_predicted_failures``: avoid only a predicted failure that has at most this
     many moves to the goal (near it, where a random command often grasps), and replay a
     longer one; 0 avoids any."""
+    avoid_first: int = 0
+    """With ``avoid_predicted_failures``: avoid only in the first this many moves of a task
+    (from its start, where replaying takes the arm off every stored trail), and replay later
+    on; 0 avoids at any move."""
     explore_moving: float = 1.0
     """When exploring: the chance that the random command moves each actuator (1.0: every
     actuator gets a uniformly random magnitude, zero included; below 1, the others hold;
@@ -81,8 +85,8 @@ class PlannerConfig:
             raise ValueError(f"select must be one of {SELECT_RULES}")
         if self.history < 1:
             raise ValueError("history must be at least 1")
-        if self.avoid_within < 0:
-            raise ValueError("avoid_within must be at least 0")
+        if self.avoid_within < 0 or self.avoid_first < 0:
+            raise ValueError("avoid_within and avoid_first must be at least 0")
         if not 0.0 <= self.avoid_chance <= 1.0:
             raise ValueError("avoid_chance must be in [0, 1]")
         if not 0.0 < self.explore_moving <= 1.0:
@@ -167,11 +171,12 @@ class Planner:
         """The library's plan for the newest state(s), None where a predicted failure is avoided."""
         cfg = self.config
         avoid = cfg.avoid_predicted_failures
-        partly = avoid and (cfg.avoid_chance < 1.0 or cfg.avoid_within > 0)
+        partly = avoid and (cfg.avoid_chance < 1.0 or cfg.avoid_within > 0 or cfg.avoid_first > 0)
         found = select_plan_fast(self.library, self.view, self.states[-cfg.history :], cfg.select, cfg.history,
                                  avoid_predicted=avoid and not partly)
         if (partly and found is not None and found.predicted_failure
                 and (not cfg.avoid_within or found.expected <= cfg.avoid_within)
+                and (not cfg.avoid_first or len(self.commands) < cfg.avoid_first)
                 and (cfg.avoid_chance >= 1.0 or self.rng.random() < cfg.avoid_chance)):
             return None
         return found

@@ -108,20 +108,28 @@ def test_predicted_failure_is_demoted():
     assert select_plan(lib2, v2, [st(1)]).seq_id == 1 - first
 
 
-def test_a_predicted_failure_is_avoided_by_chance_or_near_the_goal_when_asked():
+def test_a_predicted_failure_is_avoided_by_chance_near_the_goal_or_early_when_asked():
     lib = lib_with(episode([1, 2, 3, 4], [5, 6, 7]))
     lib.ingest(episode([2, 3, 30], [6, 7], goal=False, plans=[PlanOutcome(0, 1, 0, 2, 2, False)]))
 
-    def replayed(chance, tries=400, within=0):
-        cfg = PlannerConfig(careless=0.0, avoid_predicted_failures=True, avoid_chance=chance, avoid_within=within)
+    def replayed(chance, tries=400, within=0, first=0, after=0):
+        """How often the predicted failure from state 2 is replayed after ``after`` other moves."""
+        cfg = PlannerConfig(careless=0.0, avoid_predicted_failures=True, avoid_chance=chance, avoid_within=within,
+                            avoid_first=first)
         planner = Planner(lib, Agent(flag_goal(GOAL)), 2, 9, cfg, seed=0)
-        n = 0
-        for _ in range(tries):  # from state 2 the only plan is predicted to fail
-            planner.begin_episode(st(2))
+        n = explored = 0
+        for _ in range(tries):
+            # From state 2 the only plan is predicted to fail; nothing matches state 40.
+            planner.begin_episode(st(40) if after else st(2))
+            for i in range(after):
+                planner.act(planner.states[-1])
+                planner.observe(st(2) if i == after - 1 else st(40))
+            start = planner.explored
             n += int(planner.act(st(2))[0]) == 6 and planner.plan is not None
+            explored += planner.explored - start
             planner.observe(st(3))
             planner.end_episode()
-        return n / tries, planner.explored
+        return n / tries, explored
 
     assert replayed(0.0) == (1.0, 0)  # always replayed, as avoid_predicted_failures = false
     assert replayed(1.0) == (0.0, 400)  # always avoided: a random command
@@ -129,6 +137,8 @@ def test_a_predicted_failure_is_avoided_by_chance_or_near_the_goal_when_asked():
     assert 0.4 < share < 0.6 and explored == 400 - round(share * 400)
     # Avoided only near the goal: the predicted failure from state 2 has 2 moves to go.
     assert replayed(1.0, within=1) == (1.0, 0) and replayed(1.0, within=2) == (0.0, 400)
+    # Avoided only in the first moves of a task.
+    assert replayed(1.0, first=2, after=1) == (0.0, 400) and replayed(1.0, first=2, after=2) == (1.0, 0)
     with pytest.raises(ValueError):
         PlannerConfig(avoid_chance=1.5)
 
