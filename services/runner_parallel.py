@@ -34,6 +34,7 @@ from pathlib import Path
 from slearn.services.common.cluster import (Cluster, RestartPolicy, ServiceDied, Supervisor, answered, free_port,
                                             listening)
 from slearn.services.common.inbox import add_spin_argument
+from slearn.services.common.zenoh_config import add_lowlatency_argument
 from slearn.services.common.lifecycle import stop_event
 from slearn.shared import keys
 from slearn.shared import schemas as S
@@ -58,6 +59,7 @@ def add_arguments(p) -> None:
                    help="worlds and planners as Zenoh peers linked straight to each other, or as clients "
                         "of the router (default: peer)")
     add_spin_argument(p)
+    add_lowlatency_argument(p)
     p.add_argument("--out", help="run folder (default: runs/up-<world>-<time>)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run in --out: its library, its moves, its metrics (without it a folder "
@@ -95,9 +97,12 @@ class UpCluster(Cluster):
 
     def __init__(self, out: Path, world: str, workers: int, planners: int = 1, port: int = 0,
                  namespace: str = keys.DEFAULT_NAMESPACE, seed: int = 0, settings: str | None = None,
-                 rematch: bool = False, hot_path: str = "peer", trace: Path | None = None, spin_us: float = 0.0):
+                 rematch: bool = False, hot_path: str = "peer", trace: Path | None = None, spin_us: float = 0.0,
+                 lowlatency: bool = False):
         super().__init__(out, namespace=namespace, world=world, port=port,
-                         flags=["--settings", settings] if settings else [])
+                         flags=(["--settings", settings] if settings else []) + (["--lowlatency"] if lowlatency else []))
+        self.router_flags = ["--lowlatency"] if lowlatency else []
+        """Zenoh's low-latency transport: every session the run starts uses it, the routers too."""
         self.out = out
         self.workers, self.n_planners = workers, max(1, min(planners, workers))
         self.seed, self.rematch = seed, rematch
@@ -123,7 +128,7 @@ class UpCluster(Cluster):
 
     def start_all(self) -> None:
         """Router, Engine, Planners, Worlds: each tier started together and ready before the next."""
-        self.router()
+        self.router("router", *self.router_flags)
         self.engine()
         for k in range(self.n_planners):
             # One planner drives every World it finds, so a worker started by hand joins the run;
@@ -337,7 +342,7 @@ def run(args, stop: threading.Event) -> dict:
     sessions = (done if isinstance(done, int) else 1) + 1
     budget = args.moves if args.moves is not None else (None if args.minutes else 20000)
     cluster = UpCluster(out, args.world, args.workers, args.planners, args.port, args.namespace, args.seed,
-                        args.settings, args.rematch, args.hot_path, spin_us=args.spin_us)
+                        args.settings, args.rematch, args.hot_path, spin_us=args.spin_us, lowlatency=args.lowlatency)
     supervisor = Supervisor(cluster, RestartPolicy(args.restart_backoff, args.restart_backoff_max, args.max_restarts,
                                                    args.restart_window))
     printer = ProgressPrinter(quiet=args.quiet, interval=1.0)

@@ -64,3 +64,27 @@ def test_keywords_stand_for_flags_and_a_wrong_one_is_refused():
     assert get(conf, "connect/endpoints") == ["tcp/127.0.0.1:9"] and get(conf, "listen/endpoints") == []
     with pytest.raises(TypeError):
         zenoh_config(endpoints=["tcp/127.0.0.1:9"])
+
+
+def test_lowlatency_sets_zenohs_transport_and_carries_messages():
+    import time
+
+    import zenoh
+
+    from slearn.services.common.cluster import free_port
+
+    assert get(zenoh_config(parse()), "transport/unicast/lowlatency") is False
+    conf = zenoh_config(parse("--lowlatency"))
+    assert get(conf, "transport/unicast/lowlatency") is True and get(conf, "transport/unicast/qos/enabled") is False
+    # A router and a client on it, both on the low-latency transport: a put arrives.
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    got = []
+    with zenoh.open(zenoh_config(parse("--lowlatency", "--mode", "router", "-l", ep))) as router, \
+            zenoh.open(zenoh_config(parse("--lowlatency", "-e", ep))) as client:
+        sub = router.declare_subscriber("slearn/test/ll", lambda s: got.append(s.payload.to_bytes()))
+        deadline = time.monotonic() + 10
+        while not got and time.monotonic() < deadline:
+            client.put("slearn/test/ll", b"hop")
+            time.sleep(0.05)
+        sub.undeclare()
+    assert got and got[0] == b"hop"

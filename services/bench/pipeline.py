@@ -47,6 +47,7 @@ ENGINE_TARGET_PER_S = 10_000
 
 def add_arguments(p) -> None:
     from slearn.services.common.inbox import add_spin_argument
+    from slearn.services.common.zenoh_config import add_lowlatency_argument
 
     p.add_argument("--world", choices=("arm", "planar"), default="arm",
                    help="arm (in the kinematic motion, so that the hop shows) or planar (default: arm)")
@@ -56,6 +57,7 @@ def add_arguments(p) -> None:
     p.add_argument("--hot-paths", default="peer,client",
                    help="how the World and Planner reach each other, each measured: peer, client (default: both)")
     add_spin_argument(p)
+    add_lowlatency_argument(p)
     p.add_argument("--topology", choices=("one-router", "two-routers"), default="one-router",
                    help="two-routers: also the same run through two routers linked as sites (docs/deploy.md)")
     p.add_argument("--engine-seconds", type=float, default=8.0, help="seconds per engine load test (default: 8)")
@@ -105,7 +107,7 @@ def inproc_moves_per_s(world: str, moves: int, seed: int) -> float:
 
 
 def cluster_run(world: str, workers: int, moves: int, seed: int, hot_path: str = "peer", topology: str = "one-router",
-                trace: Path | None = None, spin_us: float = 0.0) -> dict:
+                trace: Path | None = None, spin_us: float = 0.0, lowlatency: bool = False) -> dict:
     """Aggregate moves/s over ``moves`` moves after warm-up, the cores the processes used, and
     the replica's lag (the Engine's library version minus the Planner's asked just before,
     sampled every 0.2 s)."""
@@ -116,7 +118,7 @@ def cluster_run(world: str, workers: int, moves: int, seed: int, hot_path: str =
     with tempfile.TemporaryDirectory() as tmp:
         settings = settings_file(world, Path(tmp))
         with kind(Path(tmp), world, workers, seed=seed, settings=settings, hot_path=hot_path, trace=trace,
-                  spin_us=spin_us) as cluster:
+                  spin_us=spin_us, lowlatency=lowlatency) as cluster:
             cluster.start_all()
             monitor, client = Monitor(cluster.session, cluster.ns), cluster.client(timeout=2.0)
 
@@ -152,12 +154,12 @@ def hop_ms(zenoh_rate: float, inproc_rate: float) -> float:
     return (1 / zenoh_rate - 1 / inproc_rate) * 1e3
 
 
-def traced_parts(world: str, moves: int, seed: int, hot_path: str, spin_us: float = 0.0) -> dict:
+def traced_parts(world: str, moves: int, seed: int, hot_path: str, spin_us: float = 0.0, lowlatency: bool = False) -> dict:
     """One run of World and Planner as `slearn bench trace`: the hop split into its parts."""
     from slearn.services.bench.trace import hop_parts
 
     with tempfile.TemporaryDirectory() as tmp:
-        cluster_run(world, 1, moves, seed, hot_path, trace=Path(tmp), spin_us=spin_us)
+        cluster_run(world, 1, moves, seed, hot_path, trace=Path(tmp), spin_us=spin_us, lowlatency=lowlatency)
         return hop_parts(json.loads((Path(tmp) / "w0.json").read_text()), json.loads((Path(tmp) / "p0.json").read_text()))
 
 
@@ -263,11 +265,13 @@ def main(args) -> int:
         line = f"run {r + 1}: in-process {inproc[-1]:7.1f} moves/s"
         for name, got in runs.items():
             hot, topo = ("peer", name) if name == "two-routers" else (name, "one-router")
-            got.append(cluster_run(args.world, 1, args.moves, args.seed + r, hot, topo, spin_us=args.spin_us))
+            got.append(cluster_run(args.world, 1, args.moves, args.seed + r, hot, topo, spin_us=args.spin_us,
+                                   lowlatency=args.lowlatency))
             line += f"   {name} {got[-1]['moves_per_s']:7.1f}"
         print(line, flush=True)
     med = statistics.median
     result = {"world": args.world, "world_settings": WORLD_SETTINGS[args.world], "spin_us": args.spin_us,
+              "lowlatency": args.lowlatency,
               "inproc_moves_per_s": med(inproc), "inproc_runs": inproc}
     for name, got in runs.items():
         rates = [g["moves_per_s"] for g in got]
@@ -292,7 +296,8 @@ def main(args) -> int:
               flush=True)
     result["hop_parts"] = {}
     for hot in hot_paths:
-        result["hop_parts"][hot] = parts = traced_parts(args.world, args.moves, args.seed, hot, args.spin_us)
+        result["hop_parts"][hot] = parts = traced_parts(args.world, args.moves, args.seed, hot, args.spin_us,
+                                                        args.lowlatency)
         print_parts(f"hop parts ({hot})", parts)
     result["workers"], result["workers_cpu_cores"] = {}, {}
     for n in counts:

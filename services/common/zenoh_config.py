@@ -3,7 +3,7 @@
 The pair of zenoh-python's examples (``add_config_arguments`` / ``get_config_from_args``
 in their ``common.py``) under our names: :func:`add_zenoh_arguments` adds ``--config FILE``
 (JSON5, zenoh's own format, e.g. deploy/zenoh/*.json5), ``--mode``, ``--connect``,
-``--listen``, the credentials and our ``--namespace``; :func:`zenoh_config` builds the
+``--listen``, the credentials, ``--lowlatency`` and our ``--namespace``; :func:`zenoh_config` builds the
 config from the file with the flags on top. Multicast scouting is off unless the file
 turns it on: every endpoint is explicit, so tests and the embedded default never find a
 stranger's router on the LAN.
@@ -33,9 +33,15 @@ def add_zenoh_arguments(p: argparse.ArgumentParser, default_mode: str = "client"
     g.add_argument("--user", help="zenoh user name for user/password authentication (docs/security.md)")
     g.add_argument("--password-file", metavar="FILE",
                    help="file holding that user's password (or set SLEARN_ZENOH_PASSWORD)")
+    add_lowlatency_argument(g)
     g.add_argument("--namespace", default=DEFAULT_NAMESPACE,
                    help=f"experiment namespace: keys are slearn/<namespace>/... (default: {DEFAULT_NAMESPACE})")
     p.set_defaults(_default_mode=default_mode)
+
+
+def add_lowlatency_argument(p) -> None:
+    p.add_argument("--lowlatency", action="store_true",
+                   help="zenoh's low-latency unicast transport: no batching and no priorities (docs/deploy.md)")
 
 
 def zenoh_config(args: argparse.Namespace | None = None, *, connect_timeout_ms: int | None = None,
@@ -82,6 +88,9 @@ def zenoh_config(args: argparse.Namespace | None = None, *, connect_timeout_ms: 
     if args.user:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(args.user))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(_password(args)))
+    if args.lowlatency:
+        conf.insert_json5("transport/unicast/lowlatency", "true")
+        conf.insert_json5("transport/unicast/qos/enabled", "false")  # zenoh's low-latency transport has no priorities
     if connect_timeout_ms is not None:
         conf.insert_json5("connect/timeout_ms", json.dumps(connect_timeout_ms))
     for key, value in (overrides or {}).items():
