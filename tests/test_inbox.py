@@ -136,3 +136,10 @@ def test_slearn_up_with_spinning_services_makes_every_move(tmp_path):
     assert summary["engine_errors"] == {}
     for name in ("w0", "w1", "p0", "p1"):
         assert "spinning up to 2000 us" in (out / "logs" / f"{name}.log").read_text(), name
+
+
+@pytest.mark.parametrize("command", [("world",), ("planner",), ("up",), ("bench", "pipeline")])
+def test_spinning_with_the_lowlatency_transport_is_refused_with_the_reason(command):
+    r = subprocess.run([sys.executable, "-m", "slearn.services.cli", *command, "--spin-us", "100", "--lowlatency"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "--spin-us and --lowlatency together" in r.stderr
