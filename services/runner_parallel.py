@@ -33,7 +33,7 @@ from pathlib import Path
 
 from slearn.services.common.cluster import (Cluster, RestartPolicy, ServiceDied, Supervisor, answered, free_port,
                                             listening)
-from slearn.services.common.inbox import add_spin_argument, refuse_spin_with_lowlatency
+from slearn.services.common.inbox import add_spin_argument
 from slearn.services.common.zenoh_config import add_lowlatency_argument
 from slearn.services.common.lifecycle import stop_event
 from slearn.shared import keys
@@ -329,7 +329,6 @@ def watch(cluster: UpCluster, supervisor: Supervisor, metrics: MetricsLog, print
 
 def run(args, stop: threading.Event) -> dict:
     """One `slearn up` (or the continuation of one): start, supervise, report; the summary."""
-    refuse_spin_with_lowlatency(args)
     args = with_defaults(args)
     out = Path(args.out or f"runs/up-{args.world}-{time.strftime('%Y%m%d-%H%M%S')}")
     before = previous_run(out)

@@ -253,9 +253,6 @@ def print_parts(name: str, parts: dict) -> None:
 
 
 def main(args) -> int:
-    from slearn.services.common.inbox import refuse_spin_with_lowlatency
-
-    refuse_spin_with_lowlatency(args)
     counts = [int(x) for x in args.workers.split(",") if x]
     hot_paths = [h for h in args.hot_paths.split(",") if h]
     if not hot_paths or set(hot_paths) - {"peer", "client"}:

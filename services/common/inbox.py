@@ -116,7 +116,8 @@ def spin_us(text: str) -> float:
 def refuse_spin_with_lowlatency(args) -> None:
     """``--spin-us`` with ``--lowlatency`` made no move at all in the one run tried (a World and
     its Planner on zenoh's low-latency transport, reading their channels by spinning), so the
-    two are refused together until that is understood (docs/deploy.md)."""
+    two are refused together until that is understood (docs/deploy.md). `slearn`'s command
+    line checks every command's flags with it."""
     if getattr(args, "spin_us", 0.0) and getattr(args, "lowlatency", False):
         raise SystemExit("--spin-us and --lowlatency together made no moves when tried: give one of them")
 

@@ -31,7 +31,7 @@ import numpy as np
 import zenoh
 
 from slearn.services.common import heap
-from slearn.services.common.inbox import Inbox, add_spin_argument, refuse_spin_with_lowlatency
+from slearn.services.common.inbox import Inbox, add_spin_argument
 from slearn.services.common.kernels import compiled
 from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
@@ -421,7 +421,6 @@ def add_arguments(p) -> None:
 
 
 def main(args, service_type=PlannerService) -> int:
-    refuse_spin_with_lowlatency(args)
     from slearn.services.world import describe_world
 
     data = configfile.load(args.settings)

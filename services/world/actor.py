@@ -17,7 +17,7 @@ import threading
 import zenoh
 
 from slearn.services.common import heap
-from slearn.services.common.inbox import Inbox, add_spin_argument, refuse_spin_with_lowlatency
+from slearn.services.common.inbox import Inbox, add_spin_argument
 from slearn.services.common.kernels import world_compiled
 from slearn.services.common.lifecycle import stop_event
 from slearn.services.common.zenoh_config import add_zenoh_arguments, namespace, zenoh_config
@@ -176,7 +176,6 @@ def run(world, conf, ns: str, wid: str, stop: threading.Event, actor_type=WorldA
 
 
 def main(args, actor_type=WorldActor) -> int:
-    refuse_spin_with_lowlatency(args)
     from slearn.services.world import make_world
 
     data = configfile.load(args.settings)
