@@ -111,9 +111,6 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser(argv)
     args = parser.parse_args(argv)
-    from slearn.services.common.inbox import refuse_spin_with_lowlatency
-
-    refuse_spin_with_lowlatency(args)  # every command that takes both flags
     level = [logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose + 1, 2)]
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     return int(_load(args._module).main(args) or 0)

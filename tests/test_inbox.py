@@ -123,11 +123,14 @@ def test_a_spin_outside_zero_to_one_second_is_refused():
 
 
 def test_slearn_up_with_spinning_services_makes_every_move(tmp_path):
-    """The same run, spinning: every move made, every service exits cleanly, the Engine refused nothing."""
+    """The same run, spinning, on zenoh's low-latency transport (the two together once made no
+    move, when two peers dialled each other at once): every move made, every service exits
+    cleanly, the Engine refused nothing."""
     out = tmp_path / "run"
     proc = subprocess.run(
         [sys.executable, "-m", "slearn.services.cli", "up", "--world", "planar", "--workers", "2", "--planners", "2",
-         "--moves", "1500", "--spin-us", "2000", "--port", str(free_port()), "--out", str(out), "--quiet"],
+         "--moves", "1500", "--spin-us", "2000", "--lowlatency", "--port", str(free_port()), "--out", str(out),
+         "--quiet"],
         capture_output=True, text=True, timeout=300,
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -136,10 +139,3 @@ def test_slearn_up_with_spinning_services_makes_every_move(tmp_path):
     assert summary["engine_errors"] == {}
     for name in ("w0", "w1", "p0", "p1"):
         assert "spinning up to 2000 us" in (out / "logs" / f"{name}.log").read_text(), name
-
-
-@pytest.mark.parametrize("command", [("world",), ("planner",), ("up",), ("bench", "pipeline")])
-def test_spinning_with_the_lowlatency_transport_is_refused_with_the_reason(command):
-    r = subprocess.run([sys.executable, "-m", "slearn.services.cli", *command, "--spin-us", "100", "--lowlatency"],
-                       capture_output=True, text=True, timeout=60)
-    assert r.returncode != 0 and "--spin-us and --lowlatency together" in r.stderr

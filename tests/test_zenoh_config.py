@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import time
 
 import pytest
 
@@ -88,3 +89,39 @@ def test_lowlatency_sets_zenohs_transport_and_carries_messages():
             time.sleep(0.05)
         sub.undeclare()
     assert got and got[0] == b"hop"
+
+
+def test_of_two_peers_only_one_dials_so_low_latency_peers_link():
+    """Two peers that dial each other at once lost both links on the low-latency transport
+    (4 starts of 21), and then nothing passed between them; without a config file a
+    peer leaves the dialling to the peer with the greater zenoh id. Router and two
+    low-latency peers, a few times over: every put from one reaches the other."""
+    import queue
+
+    import zenoh
+
+    from slearn.services.common.cluster import free_port
+    from slearn.services.common.zenoh_config import PEER_AUTOCONNECT
+
+    assert get(zenoh_config(parse("--mode", "peer")), "scouting/gossip/autoconnect_strategy") == PEER_AUTOCONNECT
+    for _ in range(5):
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        got = queue.Queue()
+        with zenoh.open(zenoh_config(parse("--lowlatency", "--mode", "router", "-l", ep))), \
+                zenoh.open(zenoh_config(parse("--lowlatency", "--mode", "peer", "-e", ep))) as a:
+            sub = a.declare_subscriber("slearn/test/peers", lambda s: got.put(s.payload.to_bytes()))
+            with zenoh.open(zenoh_config(parse("--lowlatency", "--mode", "peer", "-e", ep))) as b:
+                deadline, first = time.monotonic() + 10, None
+                while first is None and time.monotonic() < deadline:
+                    b.put("slearn/test/peers", b"first")
+                    try:
+                        first = got.get(timeout=0.1)
+                    except queue.Empty:
+                        pass
+                time.sleep(0.3)  # the peers' own link is up by now, or lost
+                while not got.empty():
+                    got.get()
+                b.put("slearn/test/peers", b"later")
+                later = got.get(timeout=5)
+            sub.undeclare()
+        assert first == b"first" and later == b"later"

@@ -106,6 +106,10 @@ def inproc_moves_per_s(world: str, moves: int, seed: int) -> float:
         runner.close()
 
 
+WARM_UP_S = 180.0
+"""The longest wait for every World of a run to make its first 100 moves."""
+
+
 def cluster_run(world: str, workers: int, moves: int, seed: int, hot_path: str = "peer", topology: str = "one-router",
                 trace: Path | None = None, spin_us: float = 0.0, lowlatency: bool = False) -> dict:
     """Aggregate moves/s over ``moves`` moves after warm-up, the cores the processes used, and
@@ -127,10 +131,16 @@ def cluster_run(world: str, workers: int, moves: int, seed: int, hot_path: str =
                 w = [x for m in monitor.latest.values() for x in m.get("worlds", {}).values()]
                 return sum(x["moves"] for x in w) if len(w) == workers else -1
 
-            deadline = time.monotonic() + 180
+            deadline = time.monotonic() + WARM_UP_S
             while total() < 100 and time.monotonic() < deadline:  # warm-up: every world moving
                 cluster.check()
                 time.sleep(0.05)
+            if total() < 100:  # a figure from no moves would be a division by zero, or a lie
+                monitor.close()
+                logs = "".join(f"\n--- the last lines of {name}'s log:\n{proc.log_tail()}"
+                               for name, proc in cluster.procs.items())
+                raise SystemExit(f"bench pipeline: the {workers} World(s) made {max(total(), 0)} moves within "
+                                 f"the {WARM_UP_S:.0f} s warm-up (100 needed): no figure{logs}")
             pids = [p.pid for p in cluster.procs.values()]
             m0, t0, c0 = total(), time.perf_counter(), cpu_seconds(pids)
             lags = []

@@ -113,15 +113,6 @@ def spin_us(text: str) -> float:
     return value
 
 
-def refuse_spin_with_lowlatency(args) -> None:
-    """``--spin-us`` with ``--lowlatency`` made no move at all in the one run tried (a World and
-    its Planner on zenoh's low-latency transport, reading their channels by spinning), so the
-    two are refused together until that is understood (docs/deploy.md). `slearn`'s command
-    line checks every command's flags with it."""
-    if getattr(args, "spin_us", 0.0) and getattr(args, "lowlatency", False):
-        raise SystemExit("--spin-us and --lowlatency together made no moves when tried: give one of them")
-
-
 def add_spin_argument(p) -> None:
     p.add_argument("--spin-us", type=spin_us, default=0.0, metavar="US",
                    help="spin up to this many microseconds after each message for the next one on the hot "

@@ -6,7 +6,8 @@ in their ``common.py``) under our names: :func:`add_zenoh_arguments` adds ``--co
 ``--listen``, the credentials, ``--lowlatency`` and our ``--namespace``; :func:`zenoh_config` builds the
 config from the file with the flags on top. Multicast scouting is off unless the file
 turns it on: every endpoint is explicit, so tests and the embedded default never find a
-stranger's router on the LAN.
+stranger's router on the LAN. Without a file, of two peers that learn of each other only
+one dials (``PEER_AUTOCONNECT``).
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from slearn.shared.keys import DEFAULT_NAMESPACE, check_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 LOOPBACK_ANY_PORT = "tcp/127.0.0.1:0"
+PEER_AUTOCONNECT = {"peer": {"to_router": "always", "to_peer": "greater-zid"}}
+"""A peer's gossip autoconnect: every router, and of two peers only one dials the other."""
 
 
 def add_zenoh_arguments(p: argparse.ArgumentParser, default_mode: str = "client") -> None:
@@ -85,6 +88,14 @@ def zenoh_config(args: argparse.Namespace | None = None, *, connect_timeout_ms: 
         # Zenoh's default for a peer is every interface; without a file, a peer stays on this
         # machine (a free port on loopback) unless --listen says otherwise.
         conf.insert_json5("listen/endpoints", json.dumps([LOOPBACK_ANY_PORT]))
+    if not file and mode == "peer":
+        # Two peers that learn of each other dial each other at once unless one of them
+        # leaves it to the other. On the default transport zenoh keeps one of the two links;
+        # on the low-latency one both were closed ("Batch len is invalid") in 4 starts of 21,
+        # no link came back, and the router does not carry traffic between two peers, so
+        # a World and its Planner never heard of each other (docs/deploy.md). With
+        # "greater-zid" only the peer with the greater zenoh id dials.
+        conf.insert_json5("scouting/gossip/autoconnect_strategy", json.dumps(PEER_AUTOCONNECT))
     if args.user:
         conf.insert_json5("transport/auth/usrpwd/user", json.dumps(args.user))
         conf.insert_json5("transport/auth/usrpwd/password", json.dumps(_password(args)))
