@@ -72,6 +72,10 @@ class PlannerConfig:
     daisy_chain: bool = False
     """When no single sequence leads from the current state to the goals, chain several
     through matching stored states (section II.B's daisy-chaining; ``shared/chaining.py``)."""
+    chain_chance: float = 1.0
+    """With ``daisy_chain``: the chance that a move with no single plan searches for a chain;
+    otherwise it explores, as without chaining (1.0: every such move searches). Chains took
+    the place of the random commands that end the early plateau (docs/results.md, section 6)."""
     drop_off_track: bool = False
     """While a plan executes, compare each state it leads to with the state its sequence
     stored at that step (Eq. 1 at the library's threshold); when they no longer match, the
@@ -89,6 +93,8 @@ class PlannerConfig:
             raise ValueError("avoid_within and avoid_first must be at least 0")
         if not 0.0 <= self.avoid_chance <= 1.0:
             raise ValueError("avoid_chance must be in [0, 1]")
+        if not 0.0 <= self.chain_chance <= 1.0:
+            raise ValueError("chain_chance must be in [0, 1]")
         if not 0.0 < self.explore_moving <= 1.0:
             raise ValueError("explore_moving must be in (0, 1]")
 
@@ -148,7 +154,8 @@ class Planner:
         """The command for this move."""
         if self.plan is None or self.config.rematch:
             found = self._select()
-            if found is None and self.config.daisy_chain:
+            cfg = self.config
+            if found is None and cfg.daisy_chain and (cfg.chain_chance >= 1.0 or self.rng.random() < cfg.chain_chance):
                 found = chain_plan(self.library, self.view, self.states[-1])
             if found is not None and not self._continues(found):
                 self.plan, self.plan_start, self.plan_step = found, len(self.commands), 0

@@ -88,3 +88,21 @@ def test_planner_falls_back_to_a_chain_and_the_library_learns_the_new_trail():
     assert plan is not None and plan.expected == 4 and list(plan.commands[:, 0]) == [11, 12, 21, 22]
     assert lib.sequences[0].successes == 1  # the entry sequence was reinforced
     assert np.isfinite(lib.seq_weight.view[0])
+
+
+def test_chain_chance_leaves_some_moves_to_exploration():
+    """``chain_chance``: 0 never chains (every move explores), 1 always does, between both happen."""
+    import pytest
+
+    chained = {}
+    for chance in (0.0, 0.5, 1.0):
+        planner = Planner(library(), Agent(NEW_GOAL), 2, 50,
+                          PlannerConfig(daisy_chain=True, chain_chance=chance, careless=0.0), seed=1)
+        chained[chance] = 0
+        for _ in range(200):
+            planner.begin_episode(st(1))
+            planner.act(st(1))
+            chained[chance] += isinstance(planner.plan, ChainedPlan)
+    assert chained[0.0] == 0 and chained[1.0] == 200 and 60 < chained[0.5] < 140
+    with pytest.raises(ValueError):
+        PlannerConfig(chain_chance=1.5)
