@@ -1,6 +1,7 @@
 """Daisy-chaining (section II.B): plans through several library sequences joined at matching states."""
 
 import numpy as np
+import pytest
 
 from slearn.shared.agent import Agent
 from slearn.shared.chaining import ChainConfig, ChainedPlan, chain_plan
@@ -92,8 +93,6 @@ def test_planner_falls_back_to_a_chain_and_the_library_learns_the_new_trail():
 
 def test_chain_chance_leaves_some_moves_to_exploration():
     """``chain_chance``: 0 never chains (every move explores), 1 always does, between both happen."""
-    import pytest
-
     chained = {}
     for chance in (0.0, 0.5, 1.0):
         planner = Planner(library(), Agent(NEW_GOAL), 2, 50,

@@ -122,6 +122,9 @@ def test_of_two_peers_only_one_dials_so_low_latency_peers_link():
                 while not got.empty():
                     got.get()
                 b.put("slearn/test/peers", b"later")
-                later = got.get(timeout=5)
+                try:
+                    later = got.get(timeout=5)
+                except queue.Empty:
+                    later = None  # the link between the peers was lost
             sub.undeclare()
         assert first == b"first" and later == b"later"
