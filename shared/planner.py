@@ -152,19 +152,19 @@ class Planner:
 
     def act(self, state: np.ndarray) -> np.ndarray:
         """The command for this move."""
-        if self.plan is None or self.config.rematch:
+        cfg = self.config
+        if self.plan is None or cfg.rematch:
             found = self._select()
-            cfg = self.config
             if found is None and cfg.daisy_chain and (cfg.chain_chance >= 1.0 or self.rng.random() < cfg.chain_chance):
                 found = chain_plan(self.library, self.view, self.states[-1])
             if found is not None and not self._continues(found):
                 self.plan, self.plan_start, self.plan_step = found, len(self.commands), 0
                 self.plans_found += 1
-        if self.plan is not None and not (self.config.explore_epsilon and self.rng.random() < self.config.explore_epsilon):
+        if self.plan is not None and not (cfg.explore_epsilon and self.rng.random() < cfg.explore_epsilon):
             cmd = self.plan.commands[self.plan_step]
             self.plan_step += 1
-            if (self.combine is not None and self.config.careless and self.plan_step < self.plan.expected
-                    and self.rng.random() < self.config.careless):
+            if (self.combine is not None and cfg.careless and self.plan_step < self.plan.expected
+                    and self.rng.random() < cfg.careless):
                 cmd = self.combine(cmd, self.plan.commands[self.plan_step])
                 self.plan_step += 1
                 self.careless_moves += 1

@@ -135,11 +135,12 @@ def cluster_run(world: str, workers: int, moves: int, seed: int, hot_path: str =
             while total() < 100 and time.monotonic() < deadline:  # warm-up: every world moving
                 cluster.check()
                 time.sleep(0.05)
-            if total() < 100:  # a figure from no moves would be a division by zero, or a lie
+            warmed = total()
+            if warmed < 100:  # a figure from no moves would be a division by zero, or a lie
                 monitor.close()
                 logs = "".join(f"\n--- the last lines of {name}'s log:\n{proc.log_tail()}"
                                for name, proc in cluster.procs.items())
-                raise SystemExit(f"bench pipeline: the {workers} World(s) made {max(total(), 0)} moves within "
+                raise SystemExit(f"bench pipeline: the {workers} World(s) made {max(warmed, 0)} moves within "
                                  f"the {WARM_UP_S:.0f} s warm-up (100 needed): no figure{logs}")
             pids = [p.pid for p in cluster.procs.values()]
             m0, t0, c0 = total(), time.perf_counter(), cpu_seconds(pids)
