@@ -28,6 +28,9 @@ from slearn.shared.library import SequenceLibrary
 from slearn.shared.plans import SELECT_RULES, GoalView, Plan, select_plan_fast
 
 
+CHAIN_OUTCOMES = ("entry", "none")
+
+
 @dataclass
 class PlannerConfig:
     """How the Planner chooses and follows plans."""
@@ -76,6 +79,12 @@ class PlannerConfig:
     """With ``daisy_chain``: the chance that a move with no single plan searches for a chain;
     otherwise it explores, as without chaining (1.0: every such move searches). Chains took
     the place of the random commands that end the early plateau (docs/results.md, section 6)."""
+    chain_outcome: str = "entry"
+    """With ``daisy_chain``: what a chained plan's outcome does to the library. "entry": it
+    reinforces or weakens the sequence the chain entered through, as a plain plan's does (a
+    failure also appends the failed trail as that sequence's failure record); "none": no
+    outcome, since a chain is made of several sequences and its failure does not say whose it
+    was (a chain that reaches the goal still leaves its trail as a new sequence)."""
     drop_off_track: bool = False
     """While a plan executes, compare each state it leads to with the state its sequence
     stored at that step (Eq. 1 at the library's threshold); when they no longer match, the
@@ -95,6 +104,8 @@ class PlannerConfig:
             raise ValueError("avoid_chance must be in [0, 1]")
         if not 0.0 <= self.chain_chance <= 1.0:
             raise ValueError("chain_chance must be in [0, 1]")
+        if self.chain_outcome not in CHAIN_OUTCOMES:
+            raise ValueError(f"chain_outcome must be one of {CHAIN_OUTCOMES}")
         if not 0.0 < self.explore_moving <= 1.0:
             raise ValueError("explore_moving must be in (0, 1]")
 
@@ -216,9 +227,10 @@ class Planner:
 
     def _close_plan(self, success: bool) -> None:
         p = self.plan
-        self.outcomes.append(
-            PlanOutcome(p.seq_id, p.offset, self.plan_start, p.expected, len(self.commands), success)
-        )
+        if not (isinstance(p, ChainedPlan) and self.config.chain_outcome == "none"):
+            self.outcomes.append(
+                PlanOutcome(p.seq_id, p.offset, self.plan_start, p.expected, len(self.commands), success)
+            )
         self.plan = None
 
     def end_episode(self) -> Episode:

@@ -105,3 +105,28 @@ def test_chain_chance_leaves_some_moves_to_exploration():
     assert chained[0.0] == 0 and chained[1.0] == 200 and 60 < chained[0.5] < 140
     with pytest.raises(ValueError):
         PlannerConfig(chain_chance=1.5)
+
+
+def test_a_chain_without_an_outcome_changes_no_weight_and_still_leaves_its_trail():
+    """``chain_outcome = "none"``: neither the chain that reaches the goal nor the one that
+    fails reinforces, weakens or appends a failure record; the successful trail is stored."""
+    for trail, reached in (((2, 3, 5, 6), True), ((2, 3, 5, 8), False)):
+        lib = library()
+        planner = Planner(lib, Agent(NEW_GOAL), 2, 50,
+                          PlannerConfig(daisy_chain=True, chain_outcome="none", careless=0.0), seed=0)
+        planner.begin_episode(st(1))
+        planner.act(st(1))
+        assert isinstance(planner.plan, ChainedPlan)
+        for k, nxt in enumerate(trail):
+            assert planner.observe(st(nxt)) == (reached and k == len(trail) - 1)
+            if k < len(trail) - 1:
+                planner.act(planner.states[-1])
+        assert planner.plan is None  # the chain ran to its end
+        ep = planner.end_episode()
+        assert ep.plans == [] and ep.goal_reached == reached
+        before = {i: (s.weight, s.successes, s.failures) for i, s in lib.sequences.items()}
+        lib.ingest(ep)
+        assert {i: (s.weight, s.successes, s.failures) for i, s in lib.sequences.items() if i in before} == before
+        assert len(lib) == 3 + reached  # a new success sequence, never a failure record
+    with pytest.raises(ValueError):
+        PlannerConfig(chain_outcome="segment")
