@@ -13,6 +13,7 @@ import faulthandler
 import importlib
 import io
 import logging
+import os
 import signal
 import sys
 
@@ -99,9 +100,34 @@ def _add(sub, name: str, module: str, load: bool) -> None:
         mod.add_arguments(p)
 
 
+def zenoh_log_to_stderr() -> None:
+    """Send Zenoh's own log to stderr, where ours goes, and keep stdout for the output.
+
+    Zenoh's log (Rust's) writes to file descriptor 1, and zenoh-python cannot be told
+    otherwise, so an error it logs (a closing subscriber's channel, a lost link) would land in
+    the middle of a ``--json`` line or a query's answer. So descriptor 1 becomes a copy of
+    stderr, and ``sys.stdout`` writes to a copy of the stdout this process was given. A child
+    process gets its own stdout from its ``Popen`` (every one here does), not descriptor 1.
+    """
+    try:
+        out = os.dup(1)
+    except OSError:
+        return  # no stdout at all: nothing to keep apart
+    old = sys.stdout
+    if old is not None:
+        old.flush()
+    os.dup2(2, 1)
+    line = old is None or old.line_buffering or getattr(old, "write_through", False)
+    sys.stdout = os.fdopen(out, "w", buffering=1 if line else -1,
+                           encoding=getattr(old, "encoding", None), errors=getattr(old, "errors", None))
+
+
 def main(argv: list[str] | None = None) -> int:
     # Zenoh's own log (RUST_LOG, else errors only), first, as zenoh-python's examples do:
-    # every slearn process, services and tools alike, starts here.
+    # every slearn process, services and tools alike, starts here (a call with ``argv`` runs
+    # inside another program, whose descriptors are its own).
+    if argv is None:
+        zenoh_log_to_stderr()
     zenoh.init_log_from_env_or("error")
     try:  # `kill -USR1 <pid>`: every thread's stack into the log
         faulthandler.register(signal.SIGUSR1)

@@ -1,6 +1,7 @@
 """The user-facing commands work as documented: benchmarks' JSON lines, `slearn query`, `--help`."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -10,9 +11,9 @@ from slearn.services.cli import COMMANDS
 from services_harness import local_cluster
 
 
-def slearn(*args, timeout=300):
+def slearn(*args, timeout=300, env=None):
     proc = subprocess.run([sys.executable, "-m", "slearn.services.cli", *args], capture_output=True, text=True,
-                          timeout=timeout)
+                          timeout=timeout, env=env)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     return proc.stdout
 
@@ -77,7 +78,9 @@ def running(tmp_path):
 
 def test_query_stats_match_and_dump(running, tmp_path):
     flags = ["--connect", running.endpoint, "--namespace", running.ns]
-    stats = json.loads(slearn("query", *flags, "stats"))
+    # Zenoh's own log goes to stderr: at RUST_LOG=info it logs every session it opens, and
+    # stdout is still only the answer.
+    stats = json.loads(slearn("query", *flags, "stats", env={**os.environ, "RUST_LOG": "info"}))
     assert stats["engine"] == "main" and stats["library"]["sequences"] > 0
     out = json.loads(slearn("query", *flags, "match", "--from-world", "w0"))
     assert set(out) == {"plan", "candidates", "version", "state"} and "vision" in out["state"]
