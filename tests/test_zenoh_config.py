@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import queue
 import time
 
 import pytest
@@ -17,6 +18,19 @@ def parse(*argv, mode="client"):
 
 def get(conf, key):
     return json.loads(conf.get_json(key))
+
+
+def put_until_heard(session, key: str, payload: bytes, heard: queue.Queue, timeout: float = 10.0):
+    """Put ``payload`` on ``key`` every 0.1 s until a subscriber's callback fills ``heard``:
+    what it heard first, or None after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        session.put(key, payload)
+        try:
+            return heard.get(timeout=0.1)
+        except queue.Empty:
+            pass
+    return None
 
 
 def test_defaults_connect_to_the_local_router_with_scouting_off():
@@ -68,8 +82,6 @@ def test_keywords_stand_for_flags_and_a_wrong_one_is_refused():
 
 
 def test_lowlatency_sets_zenohs_transport_and_carries_messages():
-    import time
-
     import zenoh
 
     from slearn.services.common.cluster import free_port
@@ -79,16 +91,13 @@ def test_lowlatency_sets_zenohs_transport_and_carries_messages():
     assert get(conf, "transport/unicast/lowlatency") is True and get(conf, "transport/unicast/qos/enabled") is False
     # A router and a client on it, both on the low-latency transport: a put arrives.
     ep = f"tcp/127.0.0.1:{free_port()}"
-    got = []
+    got = queue.Queue()
     with zenoh.open(zenoh_config(parse("--lowlatency", "--mode", "router", "-l", ep))) as router, \
             zenoh.open(zenoh_config(parse("--lowlatency", "-e", ep))) as client:
-        sub = router.declare_subscriber("slearn/test/ll", lambda s: got.append(s.payload.to_bytes()))
-        deadline = time.monotonic() + 10
-        while not got and time.monotonic() < deadline:
-            client.put("slearn/test/ll", b"hop")
-            time.sleep(0.05)
+        sub = router.declare_subscriber("slearn/test/ll", lambda s: got.put(s.payload.to_bytes()))
+        heard = put_until_heard(client, "slearn/test/ll", b"hop", got)
         sub.undeclare()
-    assert got and got[0] == b"hop"
+    assert heard == b"hop"
 
 
 def test_of_two_peers_only_one_dials_so_low_latency_peers_link():
@@ -96,8 +105,6 @@ def test_of_two_peers_only_one_dials_so_low_latency_peers_link():
     (4 starts of 21), and then nothing passed between them; without a config file a
     peer leaves the dialling to the peer with the greater zenoh id. Router and two
     low-latency peers, a few times over: every put from one reaches the other."""
-    import queue
-
     import zenoh
 
     from slearn.services.common.cluster import free_port
@@ -111,13 +118,7 @@ def test_of_two_peers_only_one_dials_so_low_latency_peers_link():
                 zenoh.open(zenoh_config(parse("--lowlatency", "--mode", "peer", "-e", ep))) as a:
             sub = a.declare_subscriber("slearn/test/peers", lambda s: got.put(s.payload.to_bytes()))
             with zenoh.open(zenoh_config(parse("--lowlatency", "--mode", "peer", "-e", ep))) as b:
-                deadline, first = time.monotonic() + 10, None
-                while first is None and time.monotonic() < deadline:
-                    b.put("slearn/test/peers", b"first")
-                    try:
-                        first = got.get(timeout=0.1)
-                    except queue.Empty:
-                        pass
+                first = put_until_heard(b, "slearn/test/peers", b"first", got)
                 time.sleep(0.3)  # the peers' own link is up by now, or lost
                 while not got.empty():
                     got.get()
