@@ -2,11 +2,11 @@
 
 import argparse
 import json
-import queue
 import time
 
 import pytest
 
+from _zenoh_harness import until_received, wait_for
 from slearn.services.common.zenoh_config import DEFAULT_ENDPOINT, add_zenoh_arguments, zenoh_config
 
 
@@ -18,19 +18,6 @@ def parse(*argv, mode="client"):
 
 def get(conf, key):
     return json.loads(conf.get_json(key))
-
-
-def put_until_heard(session, key: str, payload: bytes, heard: queue.Queue, timeout: float = 10.0):
-    """Put ``payload`` on ``key`` every 0.1 s until a subscriber's callback fills ``heard``:
-    what it heard first, or None after ``timeout`` seconds."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        session.put(key, payload)
-        try:
-            return heard.get(timeout=0.1)
-        except queue.Empty:
-            pass
-    return None
 
 
 def test_defaults_connect_to_the_local_router_with_scouting_off():
@@ -91,13 +78,12 @@ def test_lowlatency_sets_zenohs_transport_and_carries_messages():
     assert get(conf, "transport/unicast/lowlatency") is True and get(conf, "transport/unicast/qos/enabled") is False
     # A router and a client on it, both on the low-latency transport: a put arrives.
     ep = f"tcp/127.0.0.1:{free_port()}"
-    got = queue.Queue()
+    got = []
     with zenoh.open(zenoh_config(parse("--lowlatency", "--mode", "router", "-l", ep))) as router, \
             zenoh.open(zenoh_config(parse("--lowlatency", "-e", ep))) as client:
-        sub = router.declare_subscriber("slearn/test/ll", lambda s: got.put(s.payload.to_bytes()))
-        heard = put_until_heard(client, "slearn/test/ll", b"hop", got)
+        sub = router.declare_subscriber("slearn/test/ll", lambda s: got.append(s.payload.to_bytes()))
+        until_received(lambda m: client.put("slearn/test/ll", m), got, b"hop")
         sub.undeclare()
-    assert heard == b"hop"
 
 
 def test_of_two_peers_only_one_dials_so_low_latency_peers_link():
@@ -113,19 +99,13 @@ def test_of_two_peers_only_one_dials_so_low_latency_peers_link():
     assert get(zenoh_config(parse("--mode", "peer")), "scouting/gossip/autoconnect_strategy") == PEER_AUTOCONNECT
     for _ in range(5):
         ep = f"tcp/127.0.0.1:{free_port()}"
-        got = queue.Queue()
+        got = []
         with zenoh.open(zenoh_config(parse("--lowlatency", "--mode", "router", "-l", ep))), \
                 zenoh.open(zenoh_config(parse("--lowlatency", "--mode", "peer", "-e", ep))) as a:
-            sub = a.declare_subscriber("slearn/test/peers", lambda s: got.put(s.payload.to_bytes()))
+            sub = a.declare_subscriber("slearn/test/peers", lambda s: got.append(s.payload.to_bytes()))
             with zenoh.open(zenoh_config(parse("--lowlatency", "--mode", "peer", "-e", ep))) as b:
-                first = put_until_heard(b, "slearn/test/peers", b"first", got)
+                until_received(lambda m: b.put("slearn/test/peers", m), got, b"first")
                 time.sleep(0.3)  # the peers' own link is up by now, or lost
-                while not got.empty():
-                    got.get()
                 b.put("slearn/test/peers", b"later")
-                try:
-                    later = got.get(timeout=5)
-                except queue.Empty:
-                    later = None  # the link between the peers was lost
+                wait_for(lambda: b"later" in got, 5, what="a put after the peers linked")  # else the link was lost
             sub.undeclare()
-        assert first == b"first" and later == b"later"
