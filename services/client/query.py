@@ -42,7 +42,7 @@ def _state_from_world(session, ns: str, wid: str, layout, timeout: float):
     import zenoh
 
     # A ring of one: the newest state waits, older ones are dropped rather than held (a FIFO
-    # that fills blocks Zenoh's receiving thread, and logs an error when it is undeclared).
+    # that fills holds Zenoh's receiving thread; the one of 16 here logged an error under load).
     with session.declare_subscriber(keys.key(ns, keys.WORLD_STATE, wid), zenoh.handlers.RingChannel(1)) as sub:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
