@@ -84,7 +84,8 @@ class PlannerConfig:
     reinforces or weakens the sequence the chain entered through, as a plain plan's does (a
     failure also appends the failed trail as that sequence's failure record); "none": no
     outcome, since a chain is made of several sequences and its failure does not say whose it
-    was (a chain that reaches the goal still leaves its trail as a new sequence)."""
+    was (a chain that reaches the goal still leaves its trail as a new sequence); on five seeds
+    it learns less than "entry" (docs/results.md, section 6)."""
     drop_off_track: bool = False
     """While a plan executes, compare each state it leads to with the state its sequence
     stored at that step (Eq. 1 at the library's threshold); when they no longer match, the
