@@ -104,7 +104,7 @@ def zenoh_log_to_stderr() -> None:
     """Send Zenoh's own log to stderr, where ours goes, and keep stdout for the output.
 
     Zenoh's log (Rust's) writes to file descriptor 1, and zenoh-python cannot be told
-    otherwise, so an error it logs (a closing subscriber's channel, a lost link) would land in
+    otherwise, so an error it logs (a query's subscriber logged one under load) would land in
     the middle of a ``--json`` line or a query's answer. So descriptor 1 becomes a copy of
     stderr, and ``sys.stdout`` writes to a copy of the stdout this process was given. A child
     process gets its own stdout from its ``Popen`` (every one here does), not descriptor 1.
