@@ -25,7 +25,10 @@ the goals in force (the Planner's :class:`GoalView`), as in plan selection.
 The plan is reported as a plan of the sequence whose row matched the current state (its
 first segment), from that row: that is where the Planner's state met the library, as for a
 plan from :func:`select_plan`, so the Engine reinforces or weakens the entry point it came
-through, and a chain that succeeds leaves its trail in the library as a new sequence.
+through, and a chain that succeeds leaves its trail in the library as a new sequence. A
+chain that fails leaves a failure record of its moves along that first sequence only (the
+Planner ends the outcome at the first jump): the later moves followed other sequences, and
+the record's positions must be the first sequence's own.
 """
 
 from __future__ import annotations

@@ -82,7 +82,8 @@ class PlannerConfig:
     chain_outcome: str = "entry"
     """With ``daisy_chain``: what a chained plan's outcome does to the library. "entry": it
     reinforces or weakens the sequence the chain entered through, as a plain plan's does (a
-    failure also appends the failed trail as that sequence's failure record); "none": no
+    failure also appends the moves the chain made along that sequence, up to its first jump,
+    as that sequence's failure record: the later moves followed other sequences); "none": no
     outcome, since a chain is made of several sequences and its failure does not say whose it
     was (a chain that reaches the goal still leaves its trail as a new sequence); on five seeds
     it learns less than "entry" (docs/results.md, section 6)."""
@@ -150,6 +151,9 @@ class Planner:
         self.plan: Plan | None = None
         self.plan_start = 0
         self.plan_step = 0
+        self.plan_entry_end: int | None = None
+        """For a chained plan: the move index after its last move along the sequence it
+        entered through (set once that segment is done)."""
         self.progress = 0.0
 
     # -- the episode --------------------------------------------------------------------
@@ -171,6 +175,7 @@ class Planner:
                 found = chain_plan(self.library, self.view, self.states[-1])
             if found is not None and not self._continues(found):
                 self.plan, self.plan_start, self.plan_step = found, len(self.commands), 0
+                self.plan_entry_end = None
                 self.plans_found += 1
         if self.plan is not None and not (cfg.explore_epsilon and self.rng.random() < cfg.explore_epsilon):
             cmd = self.plan.commands[self.plan_step]
@@ -180,6 +185,9 @@ class Planner:
                 cmd = self.combine(cmd, self.plan.commands[self.plan_step])
                 self.plan_step += 1
                 self.careless_moves += 1
+            if (isinstance(self.plan, ChainedPlan) and self.plan_entry_end is None
+                    and self.plan_step >= self.plan.segments[0][2]):
+                self.plan_entry_end = len(self.commands) + 1
         else:
             cmd = self.random_command()
             self.explored += 1
@@ -228,10 +236,14 @@ class Planner:
 
     def _close_plan(self, success: bool) -> None:
         p = self.plan
-        if not (isinstance(p, ChainedPlan) and self.config.chain_outcome == "none"):
-            self.outcomes.append(
-                PlanOutcome(p.seq_id, p.offset, self.plan_start, p.expected, len(self.commands), success)
-            )
+        end = len(self.commands)
+        if isinstance(p, ChainedPlan):
+            if self.config.chain_outcome == "none":
+                self.plan = None
+                return
+            if not success and self.plan_entry_end is not None:
+                end = min(end, self.plan_entry_end)  # the failure record's moves: the entry's own
+        self.outcomes.append(PlanOutcome(p.seq_id, p.offset, self.plan_start, p.expected, end, success))
         self.plan = None
 
     def end_episode(self) -> Episode:

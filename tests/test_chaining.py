@@ -107,6 +107,29 @@ def test_chain_chance_leaves_some_moves_to_exploration():
         PlannerConfig(chain_chance=1.5)
 
 
+def test_a_failed_chain_records_its_failure_only_along_the_sequence_it_entered_through():
+    """``chain_outcome = "entry"``: the chain 1 -A-> 3 =B-> 5 -> 8 misses the goal. A is
+    weakened, and its failure record holds the two moves made along A (states 1, 2, 3 at A's
+    positions 0-2), not the moves along B, which would name A's row after 3 (state 9), a row
+    the chain never followed."""
+    lib = library()
+    planner = Planner(lib, Agent(NEW_GOAL), 2, 50, PlannerConfig(daisy_chain=True, careless=0.0), seed=0)
+    planner.begin_episode(st(1))
+    planner.act(st(1))
+    for k, nxt in enumerate((2, 3, 5, 8)):
+        assert not planner.observe(st(nxt))
+        if k < 3:
+            planner.act(planner.states[-1])
+    ep = planner.end_episode()
+    assert [(p.seq_id, p.offset, p.start, p.expected, p.end, p.success) for p in ep.plans] == [(0, 0, 0, 4, 2, False)]
+    lib.ingest(ep)
+    assert lib.sequences[0].failures == 1
+    [record] = [s for s in lib.sequences.values() if s.kind == "failure"]
+    assert (record.source, record.source_offset) == (0, 0)
+    assert list(record.commands[:, 0]) == [11, 12]
+    assert [set(lib.state(int(r)).tolist()) for r in record.rows] == [set(st(i).tolist()) for i in (1, 2, 3)]
+
+
 def test_a_chain_without_an_outcome_changes_no_weight_and_still_leaves_its_trail():
     """``chain_outcome = "none"``: neither the chain that reaches the goal nor the one that
     fails reinforces, weakens or appends a failure record; the successful trail is stored."""
