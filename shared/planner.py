@@ -36,9 +36,11 @@ class PlannerConfig:
     """How the Planner chooses and follows plans."""
 
     select: str = "length"
-    """Plan selection: "length" (fewest moves to the goal, then weight), "weight" (weight first)
-    or "similarity" (the candidate most like the current state first, then fewest moves; the
-    exhaustive selection, slower on a large library)."""
+    """Plan selection: "length" (fewest moves to the goal, then weight), "weight" (weight first),
+    "similarity" (the candidate most like the current state by Eq. 1 first, then fewest
+    moves) or "nearest" (the candidate differing from the current state in the fewest
+    channels first, then fewest moves: unlike Eq. 1 it counts the channels on in either
+    state alone); the last two are the exhaustive selection, slower on a large library."""
     rematch: bool = False
     """Re-match at every move; False executes each plan to its end, as the paper does."""
     history: int = 1

@@ -15,8 +15,12 @@ the goal, and the move at which the goal is expected.
 Selection (``select``): ``"length"`` takes the fewest remaining moves, then the highest
 weight; ``"weight"`` the highest weight, then the fewest moves. Ties go to the higher Eq. 1
 similarity. ``"similarity"`` takes the candidate most like the current state first (the
-nearest stored case), then the fewest moves, then the weight; the fast selection's walk
-knows only the first two rules, so this one is the exhaustive selection. A candidate whose failure the library predicts (the current state matches a
+nearest stored case), then the fewest moves, then the weight. ``"nearest"`` does the same
+by the number of channels in which the two states differ (on in one, off in the other):
+Eq. 1 divides by the smaller state, so a state that holds another (the same arm with the
+block in view beside it, the stored one with the hand over the block) has sigma 1 with it,
+and only a count both ways tells the nearer block. The fast selection's walk knows only the
+first two rules, so the last two are the exhaustive selection. A candidate whose failure the library predicts (the current state matches a
 stored failure of that sequence from that position) comes after every other candidate.
 With ``history`` = k > 1 the k most recent states must match consecutive stored states.
 """
@@ -32,7 +36,7 @@ from slearn.shared.growable import Growable
 from slearn.shared.library import FAILURE, KIND_CODE, SequenceLibrary, position_key
 from slearn.shared.similarity import required_overlap
 
-SELECT_RULES = ("length", "weight", "similarity")
+SELECT_RULES = ("length", "weight", "similarity", "nearest")
 FAST_RULES = ("length", "weight")
 """The rules that :func:`select_plan_fast` finds without the candidate set."""
 
@@ -141,10 +145,13 @@ def select_plan(
     weight = library.seq_weight.view[seq_of]
     demoted = np.isin(position_key(seq_of, pos), predicted) if predicted.size else np.zeros(len(rows), bool)
     sigma = None
-    if select == "similarity":
-        sigma = _sigmas(library, state, rows)
-        order = np.lexsort((-weight, tg, -sigma, demoted))
-        primary, secondary = -sigma, tg
+    if select in ("similarity", "nearest"):
+        shared = library.index.overlaps(state, rows)
+        nnz = library.row_nnz.view[rows]
+        sigma = shared / np.maximum(np.minimum(nnz, len(state)), 1)
+        primary = -sigma if select == "similarity" else len(state) + nnz - 2 * shared.astype(np.int64)
+        secondary = tg
+        order = np.lexsort((-weight, tg, primary, demoted))
     else:
         primary, secondary = (tg, -weight) if select == "length" else (-weight, tg)
         order = np.lexsort((secondary, primary, demoted))

@@ -84,6 +84,26 @@ def test_select_by_similarity_takes_the_nearest_stored_case():
     assert (fast.seq_id, fast.offset, fast.expected) == (plan.seq_id, plan.offset, plan.expected)
 
 
+def test_select_nearest_counts_the_channels_on_in_either_state():
+    """The arm (channels 100-129) with the block beside it (200-204) holds both stored states:
+    the arm alone (the block under the hand) and the arm with that block, so Eq. 1 gives each
+    sigma 1 and "similarity" goes by moves. "nearest" takes the one that differs least."""
+    arm, block = np.arange(100, 130, dtype=np.uint16), np.arange(200, 205, dtype=np.uint16)
+    now = np.r_[arm, block].astype(np.uint16)
+    goal = np.r_[st(5), GOAL].astype(np.uint16)
+    lib = SequenceLibrary(N)
+    lib.ingest(Episode([arm, st(4), goal], cmd(4, 5), goal_reached=True, plans=[], worker="w0"))
+    lib.ingest(Episode([now, st(2), st(3), goal], cmd(1, 2, 3), goal_reached=True, plans=[], worker="w0"))
+    view = GoalView(lib, flag_goal(GOAL))
+    assert select_plan(lib, view, [now], select="similarity").expected == 2  # both sigma 1: fewest moves
+    plan = select_plan(lib, view, [now], select="nearest")
+    assert plan.expected == 3 and list(plan.commands[:, 0]) == [1, 2, 3]
+    fast = select_plan_fast(lib, view, [now], select="nearest")
+    assert (fast.seq_id, fast.offset, fast.expected) == (plan.seq_id, plan.offset, plan.expected)
+    # From the arm alone both differ from it by 0 and 5 channels: the arm alone's own trail.
+    assert select_plan(lib, view, [arm], select="nearest").expected == 2
+
+
 def test_predicted_failure_is_demoted():
     lib = lib_with(episode([1, 2, 3, 4], [5, 6, 7]), episode([1, 8, 9, 4], [2, 3, 4]))
     view = GoalView(lib, flag_goal(GOAL))
