@@ -118,31 +118,34 @@ def run_episode(world, control: Control, on_move: Callable[[bool], None] | None 
 class StartTally:
     """Task attempts and successes by where along the start path each began (the World's
     ``start_fraction``, in ``bins`` equal bins of [0, 1]): over the whole run, and over its
-    last ``window`` moves. Where the successes stop is what caps p under Eq. 2."""
+    last ``window`` moves. Where the successes stop is what caps p under Eq. 2. Over the
+    window it also counts the attempts whose first move came from a plan (the start state
+    matched the library) and how many of those succeeded: whether a far start fails for want
+    of a match or with one."""
 
     def __init__(self, bins: int = 10, window: int = 100_000):
         self.bins, self.window = bins, window
         self.attempts, self.successes = np.zeros(bins, np.int64), np.zeros(bins, np.int64)
-        self._recent: deque[tuple[int, int, bool]] = deque()  # (moves at its end, bin, success)
+        self._recent: deque[tuple[int, int, bool, bool]] = deque()  # (moves at its end, bin, success, planned)
 
-    def add(self, fraction: float, success: bool, moves: int) -> None:
+    def add(self, fraction: float, success: bool, moves: int, planned: bool = False) -> None:
         b = min(self.bins - 1, max(0, int(fraction * self.bins)))
         self.attempts[b] += 1
         self.successes[b] += success
-        self._recent.append((moves, b, success))
+        self._recent.append((moves, b, success, planned))
         while self._recent[0][0] <= moves - self.window:
             self._recent.popleft()
 
     def summary(self) -> dict[str, Any] | None:
         if not self.attempts.any():
             return None
-        recent_a, recent_s = np.zeros(self.bins, np.int64), np.zeros(self.bins, np.int64)
-        for _, b, ok in self._recent:
-            recent_a[b] += 1
-            recent_s[b] += ok
+        recent = np.zeros((4, self.bins), np.int64)  # attempts, successes, planned, planned successes
+        for _, b, ok, planned in self._recent:
+            recent[:, b] += (1, ok, planned, ok and planned)
         return {"bins": [round(k / self.bins, 3) for k in range(self.bins + 1)],
                 "attempts": self.attempts.tolist(), "successes": self.successes.tolist(),
-                "window_moves": self.window, "window_attempts": recent_a.tolist(), "window_successes": recent_s.tolist()}
+                "window_moves": self.window, "window_attempts": recent[0].tolist(), "window_successes": recent[1].tolist(),
+                "window_planned": recent[2].tolist(), "window_planned_successes": recent[3].tolist()}
 
 
 class SerialRunner:
@@ -217,7 +220,8 @@ class SerialRunner:
                 step = run_episode(self.world, self.control, reset_info=reset_info)
                 self.mark_progress()
                 if "start_fraction" in reset_info:
-                    self.starts.add(float(reset_info["start_fraction"]), step.reached, self.moves)
+                    planned = step.episode is not None and any(po.start == 0 for po in step.episode.plans)
+                    self.starts.add(float(reset_info["start_fraction"]), step.reached, self.moves, planned)
                 if step.episode is not None and self.library is not None:
                     self.library.ingest(step.episode)
                 if self.moves >= next_log:

@@ -359,9 +359,11 @@ def test_the_start_tally_counts_where_attempts_began_over_the_run_and_its_last_w
 
     tally = StartTally(bins=4, window=100)
     assert tally.summary() is None
-    for moves, fraction, ok in ((10, 0.0, True), (60, 0.3, False), (150, 0.99, True), (200, 1.0, False)):
-        tally.add(fraction, ok, moves)
+    for moves, fraction, ok, planned in ((10, 0.0, True, True), (60, 0.3, False, False), (150, 0.99, True, True),
+                                         (200, 1.0, False, True)):
+        tally.add(fraction, ok, moves, planned)
     got = tally.summary()
     assert got["bins"] == [0.0, 0.25, 0.5, 0.75, 1.0]
     assert got["attempts"] == [1, 1, 0, 2] and got["successes"] == [1, 0, 0, 1]
     assert got["window_attempts"] == [0, 0, 0, 2] and got["window_successes"] == [0, 0, 0, 1]  # ended after move 100
+    assert got["window_planned"] == [0, 0, 0, 2] and got["window_planned_successes"] == [0, 0, 0, 1]
