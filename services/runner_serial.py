@@ -249,6 +249,7 @@ class SerialRunner:
             out["plans_found"] = self.learner.plans_found
             out["explored"] = self.learner.explored
             out["off_track"] = self.learner.off_track
+            out["guessed"] = self.learner.guessed
         return out
 
     def close(self) -> None:

@@ -25,7 +25,7 @@ from slearn.shared.chaining import ChainedPlan, chain_plan
 from slearn.shared.episode import Episode, PlanOutcome
 from slearn.shared.exploration import random_command
 from slearn.shared.library import SequenceLibrary
-from slearn.shared.plans import SELECT_RULES, GoalView, Plan, select_plan_fast
+from slearn.shared.plans import SELECT_RULES, GoalView, GuessedPlan, Plan, guess_plan, select_plan_fast
 
 
 CHAIN_OUTCOMES = ("entry", "none")
@@ -89,6 +89,15 @@ class PlannerConfig:
     outcome, since a chain is made of several sequences and its failure does not say whose it
     was (a chain that reaches the goal still leaves its trail as a new sequence); on five seeds
     it learns less than "entry" (docs/results.md, section 6)."""
+    guess: bool = False
+    """When a task's first state matches no stored state at all, replay the plan of the
+    nearest stored state instead of a random command (``plans.guess_plan``: the fewest
+    channels differing, among the success sequences' states with a goal ahead). Beyond the
+    paper, whose robot "made random movements until it got sufficiently close to a familiar
+    position": far along the start path random commands practically never get there
+    (docs/results.md, section 1e, "Why far starts fail"). A guessed plan matched nothing, so
+    it predicts nothing: it gets no outcome, and a guess that reaches the goal leaves its
+    trail as a new sequence."""
     drop_off_track: bool = False
     """While a plan executes, compare each state it leads to with the state its sequence
     stored at that step (Eq. 1 at the library's threshold); when they no longer match, the
@@ -144,6 +153,8 @@ class Planner:
         self.explored = 0
         self.off_track = 0
         """Plans dropped because the World left their trail (``drop_off_track``)."""
+        self.guessed = 0
+        """Plans guessed from the nearest stored state (``guess``); also in ``plans_found``."""
         self._reset_episode([])
 
     def _reset_episode(self, states) -> None:
@@ -175,6 +186,9 @@ class Planner:
             found = self._select()
             if found is None and cfg.daisy_chain and (cfg.chain_chance >= 1.0 or self.rng.random() < cfg.chain_chance):
                 found = chain_plan(self.library, self.view, self.states[-1])
+            if found is None and cfg.guess and not self.commands:
+                found = guess_plan(self.library, self.view, self.states[-1])
+                self.guessed += found is not None
             if found is not None and not self._continues(found):
                 self.plan, self.plan_start, self.plan_step = found, len(self.commands), 0
                 self.plan_entry_end = None
@@ -229,7 +243,7 @@ class Planner:
         (a sequence the library no longer holds, and a chain of several, are followed to
         their end)."""
         seq = self.library.sequences.get(self.plan.seq_id)
-        if seq is None or isinstance(self.plan, ChainedPlan):
+        if seq is None or isinstance(self.plan, (ChainedPlan, GuessedPlan)):
             return False
         if self.library.rows_match(state, [seq.rows[self.plan.offset + self.plan_step]])[0]:
             return False
@@ -239,10 +253,10 @@ class Planner:
     def _close_plan(self, success: bool) -> None:
         p = self.plan
         end = len(self.commands)
+        if isinstance(p, GuessedPlan) or (isinstance(p, ChainedPlan) and self.config.chain_outcome == "none"):
+            self.plan = None
+            return
         if isinstance(p, ChainedPlan):
-            if self.config.chain_outcome == "none":
-                self.plan = None
-                return
             if not success and self.plan_entry_end is not None:
                 end = min(end, self.plan_entry_end)  # the failure record's moves: the entry's own
         self.outcomes.append(PlanOutcome(p.seq_id, p.offset, self.plan_start, p.expected, end, success))

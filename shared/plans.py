@@ -174,6 +174,49 @@ def select_plan(
     )
 
 
+@dataclass
+class GuessedPlan(Plan):
+    """A plan from a stored state that does *not* match the current one by Eq. 1: the
+    nearest stored case beyond the threshold (:func:`guess_plan`)."""
+
+
+def guess_plan(library: SequenceLibrary, view: GoalView, state: np.ndarray) -> GuessedPlan | None:
+    """The plan of the stored state nearest ``state`` among those Eq. 1 does not match.
+
+    For a state that matches nothing: instead of a random command, head the way the most
+    similar stored case went. Nearest is the fewest channels on in one state and off in the
+    other, then the fewest moves to the goals, then the weight; only stored states with a
+    goal ahead count, and only success sequences (a failure record leads nowhere). It
+    scans every stored state (some milliseconds for 100,000), so the Planner asks for it once
+    a task at most. None when the state matches any stored state (then the Planner's own
+    rules apply: a plan, or a predicted failure avoided) or no stored state qualifies.
+    """
+    n = library.index.n_rows
+    if n == 0 or len(state) == 0 or library.index.query(state).size:
+        return None
+    to_goal = view.refresh()
+    ok = (to_goal[:n] >= 1) & library.index._live_mask(0, n) & (library.row_kind.view[:n] != KIND_CODE[FAILURE])
+    rows = np.flatnonzero(ok)
+    if not rows.size:
+        return None
+    shared = library.index.overlaps(state, rows).astype(np.int64)
+    nnz = library.row_nnz.view[rows].astype(np.int64)
+    seq_of = library.row_seq.view[rows]
+    tg = to_goal[rows].astype(np.int64)
+    order = np.lexsort((-library.seq_weight.view[seq_of], tg, len(state) + nnz - 2 * shared))
+    pick = int(order[0])
+    seq = library.sequences[int(seq_of[pick])]
+    p0 = int(library.row_pos.view[rows[pick]])
+    return GuessedPlan(
+        seq_id=seq.id,
+        offset=p0,
+        commands=seq.commands[p0 : p0 + int(tg[pick])].copy(),
+        similarity=float(shared[pick] / max(min(nnz[pick], len(state)), 1)),
+        weight=float(seq.weight),
+        candidates=0,
+    )
+
+
 def _sigmas(library, state, rows) -> np.ndarray:
     """Eq. 1's sigma of ``state`` with each of the stored ``rows``."""
     return library.index.overlaps(state, rows) / np.maximum(np.minimum(library.row_nnz.view[rows], len(state)), 1)

@@ -104,6 +104,40 @@ def test_select_nearest_counts_the_channels_on_in_either_state():
     assert select_plan(lib, view, [arm], select="nearest").expected == 2
 
 
+def test_a_guess_takes_the_nearest_stored_state_when_nothing_matches_and_gets_no_outcome():
+    """State 1 + half of state 2's channels matches nothing (sigma 0.5 at best); the nearest
+    stored state is 1 (10 channels differ; state 2's trail: 10, a failure record's: none
+    counted). The guess replays 1's trail; it reports no outcome, and its success is stored."""
+    from slearn.shared.plans import GuessedPlan, guess_plan
+
+    lib = SequenceLibrary(N)
+    lib.ingest(episode([1, 3, 4], [5, 6]))
+    lib.ingest(episode([2, 5, 6, 7], [7, 8, 9]))
+    lib.ingest(episode([1, 8, 30], [1, 2], goal=False, plans=[PlanOutcome(0, 0, 0, 2, 2, False)]))
+    view = GoalView(lib, flag_goal(GOAL))
+    now = np.r_[st(1)[:5], st(2)[:5], np.arange(500, 505)].astype(np.uint16)
+    assert select_plan(lib, view, [now]) is None
+    guess = guess_plan(lib, view, now)
+    assert isinstance(guess, GuessedPlan) and (guess.seq_id, guess.offset) == (0, 0) and guess.expected == 2
+    assert guess_plan(lib, view, st(1)) is None  # a state that matches: the Planner's own rules
+    for on in (False, True):
+        planner = Planner(lib, Agent(flag_goal(GOAL)), 2, 50, PlannerConfig(guess=on, careless=0.0), seed=0)
+        planner.begin_episode(now)
+        command = planner.act(now)
+        assert (planner.guessed, planner.explored) == ((1, 0) if on else (0, 1))
+        if not on:
+            continue
+        assert command[0] == 5
+        assert not planner.observe(st(3))
+        planner.act(st(3))
+        assert planner.observe(st(4, True))
+        ep = planner.end_episode()
+        assert ep.plans == [] and ep.goal_reached
+        weights = {i: q.weight for i, q in lib.sequences.items()}
+        lib.ingest(ep)
+        assert {i: lib.sequences[i].weight for i in weights} == weights and len(lib) == len(weights) + 1
+
+
 def test_predicted_failure_is_demoted():
     lib = lib_with(episode([1, 2, 3, 4], [5, 6, 7]), episode([1, 8, 9, 4], [2, 3, 4]))
     view = GoalView(lib, flag_goal(GOAL))

@@ -157,7 +157,7 @@ def run_result(runner: SerialRunner, summary: dict[str, Any]) -> dict[str, Any]:
     if "grasps" in summary:
         out["grasps"] = summary["grasps"]
     if "explored" in summary:  # the Planner's: plans taken from the library, random commands
-        out["planner"] = {k: summary[k] for k in ("plans_found", "explored", "off_track")}
+        out["planner"] = {k: summary[k] for k in ("plans_found", "explored", "off_track", "guessed") if k in summary}
     if "qtable" in rows[-1]:
         out["qtable"] = rows[-1]["qtable"]
     out["curve"] = curve(rows)
