@@ -20,8 +20,9 @@ by the number of channels in which the two states differ (on in one, off in the 
 Eq. 1 divides by the smaller state, so a state that holds another (the same arm with the
 block in view beside it, the stored one with the hand over the block) has sigma 1 with it,
 and only a count both ways tells the nearer block. The fast selection's walk knows only the
-first two rules, so the last two are the exhaustive selection. A candidate whose failure the library predicts (the current state matches a
-stored failure of that sequence from that position) comes after every other candidate.
+first two rules, so the last two are the exhaustive selection. A candidate whose failure
+the library predicts (the current state matches a stored failure of that sequence from that
+position) comes after every other candidate.
 With ``history`` = k > 1 the k most recent states must match consecutive stored states.
 """
 
@@ -146,11 +147,8 @@ def select_plan(
     demoted = np.isin(position_key(seq_of, pos), predicted) if predicted.size else np.zeros(len(rows), bool)
     sigma = None
     if select in ("similarity", "nearest"):
-        shared = library.index.overlaps(state, rows)
-        nnz = library.row_nnz.view[rows]
-        sigma = shared / np.maximum(np.minimum(nnz, len(state)), 1)
-        primary = -sigma if select == "similarity" else len(state) + nnz - 2 * shared.astype(np.int64)
-        secondary = tg
+        sigma, apart = _likeness(library, state, rows)
+        primary, secondary = (-sigma if select == "similarity" else apart), tg
         order = np.lexsort((-weight, tg, primary, demoted))
     else:
         primary, secondary = (tg, -weight) if select == "length" else (-weight, tg)
@@ -159,7 +157,7 @@ def select_plan(
     if avoid_predicted and demoted[best]:
         return None
     ties = order[(demoted[order] == demoted[best]) & (primary[order] == primary[best]) & (secondary[order] == secondary[best])]
-    sims = _sigmas(library, state, rows[ties]) if sigma is None else sigma[ties]
+    sims = _likeness(library, state, rows[ties])[0] if sigma is None else sigma[ties]
     pick = ties[int(np.argmax(sims))]
     seq = library.sequences[int(seq_of[pick])]
     p0 = int(pos[pick])
@@ -194,32 +192,26 @@ def guess_plan(library: SequenceLibrary, view: GoalView, state: np.ndarray) -> G
     n = library.index.n_rows
     if n == 0 or len(state) == 0 or library.index.query(state).size:
         return None
-    to_goal = view.refresh()
-    ok = (to_goal[:n] >= 1) & library.index._live_mask(0, n) & (library.row_kind.view[:n] != KIND_CODE[FAILURE])
-    rows = np.flatnonzero(ok)
+    to_goal = view.refresh()[:n]
+    weight = library.seq_weight.view[library.row_seq.view[:n]]  # nan once a sequence is removed
+    rows = np.flatnonzero((to_goal >= 1) & np.isfinite(weight) & (library.row_kind.view[:n] != KIND_CODE[FAILURE]))
     if not rows.size:
         return None
+    sigma, apart = _likeness(library, state, rows)
+    tg = to_goal[rows].astype(np.int64)
+    pick = int(np.lexsort((-weight[rows], tg, apart))[0])
+    seq = library.sequences[int(library.row_seq.view[rows[pick]])]
+    p0 = int(library.row_pos.view[rows[pick]])
+    return GuessedPlan(seq_id=seq.id, offset=p0, commands=seq.commands[p0 : p0 + int(tg[pick])].copy(),
+                       similarity=float(sigma[pick]), weight=float(seq.weight), candidates=0)
+
+
+def _likeness(library, state, rows) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 1's sigma of ``state`` with each stored row, and the number of channels on in
+    one of the two and off in the other."""
     shared = library.index.overlaps(state, rows).astype(np.int64)
     nnz = library.row_nnz.view[rows].astype(np.int64)
-    seq_of = library.row_seq.view[rows]
-    tg = to_goal[rows].astype(np.int64)
-    order = np.lexsort((-library.seq_weight.view[seq_of], tg, len(state) + nnz - 2 * shared))
-    pick = int(order[0])
-    seq = library.sequences[int(seq_of[pick])]
-    p0 = int(library.row_pos.view[rows[pick]])
-    return GuessedPlan(
-        seq_id=seq.id,
-        offset=p0,
-        commands=seq.commands[p0 : p0 + int(tg[pick])].copy(),
-        similarity=float(shared[pick] / max(min(nnz[pick], len(state)), 1)),
-        weight=float(seq.weight),
-        candidates=0,
-    )
-
-
-def _sigmas(library, state, rows) -> np.ndarray:
-    """Eq. 1's sigma of ``state`` with each of the stored ``rows``."""
-    return library.index.overlaps(state, rows) / np.maximum(np.minimum(library.row_nnz.view[rows], len(state)), 1)
+    return shared / np.maximum(np.minimum(nnz, len(state)), 1), len(state) + nnz - 2 * shared
 
 
 def _history_matches(library, rows, pos, recent, history, threshold) -> np.ndarray:
