@@ -35,12 +35,14 @@ CHAIN_OUTCOMES = ("entry", "none")
 class PlannerConfig:
     """How the Planner chooses and follows plans."""
 
-    select: str = "length"
-    """Plan selection: "length" (fewest moves to the goal, then weight), "weight" (weight first),
-    "similarity" (the candidate most like the current state by Eq. 1 first, then fewest
-    moves) or "nearest" (the candidate differing from the current state in the fewest
-    channels first, then fewest moves: unlike Eq. 1 it counts the channels on in either
-    state alone); the last two are the exhaustive selection, slower on a large library."""
+    select: str = "nearest"
+    """Plan selection: "nearest" (the default since 2026-12-24: the candidate differing from
+    the current state in the fewest channels first, then fewest moves, then weight; unlike
+    Eq. 1 it counts the channels on in either state alone), "length" (fewest moves to the
+    goal, then weight), "weight" (weight first) or "similarity" (the candidate most like the
+    current state by Eq. 1 first, then fewest moves). "nearest" and "similarity" are the
+    exhaustive selection, which lists every match: slower on a large library than the walk
+    that finds "length" and "weight" (docs/deploy.md)."""
     rematch: bool = False
     """Re-match at every move; False executes each plan to its end, as the paper does."""
     history: int = 1
@@ -89,7 +91,7 @@ class PlannerConfig:
     outcome, since a chain is made of several sequences and its failure does not say whose it
     was (a chain that reaches the goal still leaves its trail as a new sequence); on five seeds
     it learns less than "entry" (docs/results.md, section 6)."""
-    guess: bool = False
+    guess: bool = True
     """When a task's first state matches no stored state at all, replay the plan of the
     nearest stored state instead of a random command (``plans.guess_plan``: the fewest
     channels differing, among the success sequences' states with a goal ahead). Beyond the
@@ -97,7 +99,8 @@ class PlannerConfig:
     position": far along the start path random commands practically never get there
     (docs/results.md, section 1e, "Why far starts fail"). A guessed plan matched nothing, so
     it predicts nothing: it gets no outcome, and a guess that reaches the goal leaves its
-    trail as a new sequence."""
+    trail as a new sequence. On by default since 2026-12-24; it scans every stored state
+    (about 7 ms at 100,000), at most once a task."""
     drop_off_track: bool = False
     """While a plan executes, compare each state it leads to with the state its sequence
     stored at that step (Eq. 1 at the library's threshold); when they no longer match, the

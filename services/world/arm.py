@@ -139,10 +139,11 @@ class ArmConfig:
     arm: the joints alone tell the arm's pose)."""
     stick_radius: float = 0.5
     """Stick drawing: a pixel is arm when its centre is within this many pixels of a link's line."""
-    block_marker: float = 0.0
+    block_marker: float = 5.0
     """Plan view: 0 draws the block as the camera sees it (its top, hidden under the hand); r > 0
-    draws it as a disc of r pixels about its centre, on top of everything, a marker that the
-    fixed camera always sees, so that where the block lies weighs in Eq. 1 (docs/world.md)."""
+    draws it as a disc of radius r pixels about its centre, on top of everything, a marker that
+    the fixed camera always sees, so that where the block lies weighs in Eq. 1. 5 by default
+    since 2026-12-24 (docs/world.md, docs/results.md section 1e)."""
     block_marker_mode: str = "over"
     """How the marker is drawn: "over" everything, or "invert": a negative of what is seen in
     the disc (the table in it on, the arm over it off), so that a hand over the block and a
