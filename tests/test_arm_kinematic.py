@@ -108,7 +108,8 @@ def test_plan_view_from_own_kinematics_equals_pybullets(kin):
     kin.reset(seed=3, options={"progress": 60})
     for _ in range(8):
         kin.step(rng.integers(0, 33, 7))
-        assert np.array_equal(kin.plan_view(), kin.vision.capture(kin._client))  # link frames read from PyBullet
+        frames = kin.motion.piece_frames()  # the camera's picture, before the block's marker is drawn
+        assert np.array_equal(kin.vision.capture_at(*frames), kin.vision.capture(kin._client))  # link frames read from PyBullet
 
 
 # -- the contact model ------------------------------------------------------------------------

@@ -235,8 +235,9 @@ def test_steps_move_joints_by_their_magnitude(world):
 def test_careless_commands_are_executed_as_one(motion):
     w = ArmWorld(ArmConfig(motion=motion, careless_rate=1.0, command_noise=0.0), seed=0)
     try:
-        obs0, _ = w.reset(seed=0, options={"progress": 100})
+        w.reset(seed=0, options={"progress": 100})
         w.put_block([0.5, 0.45, 0.04])  # out of the way of the hand
+        obs0 = w._observe()  # the block's marker has moved with it
         q0 = w.joint_states()[0]
         obs1, _, _, _, info1 = w.step(command(w, j0=20))
         assert info1["careless"] and info1["careless_with"] == "next" and info1["moves"] == 0
@@ -586,16 +587,16 @@ def test_bench_prints_json_last(capsys):
 def test_bench_sensors_tells_what_eq1_separates(capsys):
     from slearn.services.bench import sensors as bench
 
-    assert bench.main(types.SimpleNamespace(variants="default,window-0.6", json=True)) == 0
+    assert bench.main(types.SimpleNamespace(variants="default,no-marker,window-0.6", json=True)) == 0
     figures = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["variants"]
     for r in figures.values():
         assert r["active"] > 0 and all(0.0 <= v <= 1.0 for part in ("lifted", "block_moved") for v in r[part].values())
         lifted = list(r["lifted"].values())
         assert lifted == sorted(lifted, reverse=True)  # the higher the hand, the less alike
-    # From the far pose the default's hulls fill the view, and the block hardly counts; in
-    # the 0.6 m window the arm is out of view there, and the block counts more (beside the
-    # joint bands, which are then most of the state).
+    # From the far pose the hulls fill the view, and the block as the camera sees it hardly
+    # counts; the default's marker (5 pixels) tells blocks 5 cm apart; in the 0.6 m window
+    # the arm is out of view there, and the block counts more than without the marker.
     far = {name: r["far_block_moved"]["5 cm"] for name, r in figures.items()}
-    assert far["default"] >= 0.93 and far["window-0.6"] < far["default"]
+    assert far["no-marker"] >= 0.93 > far["default"] and far["window-0.6"] < far["no-marker"]
     with pytest.raises(SystemExit, match="unknown variants"):
         bench.main(types.SimpleNamespace(variants="nope", json=False))

@@ -21,6 +21,12 @@ EXTRA_FLAGS = ("variants",)
 
 VARIANTS = {
     "default": {"name": "the settings as given"},
+    "no-marker": {"world_config": {"block_marker": 0.0},
+                  "name": "the block as the camera sees it, hidden under the hand (the default until 2026-12-24)"},
+    "select-length": {"planner": {"select": "length"},
+                      "name": "plans chosen by fewest moves to the goal first (the default until 2026-12-24)"},
+    "no-guess": {"planner": {"guess": False},
+                 "name": "random commands where a task's start matches nothing, no guess (the default until 2026-12-24)"},
     "window-0.6": {"world_config": {"view_size": 0.6},
                    "name": "a 0.6 m window: the arm leaves the view at the far pose, the block stays"},
     "stick": {"world_config": {"arm_drawing": "stick", "stick_radius": 1.5, "view_size": 0.65, "joint_code_width": 5},
