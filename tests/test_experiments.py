@@ -281,8 +281,15 @@ def test_pooling_p_at_equal_moves_is_the_mean_over_the_window():
 
 
 def test_pooling_sim(tmp_path):
-    r = run_quick("pooling-sim", tmp_path)
+    """The quick pool's learning checks were set on the learner of their time (plans by
+    fewest moves, random commands where nothing matches), which the settings file gives:
+    with today's defaults the pool of 4 on seed 1 reaches p = 25 only after 3,700 moves,
+    past the quick budget. The runs take the command's settings (no guess was made)."""
+    settings = tmp_path / "settings.toml"
+    settings.write_text('[planner]\nselect = "length"\nguess = false\n')
+    r = run_quick("pooling-sim", tmp_path, "--settings", str(settings))
     runs = {(x["workers"], x["delay"]): x for x in r["runs"]}
+    assert all(x["guessed"] == 0 for x in r["runs"])
     assert set(runs) == {(1, 0), (4, 0), (1, 1000), (4, 1000)}
     for (n, d), run in runs.items():
         assert run["moves"] >= 2_500 and not run["stopped_early"] and run["seed"] == 1
@@ -308,7 +315,7 @@ def test_pooling_sim_one_fresh_world_is_slearn_learn():
 
     serial = SerialRunner(LearnConfig(world="planar", moves=1500, seed=4))
     summary = serial.run()
-    pool = Pool("planar", 1, 0, 4)
+    pool = Pool(LearnConfig(world="planar"), 1, 0, 4)
     try:
         pool.run(summary["moves"])
         assert pool.moves == summary["moves"] and pool.episodes == [None]  # both ended on an episode's end
@@ -322,8 +329,9 @@ def test_pooling_sim_one_fresh_world_is_slearn_learn():
 def test_pooling_sim_lag_hides_the_library():
     """Episodes wait d pooled moves: with d beyond the run, no Planner ever finds a plan."""
     from slearn.services.experiments.pooling_sim import Pool
+    from slearn.services.runner_serial import LearnConfig
 
-    pool = Pool("planar", 3, 10**6, 2)
+    pool = Pool(LearnConfig(world="planar"), 3, 10**6, 2)
     try:
         pool.run(900)
         ended = sum(r.control.episodes for r in pool.runners)

@@ -6,7 +6,8 @@ world, seed 1, 6,000 moves): every metrics row's p, success count and library si
 the final library (version, every stored sequence: states, commands, weight). A change that alters
 any learning decision, random draw or library rule changes it; one that only moves code
 does not. The run keeps the settings the fingerprint was taken with: predicted failures
-replayed (the default then; exploring instead became the default later, a learning change).
+replayed, plans by fewest moves, no guess (the defaults then; exploring instead, the nearest
+stored state and the guess became the defaults later, learning changes).
 """
 
 import hashlib
@@ -22,7 +23,8 @@ FINGERPRINT = "6870e47913bd3d9fa9e29d6b404ff82a6a9ea73021d82f295d2f05686f499f2f"
 
 def run_fingerprint() -> str:
     runner = SerialRunner(LearnConfig(world="planar", learner="slearn", moves=6000, seed=1, log_every=250,
-                                     planner=PlannerConfig(avoid_predicted_failures=False)))
+                                     planner=PlannerConfig(avoid_predicted_failures=False, select="length",
+                                                           guess=False)))
     try:
         runner.run()
         rows = [(r["moves"], r["p"], r["successes"], r["library"], r["states"]) for r in runner.metrics.rows]

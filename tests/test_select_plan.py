@@ -154,7 +154,7 @@ def test_planner_uses_the_fast_path_and_it_falls_back_without_numba():
         for _ in range(60):
             add_sequence(lib, world, rng, [1.0, 2.0])
         agent = Agent(GoalSet([ChannelGoal((N - 1,))]))
-        planner = Planner(lib, agent, 2, 5, PlannerConfig(), seed=0)
+        planner = Planner(lib, agent, 2, 5, PlannerConfig(select="length"), seed=0)  # the rule the walk finds
         planner.begin_episode(world.state())
         q = planner.states[-1]
         want = select_plan(lib, planner.view, [q])

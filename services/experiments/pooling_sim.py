@@ -33,6 +33,8 @@ grid is far beyond 38 minutes; docs/results.md gives the grid that was run and i
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import json
 import time
 from collections import deque
@@ -42,7 +44,6 @@ import numpy as np
 from slearn.services.common import heap
 from slearn.services.experiments.common import MARKS, curve, first_reach, plot_panels
 from slearn.services.runner_serial import LearnConfig, SerialRunner, episode_moves
-from slearn.shared.curriculum import CurriculumConfig
 from slearn.shared.library import SequenceLibrary
 
 FULL = {"world": "arm", "moves": 300_000, "workers": [1, 2, 4, 8, 16, 32, 64], "delays": [0, 10, 100, 1000]}
@@ -122,10 +123,10 @@ class ReplicaLag:
 class Pool:
     """N Worlds in lockstep sharing one library (behind a replica lag) and one curriculum (Eq. 2)."""
 
-    def __init__(self, world: str, workers: int, delay: int, seed: int, world_config: dict | None = None,
-                 curriculum: CurriculumConfig | None = None):
-        cfgs = [LearnConfig(world=world, seed=seed + SEED_STRIDE * i, world_config=dict(world_config or {}),
-                            curriculum=curriculum or CurriculumConfig()) for i in range(workers)]
+    def __init__(self, base: LearnConfig, workers: int, delay: int, seed: int):
+        """``base``: every World's settings (world, library, planner, curriculum); World i
+        gets seed ``seed + SEED_STRIDE * i``."""
+        cfgs = [dataclasses.replace(copy.deepcopy(base), seed=seed + SEED_STRIDE * i) for i in range(workers)]
         first = SerialRunner(cfgs[0], worker="w0")  # its library and curriculum are the pool's
         self.library, self.curriculum = first.library, first.curriculum
         self.runners = [first] + [SerialRunner(cfg, library=self.library, curriculum=self.curriculum, worker=f"w{i}")
@@ -179,7 +180,9 @@ class Pool:
 
 def run_config(ctx, workers: int, delay: int, seed: int, until: float | None, share: float) -> dict:
     """One (N, d, seed) configuration from an empty library; its figures."""
-    pool = Pool(ctx.world, workers, delay, seed, WORLD_CONFIG.get(ctx.world))
+    base = ctx.learn_config(world=ctx.world)  # the command's settings, as every experiment's runs
+    base.world_config = {**WORLD_CONFIG.get(ctx.world, {}), **base.world_config}
+    pool = Pool(base, workers, delay, seed)
     try:
         rows = pool.run(ctx.moves, until, ctx.stop_at(share))
         out = {"workers": workers, "delay": delay, "seed": seed, "moves": pool.moves, "seconds": rows[-1]["seconds"],
@@ -188,6 +191,7 @@ def run_config(ctx, workers: int, delay: int, seed: int, until: float | None, sh
                "episodes": rows[-1]["episodes"], "ingested": pool.lag.ingested, "pending": len(pool.lag.pending),
                "plans_found": sum(r.learner.plans_found for r in pool.runners),
                "explored": sum(r.learner.explored for r in pool.runners),
+               "guessed": sum(r.learner.guessed for r in pool.runners),
                "plans_failed": pool.lag.plans_failed, "plans_failed_stale": pool.lag.plans_failed_stale,
                "stopped_early": pool.moves < ctx.moves and not (until is not None and pool.curriculum.p >= until)}
     finally:
