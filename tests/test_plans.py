@@ -105,9 +105,10 @@ def test_select_nearest_counts_the_channels_on_in_either_state():
 
 
 def test_a_guess_takes_the_nearest_stored_state_when_nothing_matches_and_gets_no_outcome():
-    """State 1 + half of state 2's channels matches nothing (sigma 0.5 at best); the nearest
-    stored state is 1 (10 channels differ; state 2's trail: 10, a failure record's: none
-    counted). The guess replays 1's trail; it reports no outcome, and its success is stored."""
+    """Half of state 1's channels, half of state 2's and five others match nothing (sigma 0.5
+    at best). States 1 and 2 are the nearest stored ones (15 channels apart each; the failure
+    record from 1 does not count), and 1's trail is the shorter to the goal. The guess
+    replays it; it reports no outcome, and its success is stored."""
     from slearn.shared.plans import GuessedPlan, guess_plan
 
     lib = SequenceLibrary(N)
