@@ -254,16 +254,13 @@ class Planner:
         return True
 
     def _close_plan(self, success: bool) -> None:
-        p = self.plan
-        end = len(self.commands)
+        p, self.plan = self.plan, None
         if isinstance(p, GuessedPlan) or (isinstance(p, ChainedPlan) and self.config.chain_outcome == "none"):
-            self.plan = None
-            return
-        if isinstance(p, ChainedPlan):
-            if not success and self.plan_entry_end is not None:
-                end = min(end, self.plan_entry_end)  # the failure record's moves: the entry's own
+            return  # no outcome
+        end = len(self.commands)
+        if isinstance(p, ChainedPlan) and not success and self.plan_entry_end is not None:
+            end = min(end, self.plan_entry_end)  # the failure record's moves: the entry's own
         self.outcomes.append(PlanOutcome(p.seq_id, p.offset, self.plan_start, p.expected, end, success))
-        self.plan = None
 
     def end_episode(self) -> Episode:
         """The episode's trail and plan outcomes (a plan cut off by the reset gets none)."""
